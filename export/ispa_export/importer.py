@@ -1,0 +1,251 @@
+"""Import 3D furniture into the canonical frame and write a dataset index.
+
+Two sources:
+
+* ``ispa-import sweethome3d`` obtains Debian's ``sweethome3d-furniture`` package
+  (``apt-get download``), extracts its ``.sh3f`` catalogs, maps catalog entries to our
+  categories, applies each entry's ``modelRotation`` and catalog size, converts from
+  Sweet Home 3D's frame (y up, front +z) to ours (+z up, front −y) and writes GLB files
+  plus ``index.json``.  The split (template / train / test) is fixed by the committed
+  ``sweethome3d_split.json`` so held-out instances never leak into training.
+* ``ispa-import folder DIR --category chair --up z --front=-y`` converts any folder of
+  OBJ/PLY/GLB/OFF meshes (users' own CAD models) the same way.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import re
+import subprocess
+import zipfile
+from dataclasses import asdict, dataclass
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+import trimesh
+from tqdm import tqdm
+
+from ispa_server.meshes import frame_rotation, load_canonical, normalize_scene, to_scene
+
+log = logging.getLogger(__name__)
+
+PACKAGE = "sweethome3d-furniture"
+SPLIT_FILE = "sweethome3d_split.json"
+SH3D_UP, SH3D_FRONT = "y", "+z"
+
+
+@dataclass(frozen=True)
+class CatalogEntry:
+    """One piece of furniture in a Sweet Home 3D catalog."""
+
+    catalog: str
+    model: str  # path of the OBJ inside the .sh3f zip, without the leading slash
+    name: str
+    width: float
+    depth: float
+    height: float
+    model_rotation: tuple[float, ...] | None
+
+    @property
+    def key(self) -> str:
+        """Stable id, e.g. ``Scopia/chair3``."""
+        return f"{self.catalog}/{Path(self.model).stem}"
+
+
+@dataclass(frozen=True)
+class IndexEntry:
+    """A mesh in the dataset index, already in the canonical frame."""
+
+    id: str
+    category: str
+    split: str  # "template", "train" or "test"
+    path: str  # relative to the index file
+    source: str
+    licence: str
+
+
+LICENCES = {
+    "BlendSwap-CC-0": "CC0-1.0",
+    "BlendSwap-CC-BY": "CC-BY-3.0 (Blend Swap contributors)",
+    "KatorLegaz": "CC-BY-3.0-US (Andrew Kator & Jennifer Legaz)",
+    "Reallusion": "CC-BY-3.0-US (Reallusion)",
+    "Scopia": "CC-BY-3.0 (Scopia Visual Interfaces Systems)",
+}
+
+
+def parse_catalog(name: str, text: str) -> list[CatalogEntry]:
+    """Parse a ``PluginFurnitureCatalog.properties`` file into entries."""
+    fields: dict[int, dict[str, str]] = {}
+    for line in text.splitlines():
+        if not line or line.startswith("#") or "=" not in line:
+            continue
+        k, v = line.split("=", 1)
+        m = re.match(r"(\w+)#(\d+)$", k.strip())
+        if m:
+            fields.setdefault(int(m.group(2)), {})[m.group(1)] = v.strip()
+    out = []
+    for _, f in sorted(fields.items()):
+        if "model" not in f or not f["model"].lower().endswith(".obj"):
+            continue
+        rot = tuple(float(x) for x in f["modelRotation"].split()) if "modelRotation" in f else None
+        out.append(
+            CatalogEntry(
+                catalog=name,
+                model=f["model"].lstrip("/"),
+                name=f.get("name", ""),
+                width=float(f.get("width", 0) or 0),
+                depth=float(f.get("depth", 0) or 0),
+                height=float(f.get("height", 0) or 0),
+                model_rotation=rot,
+            )
+        )
+    return out
+
+
+def obtain_package(cache: Path) -> Path:
+    """Download and extract the Debian package into ``cache``; return the furniture folder."""
+    furniture = cache / "extracted" / "usr/share/sweethome3d/furniture"
+    if furniture.is_dir() and any(furniture.glob("*.sh3f")):
+        return furniture
+    cache.mkdir(parents=True, exist_ok=True)
+    debs = sorted(cache.glob(f"{PACKAGE}_*.deb"))
+    if not debs:
+        subprocess.run(["apt-get", "download", PACKAGE], cwd=cache, check=True)
+        debs = sorted(cache.glob(f"{PACKAGE}_*.deb"))
+    subprocess.run(["dpkg-deb", "-x", str(debs[-1]), str(cache / "extracted")], check=True)
+    return furniture
+
+
+def sh3d_rotation(entry: CatalogEntry) -> np.ndarray:
+    """The catalog's modelRotation (row-major 3×3), or identity."""
+    if entry.model_rotation is None:
+        return np.eye(3)
+    return np.asarray(entry.model_rotation, dtype=np.float64).reshape(3, 3)
+
+
+def convert_entry(entry: CatalogEntry, root: Path) -> trimesh.Scene:
+    """Load one catalog OBJ and bring it to the canonical frame.
+
+    Sweet Home 3D first applies ``modelRotation`` to the model, then stretches its
+    bounding box to the catalog's width (x), height (y) and depth (z); we do the
+    same before converting frames so the proportions match the catalog.
+    """
+    scene = to_scene(trimesh.load(str(root / entry.model), process=False))
+    t = np.eye(4)
+    t[:3, :3] = sh3d_rotation(entry)
+    for g in scene.geometry.values():
+        g.apply_transform(t)
+    lo, hi = scene.bounds
+    size = np.maximum(hi - lo, 1e-9)
+    target = np.array([entry.width, entry.height, entry.depth])
+    if np.all(target > 0):
+        s = np.eye(4)
+        s[:3, :3] = np.diag(target / size)
+        for g in scene.geometry.values():
+            g.apply_transform(s)
+    return normalize_scene(scene, frame_rotation(SH3D_UP, SH3D_FRONT))
+
+
+def load_split() -> dict[str, dict[str, str]]:
+    """The committed split: catalog key → {"category", "split"}."""
+    text = resources.files("ispa_export").joinpath(SPLIT_FILE).read_text()
+    return json.loads(text)["entries"]
+
+
+def import_sweethome3d(out: Path, cache: Path) -> list[IndexEntry]:
+    """Run the Sweet Home 3D import; write GLBs and ``index.json`` under ``out``."""
+    furniture = obtain_package(cache)
+    split = load_split()
+    todo: list[tuple[CatalogEntry, Path]] = []
+    for sh3f in sorted(furniture.glob("*.sh3f")):
+        root = cache / "catalogs" / sh3f.stem
+        with zipfile.ZipFile(sh3f) as z:
+            if not root.is_dir():
+                z.extractall(root)
+            text = z.read("PluginFurnitureCatalog.properties").decode("latin-1")
+        for e in parse_catalog(sh3f.stem, text):
+            if e.key in split:
+                todo.append((e, root))
+    missing = set(split) - {e.key for e, _ in todo}
+    if missing:
+        raise RuntimeError(f"catalog entries in the split but not in the package: {sorted(missing)}")
+    (out / "meshes").mkdir(parents=True, exist_ok=True)
+    index = []
+    for e, root in tqdm(todo, desc="import", unit="mesh"):
+        info = split[e.key]
+        rel = f"meshes/{e.key.replace('/', '__')}.glb"
+        if not (out / rel).exists():
+            scene = convert_entry(e, root)
+            (out / rel).write_bytes(scene.export(file_type="glb"))
+        index.append(
+            IndexEntry(
+                id=e.key,
+                category=info["category"],
+                split=info["split"],
+                path=rel,
+                source=f"Debian {PACKAGE}: {e.catalog}/{e.model} ({e.name})",
+                licence=LICENCES.get(e.catalog, "see debian/copyright"),
+            )
+        )
+    write_index(out, index, {"source": PACKAGE, "frame": "+z up, front -y, unit diagonal"})
+    return index
+
+
+def import_folder(src: Path, out: Path, category: str, up: str, front: str) -> list[IndexEntry]:
+    """Convert every mesh in ``src`` into the canonical frame as held-out test instances."""
+    exts = {".obj", ".ply", ".glb", ".gltf", ".off", ".stl"}
+    files = sorted(p for p in src.rglob("*") if p.suffix.lower() in exts)
+    (out / "meshes").mkdir(parents=True, exist_ok=True)
+    index = []
+    for p in tqdm(files, desc="import", unit="mesh"):
+        scene = load_canonical(p, up=up, front=front)
+        rel = f"meshes/{p.stem}.glb"
+        (out / rel).write_bytes(scene.export(file_type="glb"))
+        index.append(IndexEntry(p.stem, category, "test", rel, str(p), "user supplied"))
+    write_index(out, index, {"source": str(src), "frame": "+z up, front -y, unit diagonal"})
+    return index
+
+
+def write_index(out: Path, entries: list[IndexEntry], meta: dict[str, str]) -> None:
+    """Write ``index.json`` (entries plus metadata) under ``out``."""
+    out.mkdir(parents=True, exist_ok=True)
+    doc = {**meta, "entries": [asdict(e) for e in entries]}
+    (out / "index.json").write_text(json.dumps(doc, indent=1))
+
+
+def read_index(path: Path) -> list[IndexEntry]:
+    """Read an ``index.json``; paths stay relative to its folder."""
+    doc = json.loads(Path(path).read_text())
+    return [IndexEntry(**e) for e in doc["entries"]]
+
+
+def main(argv: list[str] | None = None) -> None:
+    """CLI entry point of ``ispa-import``."""
+    ap = argparse.ArgumentParser(prog="ispa-import", description=__doc__)
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    a = sub.add_parser("sweethome3d", help="import Debian's sweethome3d-furniture")
+    a.add_argument("--out", type=Path, default=Path("data/sweethome3d"))
+    a.add_argument("--cache", type=Path, default=Path("data/cache"))
+    b = sub.add_parser("folder", help="import a folder of OBJ/PLY/GLB/OFF meshes")
+    b.add_argument("src", type=Path)
+    b.add_argument("--out", type=Path, required=True)
+    b.add_argument("--category", required=True)
+    b.add_argument("--up", default="z")
+    b.add_argument("--front", default="-y")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
+    if args.cmd == "sweethome3d":
+        idx = import_sweethome3d(args.out, args.cache)
+    else:
+        idx = import_folder(args.src, args.out, args.category, args.up, args.front)
+    counts: dict[str, int] = {}
+    for e in idx:
+        counts[f"{e.category}/{e.split}"] = counts.get(f"{e.category}/{e.split}", 0) + 1
+    log.info("wrote %s: %s", args.out / "index.json", json.dumps(counts, sort_keys=True))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,358 @@
+"""Offscreen rendering of templates and meshes with pyrender.
+
+One :class:`TemplateRenderer` per session: it owns its own OpenGL context and its own
+``pyrender.Scene`` (two renderers cannot share one scene).  It is safe to use from a
+thread pool as long as one thread at a time uses a given renderer (a lock enforces
+it): the context is made current before each frame and released after, so the next
+frame may come from another thread.  Closing one renderer never touches the others
+(pyrender's EGL ``delete_context`` calls ``eglTerminate`` on the process-wide display;
+we destroy only our own context instead).
+
+The OpenGL platform is chosen once per process: ``PYOPENGL_PLATFORM`` if set, else EGL
+if a probe frame renders in a subprocess, else OSMesa; :class:`RendererUnavailable`
+if neither works.  Alpha is taken from the depth buffer on every platform because
+OSMesa ignores the RGBA flag.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import trimesh
+
+from ispa_server.geometry import Viewpoint, camera_pose
+
+if TYPE_CHECKING:
+    from ispa_server.templates import Template
+
+YFOV_DEG = 30.0
+"""Vertical field of view: a unit-diagonal object at distance 2.2 fills ~85% of the frame."""
+
+_PLATFORM_LOCK = threading.Lock()
+_PLATFORM: str | None = None
+_PROBE = (
+    "import pyrender, numpy as np, trimesh;"
+    "r = pyrender.OffscreenRenderer(8, 8);"
+    "s = pyrender.Scene(); s.add(pyrender.Mesh.from_trimesh(trimesh.creation.box()));"
+    "c = np.eye(4); c[2, 3] = 3; s.add(pyrender.PerspectiveCamera(yfov=1.0), pose=c);"
+    "r.render(s)"
+)
+
+
+class RendererUnavailable(RuntimeError):
+    """Neither EGL nor OSMesa could create an OpenGL context."""
+
+
+def select_platform() -> str:
+    """Choose the OpenGL platform for this process ("egl" or "osmesa") and set it.
+
+    Must run before OpenGL is first imported; later calls return the cached choice.
+    """
+    global _PLATFORM
+    with _PLATFORM_LOCK:
+        if _PLATFORM is not None:
+            return _PLATFORM
+        wanted = os.environ.get("PYOPENGL_PLATFORM")
+        candidates = [wanted] if wanted else ["egl", "osmesa"]
+        errors = []
+        for name in candidates:
+            env = {**os.environ, "PYOPENGL_PLATFORM": name}
+            try:
+                proc = subprocess.run(
+                    [sys.executable, "-c", _PROBE], env=env, capture_output=True, timeout=60
+                )
+            except subprocess.TimeoutExpired:
+                errors.append(f"{name}: probe timed out")
+                continue
+            if proc.returncode == 0:
+                os.environ["PYOPENGL_PLATFORM"] = name
+                _PLATFORM = name
+                return name
+            tail = proc.stderr.decode(errors="replace").strip().splitlines()[-1:]
+            errors.append(f"{name}: {tail[0] if tail else 'failed'}")
+        raise RendererUnavailable(
+            "no offscreen OpenGL platform works ("
+            + "; ".join(errors)
+            + "). Install libegl1 libegl-mesa0 libgl1-mesa-dri (EGL) or libosmesa6 (OSMesa)."
+        )
+
+
+@dataclass(frozen=True)
+class LightConfig:
+    """Lighting of a render.
+
+    Attributes
+    ----------
+    intensity : float
+        Directional light (attached to the camera, pointing along its view) intensity.
+    ambient : float
+        Ambient light level in [0, 1].
+    direction : (3,) float
+        Key light direction in camera coordinates (x right, y up, −z forward).
+    """
+
+    intensity: float = 3.0
+    ambient: float = 0.35
+    direction: tuple[float, float, float] = (-0.3, -0.5, -1.0)
+
+
+@dataclass
+class RenderResult:
+    """One rendered frame.
+
+    Attributes
+    ----------
+    rgb : (H, W, 3) uint8
+    alpha : (H, W) float32
+        1 on the object, 0 on the background.
+    depth : (H, W) float32
+        Distance along the optical axis in template units (the unit-diagonal frame;
+        read "metres" for a 1 m object), 0 on the background.
+    parts : (H, W) uint8 or None
+        Part index per pixel (0 background, i = part i), when requested.
+    """
+
+    rgb: np.ndarray
+    alpha: np.ndarray
+    depth: np.ndarray
+    parts: np.ndarray | None = None
+
+
+def intrinsics(size: int) -> np.ndarray:
+    """(3, 3) pinhole intrinsics of a square ``size``² render (pixels, y down)."""
+    f = size / 2.0 / np.tan(np.radians(YFOV_DEG) / 2.0)
+    return np.array([[f, 0.0, size / 2.0], [0.0, f, size / 2.0], [0.0, 0.0, 1.0]])
+
+
+def backproject(depth: np.ndarray, vp: Viewpoint) -> tuple[np.ndarray, np.ndarray]:
+    """Object-frame 3D points of the pixels with depth > 0.
+
+    Returns
+    -------
+    points : (n, 3) float64
+    mask : (H, W) bool
+        Which pixels the points belong to (row-major order).
+    """
+    h, w = depth.shape
+    k = intrinsics(w)
+    mask = depth > 0
+    v, u = np.nonzero(mask)
+    z = depth[mask].astype(np.float64)
+    # Pixel centres; camera frame is OpenGL's (y up, looking down −z).
+    x = (u + 0.5 - k[0, 2]) / k[0, 0] * z
+    y = -(v + 0.5 - k[1, 2]) / k[1, 1] * z
+    cam = np.stack([x, y, -z], axis=1)
+    pose = camera_pose(vp)
+    return cam @ pose[:3, :3].T + pose[:3, 3], mask
+
+
+def project(points: np.ndarray, vp: Viewpoint, size: int) -> np.ndarray:
+    """Project (n, 3) object-frame points to (n, 2) pixel coordinates (x right, y down)."""
+    pose = camera_pose(vp)
+    cam = (np.asarray(points, dtype=np.float64) - pose[:3, 3]) @ pose[:3, :3]
+    k = intrinsics(size)
+    z = -cam[:, 2]
+    u = k[0, 0] * cam[:, 0] / z + k[0, 2]
+    v = -k[1, 1] * cam[:, 1] / z + k[1, 2]
+    return np.stack([u, v], axis=1)
+
+
+@dataclass
+class _Object:
+    nodes: list[Any] = field(default_factory=list)
+    face_centroids: np.ndarray | None = None
+    face_parts: np.ndarray | None = None
+    tree: Any = None
+
+
+class TemplateRenderer:
+    """Renders one object (a template or any canonical mesh) offscreen.
+
+    Parameters
+    ----------
+    obj : Template or trimesh.Scene
+        What to render, already in the canonical frame.
+    size : int
+        Output images are ``size``×``size`` pixels.
+    light : LightConfig
+        Initial lighting (see :meth:`set_light`).
+    background : (3,) int
+        RGB of the background, 0–255.
+    warmup : bool
+        Render one frame on creation so shader compilation is paid up front.
+    """
+
+    def __init__(
+        self,
+        obj: Template | trimesh.Scene,
+        size: int = 160,
+        *,
+        light: LightConfig | None = None,
+        background: tuple[int, int, int] = (0, 0, 0),
+        warmup: bool = True,
+    ) -> None:
+        select_platform()
+        import pyrender  # after select_platform: PyOpenGL binds its platform on import
+
+        self._pyrender = pyrender
+        self.size = int(size)
+        self._lock = threading.Lock()
+        self._closed = False
+        self._scene = pyrender.Scene(bg_color=np.array([*background, 0], dtype=np.float64) / 255.0)
+        self._camera = self._scene.add(
+            pyrender.PerspectiveCamera(yfov=np.radians(YFOV_DEG), znear=0.05, zfar=20.0),
+            pose=np.eye(4),
+        )
+        self._ambient = 0.0
+        self._light = pyrender.DirectionalLight(color=np.ones(3), intensity=3.0)
+        self._light_node = self._scene.add(self._light, pose=np.eye(4), parent_node=self._camera)
+        self._object = _Object()
+        self._renderer = pyrender.OffscreenRenderer(self.size, self.size)
+        self._patch_platform()
+        self.set_light(light or LightConfig())
+        self.set_object(obj)
+        self.warmup_seconds = 0.0
+        if warmup:
+            t0 = time.perf_counter()
+            self.render(Viewpoint(30.0, 15.0, 0.0))
+            self.warmup_seconds = time.perf_counter() - t0
+
+    def _patch_platform(self) -> None:
+        """Make the context releasable between threads and deletable without eglTerminate."""
+        platform = self._renderer._platform
+        if type(platform).__name__ != "EGLPlatform":
+            return
+        from OpenGL import EGL
+
+        def make_uncurrent() -> None:
+            EGL.eglMakeCurrent(
+                platform._egl_display, EGL.EGL_NO_SURFACE, EGL.EGL_NO_SURFACE, EGL.EGL_NO_CONTEXT
+            )
+
+        def delete_context() -> None:
+            if platform._egl_display is not None and platform._egl_context is not None:
+                make_uncurrent()
+                EGL.eglDestroyContext(platform._egl_display, platform._egl_context)
+            platform._egl_context = None
+            platform._egl_display = None
+
+        platform.make_uncurrent = make_uncurrent
+        platform.delete_context = delete_context
+        make_uncurrent()
+
+    def set_object(self, obj: Template | trimesh.Scene, *, face_parts: np.ndarray | None = None) -> None:
+        """Replace the rendered object.
+
+        Parameters
+        ----------
+        obj : Template or trimesh.Scene
+            A template (its part labels come along) or a canonical scene.
+        face_parts : (n_faces,) uint8, optional
+            Part label per face of the scene's geometries in order, for a bare scene.
+        """
+        pyrender = self._pyrender
+        if isinstance(obj, trimesh.Scene):
+            scene, parts = obj, face_parts
+        else:
+            scene, parts = obj.load_scene(), obj.face_parts()
+        with self._lock:
+            for n in self._object.nodes:
+                self._scene.remove_node(n)
+            nodes = []
+            centroids = []
+            for g in scene.geometry.values():
+                if not isinstance(g, trimesh.Trimesh) or len(g.faces) == 0:
+                    continue
+                mesh = pyrender.Mesh.from_trimesh(g, smooth=False)
+                nodes.append(self._scene.add(mesh))
+                centroids.append(g.triangles_center)
+            self._object = _Object(nodes=nodes, face_centroids=np.concatenate(centroids))
+            if parts is not None:
+                if len(parts) != len(self._object.face_centroids):
+                    raise ValueError(
+                        f"{len(parts)} part labels for {len(self._object.face_centroids)} faces"
+                    )
+                self._object.face_parts = np.asarray(parts, dtype=np.uint8)
+
+    def set_light(self, light: LightConfig) -> None:
+        """Change the lighting for the next frames."""
+        d = np.asarray(light.direction, dtype=np.float64)
+        d = d / np.linalg.norm(d)
+        # A directional light shines down its node's −z axis: build a frame with −z = d.
+        z = -d
+        x = np.cross([0.0, 1.0, 0.0], z)
+        if np.linalg.norm(x) < 1e-6:
+            x = np.array([1.0, 0.0, 0.0])
+        x /= np.linalg.norm(x)
+        pose = np.eye(4)
+        pose[:3, :3] = np.stack([x, np.cross(z, x), z], axis=1)
+        with self._lock:
+            self._light.intensity = float(light.intensity)
+            self._scene.set_pose(self._light_node, pose)
+            self._scene.ambient_light = np.full(3, float(light.ambient))
+
+    def render(self, vp: Viewpoint, *, parts: bool = False) -> RenderResult:
+        """Render the object at a viewpoint.
+
+        Parameters
+        ----------
+        vp : Viewpoint
+            Camera viewpoint (PASCAL3D+ convention, see :mod:`ispa_server.geometry`).
+        parts : bool
+            Also compute the part-label image (needs part labels on the object).
+        """
+        pyrender = self._pyrender
+        flags = pyrender.RenderFlags.SKIP_CULL_FACES
+        with self._lock:
+            if self._closed:
+                raise RuntimeError("renderer is closed")
+            self._scene.set_pose(self._camera, camera_pose(vp))
+            rgb, depth = self._renderer.render(self._scene, flags=flags)
+        rgb = np.ascontiguousarray(rgb[..., :3])
+        depth = np.asarray(depth, dtype=np.float32)
+        alpha = (depth > 0).astype(np.float32)
+        out = RenderResult(rgb=rgb, alpha=alpha, depth=depth)
+        if parts:
+            out.parts = self._part_image(depth, vp)
+        return out
+
+    def _part_image(self, depth: np.ndarray, vp: Viewpoint) -> np.ndarray:
+        obj = self._object
+        if obj.face_parts is None or obj.face_centroids is None:
+            raise ValueError("this object has no part labels")
+        if obj.tree is None:
+            from scipy.spatial import cKDTree
+
+            obj.tree = cKDTree(obj.face_centroids)
+        points, mask = backproject(depth, vp)
+        labels = np.zeros(depth.shape, dtype=np.uint8)
+        if len(points):
+            _, idx = obj.tree.query(points)
+            labels[mask] = obj.face_parts[idx]
+        return labels
+
+    def close(self) -> None:
+        """Free this renderer's OpenGL context; other renderers keep working."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            self._renderer.delete()
+
+    @property
+    def closed(self) -> bool:
+        """True after :meth:`close`."""
+        return self._closed
+
+    def __enter__(self) -> TemplateRenderer:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
