@@ -1,0 +1,374 @@
+"""``ispa``: command-line access to an ispa server.
+
+    ispa health
+    ispa templates [--category chair]
+    ispa align IMAGE --category chair [--box x0,y0,x1,y1] [--tau a[,b,c]]
+               [--max-iterations N] [--start az,el,tilt] [--overlay OUT.png] [--json]
+    ispa localize FRAME REFERENCE --category chair [--json]
+    ispa parts IMAGE --category chair --out labels.png [--json]
+
+The server is ``--server`` or ``$ISPA_SERVER`` (default localhost:50051), the
+bearer token ``--token`` or ``$ISPA_TOKEN``. Human-readable output by default
+(with a progress line per iteration when stderr is a terminal); ``--json`` prints
+one JSON document on stdout. Exit status: 0 success, 1 error (one line on
+stderr), 2 usage error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import enum
+import json
+import os
+import sys
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from ispa_client.client import DEFAULT_TARGET, PoseClient
+from ispa_client.errors import IspaError
+from ispa_client.images import load_rgb
+from ispa_client.types import AlignmentResult, AlignmentStep, ServingStatus, Viewpoint
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the CLI; returns the exit status."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    # Not parser.set_defaults: it would rewrite the shared parent actions' SUPPRESS.
+    args.json = getattr(args, "json", False)
+    server = getattr(args, "server", None) or os.environ.get("ISPA_SERVER") or DEFAULT_TARGET
+    token = getattr(args, "token", None) or os.environ.get("ISPA_TOKEN") or None
+    timeout = getattr(args, "timeout", 30.0)
+    try:
+        with PoseClient(server, timeout=timeout, token=token) as client:
+            status: int = args.handler(client, args)
+            return status
+    except IspaError as exc:
+        _fail(str(exc))
+    except OSError as exc:
+        _fail(f"{exc.filename or ''}: {exc.strerror or exc}" if exc.filename else str(exc))
+    except KeyboardInterrupt:
+        return 130
+    return 1
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser (exposed for tests and shell-completion tools)."""
+    common = argparse.ArgumentParser(add_help=False)
+    # SUPPRESS so that a value given before the subcommand is not reset after it.
+    common.add_argument(
+        "--server",
+        default=argparse.SUPPRESS,
+        help=f"host:port (default $ISPA_SERVER or {DEFAULT_TARGET})",
+    )
+    common.add_argument(
+        "--token", default=argparse.SUPPRESS, help="bearer token (default $ISPA_TOKEN)"
+    )
+    common.add_argument(
+        "--timeout",
+        type=float,
+        default=argparse.SUPPRESS,
+        help="deadline per call in seconds (default 30)",
+    )
+    common.add_argument(
+        "--json", action="store_true", default=argparse.SUPPRESS, help="print machine-readable JSON"
+    )
+
+    parser = argparse.ArgumentParser(
+        prog="ispa", description=__doc__.split("\n\n")[0], parents=[common]
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("health", parents=[common], help="check the server's health")
+    p.add_argument("--service", default="", help="health service name (default: whole server)")
+    p.set_defaults(handler=_health)
+
+    p = sub.add_parser("templates", parents=[common], help="list templates")
+    p.add_argument("--category", default=None)
+    p.set_defaults(handler=_templates)
+
+    p = sub.add_parser("align", parents=[common], help="estimate an object's viewpoint")
+    p.add_argument("image", help="JPEG/PNG/WebP file")
+    _add_target(p)
+    p.add_argument(
+        "--box",
+        type=_floats(4),
+        default=None,
+        metavar="x0,y0,x1,y1",
+        help="object box in pixels (x right, y down, origin top-left)",
+    )
+    p.add_argument(
+        "--tau",
+        type=_tau,
+        default=None,
+        metavar="a[,b,c]",
+        help="stop tolerance in degrees (one value or az,el,tilt)",
+    )
+    p.add_argument("--max-iterations", type=int, default=None, metavar="N")
+    p.add_argument(
+        "--start",
+        type=_floats(3),
+        default=None,
+        metavar="az,el,tilt",
+        help="start viewpoint in degrees (skips the coarse classifier)",
+    )
+    p.add_argument(
+        "--overlay",
+        default=None,
+        metavar="OUT.png",
+        help="write a diagnostic picture of the alignment",
+    )
+    p.set_defaults(handler=_align)
+
+    p = sub.add_parser(
+        "localize", parents=[common], help="how to move the camera so FRAME matches REFERENCE"
+    )
+    p.add_argument("frame")
+    p.add_argument("reference")
+    _add_target(p)
+    p.add_argument("--frame-box", type=_floats(4), default=None, metavar="x0,y0,x1,y1")
+    p.add_argument("--reference-box", type=_floats(4), default=None, metavar="x0,y0,x1,y1")
+    p.add_argument("--tau", type=_tau, default=None, metavar="a[,b,c]")
+    p.set_defaults(handler=_localize)
+
+    p = sub.add_parser("parts", parents=[common], help="transfer part labels to an image")
+    p.add_argument("image")
+    _add_target(p)
+    p.add_argument("--box", type=_floats(4), default=None, metavar="x0,y0,x1,y1")
+    p.add_argument(
+        "--out",
+        required=True,
+        metavar="labels.png",
+        help="where to write the 8-bit label PNG (0 = background)",
+    )
+    p.set_defaults(handler=_parts)
+    return parser
+
+
+def _add_target(p: argparse.ArgumentParser) -> None:
+    g = p.add_mutually_exclusive_group(required=True)
+    g.add_argument("--category", help="chair, sofa, diningtable, bed, ...")
+    g.add_argument("--template-id", help="a template id from `ispa templates`")
+
+
+# --- commands ------------------------------------------------------------------
+
+
+def _health(client: PoseClient, args: argparse.Namespace) -> int:
+    status = client.health(args.service)
+    if args.json:
+        _print_json({"status": status.name})
+    else:
+        _out(status.name)
+    return 0 if status == ServingStatus.SERVING else 1
+
+
+def _templates(client: PoseClient, args: argparse.Namespace) -> int:
+    templates = client.templates(args.category)
+    if args.json:
+        _print_json([jsonable(t) for t in templates])
+        return 0
+    rows = [("ID", "CATEGORY", "SYM", "PARTS", "LICENCE")]
+    for t in templates:
+        rows.append(
+            (
+                t.id + (" *" if t.is_default else ""),
+                t.category,
+                _symmetry(t.symmetry_order),
+                ",".join(t.part_names),
+                t.licence,
+            )
+        )
+    _print_table(rows)
+    return 0
+
+
+def _align(client: PoseClient, args: argparse.Namespace) -> int:
+    start = Viewpoint(*args.start) if args.start else None
+    with client.session(args.category, template_id=args.template_id) as s:
+        kwargs: dict[str, Any] = dict(
+            box=args.box,
+            tau=args.tau,
+            max_iterations=args.max_iterations,
+            start=start,
+            return_silhouette=args.overlay is not None,
+        )
+        if not args.json and sys.stderr.isatty():
+            stream = s.align_stream(args.image, **kwargs)
+            for step in stream:
+                _err(_progress(step))
+            result = stream.result()
+        else:
+            result = s.align(args.image, **kwargs)
+    if args.overlay:
+        from ispa_client.overlay import render_overlay
+
+        render_overlay(load_rgb(args.image), result, args.box).save(args.overlay)
+    if args.json:
+        _print_json(jsonable(result))
+    else:
+        _print_alignment(result)
+    return 0
+
+
+def _localize(client: PoseClient, args: argparse.Namespace) -> int:
+    if args.template_id:
+        with client.session(template_id=args.template_id) as s:
+            rel = s.relative_viewpoint(
+                args.frame,
+                args.reference,
+                frame_box=args.frame_box,
+                reference_box=args.reference_box,
+                tau=args.tau,
+            )
+    else:
+        rel = client.relative_viewpoint(
+            args.frame,
+            args.reference,
+            category=args.category,
+            frame_box=args.frame_box,
+            reference_box=args.reference_box,
+            tau=args.tau,
+        )
+    if args.json:
+        _print_json(jsonable(rel))
+        return 0
+    d = rel.delta
+    _print_table(
+        [
+            ("", "AZIMUTH", "ELEVATION", "TILT"),
+            ("frame", *_angles(rel.frame)),
+            ("reference", *_angles(rel.reference)),
+            ("move by", f"{d.azimuth:+.1f}", f"{d.elevation:+.1f}", f"{d.tilt:+.1f}"),
+        ]
+    )
+    _out("aligned" if rel.aligned else "not aligned")
+    return 0
+
+
+def _parts(client: PoseClient, args: argparse.Namespace) -> int:
+    with client.session(args.category, template_id=args.template_id) as s:
+        parts = s.transfer_parts(args.image, args.box)
+    with open(args.out, "wb") as f:
+        f.write(parts.label_png)
+    counts = np.bincount(parts.labels.ravel(), minlength=len(parts.part_names) + 1)
+    pixels = {name: int(counts[i + 1]) for i, name in enumerate(parts.part_names)}
+    if args.json:
+        out = jsonable(parts)
+        out.update(out=args.out, pixels=pixels, background_pixels=int(counts[0]))
+        _print_json(out)
+        return 0
+    _print_table(
+        [("LABEL", "PART", "PIXELS")]
+        + [(str(i + 1), n, str(pixels[n])) for i, n in enumerate(parts.part_names)]
+    )
+    _out(f"wrote {args.out} ({parts.labels.shape[1]}x{parts.labels.shape[0]})")
+    return 0
+
+
+# --- output --------------------------------------------------------------------
+
+
+def jsonable(obj: Any) -> Any:
+    """Dataclass results -> JSON-ready values; bytes and arrays are left out."""
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return {
+            f.name: jsonable(getattr(obj, f.name))
+            for f in dataclasses.fields(obj)
+            if not isinstance(getattr(obj, f.name), (bytes, np.ndarray))
+        }
+    if isinstance(obj, enum.Enum):
+        return obj.name
+    if isinstance(obj, (list, tuple)):
+        return [jsonable(v) for v in obj]
+    return obj
+
+
+def _print_json(value: Any) -> None:
+    _out(json.dumps(value, indent=2))
+
+
+def _print_table(rows: Sequence[Sequence[str]]) -> None:
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    for r in rows:
+        _out("  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)).rstrip())
+
+
+def _print_alignment(r: AlignmentResult) -> None:
+    _print_table(
+        [
+            ("", "AZIMUTH", "ELEVATION", "TILT"),
+            ("coarse", *_angles(r.coarse)),
+            ("final", *_angles(r.viewpoint)),
+        ]
+    )
+    state = "converged" if r.converged else "not converged"
+    _out(
+        f"{state} after {r.iterations} iterations, score {r.score:.2f}, {r.timings.total_ms:.0f} ms"
+    )
+
+
+def _progress(step: AlignmentStep) -> str:
+    u, d = step.updated, step.delta
+    hyp = f"h{step.hypothesis} " if step.hypothesis else ""
+    return (
+        f"{hyp}it {step.index + 1:2d}  az {u.azimuth:7.1f}  el {u.elevation:6.1f}  "
+        f"tilt {u.tilt:6.1f}  delta ({d.azimuth:+.1f}, {d.elevation:+.1f}, "
+        f"{d.tilt:+.1f})  {step.timings.total_ms:.0f} ms"
+    )
+
+
+def _angles(v: Viewpoint) -> tuple[str, str, str]:
+    return f"{v.azimuth:.1f}", f"{v.elevation:.1f}", f"{v.tilt:.1f}"
+
+
+def _symmetry(order: int) -> str:
+    return "inf" if order == 0 else "none" if order == 1 else f"{order}"
+
+
+def _fail(message: str) -> None:
+    _err(f"ispa: error: {message.splitlines()[0] if message else 'failed'}")
+
+
+# The only two places that print: this module is the CLI (ruff T20 applies elsewhere).
+def _out(text: str) -> None:
+    print(text)  # noqa: T201
+
+
+def _err(text: str) -> None:
+    print(text, file=sys.stderr)  # noqa: T201
+
+
+# --- argument types ------------------------------------------------------------
+
+
+def _floats(n: int) -> Any:
+    def parse(text: str) -> tuple[float, ...]:
+        try:
+            values = tuple(float(v) for v in text.split(","))
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {n} comma-separated numbers") from None
+        if len(values) != n:
+            raise argparse.ArgumentTypeError(f"expected {n} comma-separated numbers")
+        return values
+
+    return parse
+
+
+def _tau(text: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError("expected 1 or 3 comma-separated degrees") from None
+    if len(values) == 1:
+        values = values * 3
+    if len(values) != 3 or any(v < 0 for v in values):
+        raise argparse.ArgumentTypeError("expected 1 or 3 comma-separated degrees >= 0")
+    return values
+
+
+if __name__ == "__main__":
+    sys.exit(main())
