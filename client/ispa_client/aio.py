@@ -15,6 +15,7 @@ Example
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import time
 from collections.abc import AsyncGenerator, AsyncIterator, Awaitable, Callable, Generator
 from types import TracebackType
@@ -34,7 +35,7 @@ from ispa_client._transport import (
     remaining_time,
 )
 from ispa_client.client import DEFAULT_TARGET
-from ispa_client.errors import Cancelled, InternalError, from_rpc_error
+from ispa_client.errors import Cancelled, InternalError, IspaError, from_rpc_error
 from ispa_client.images import ImageLike
 from ispa_client.retry import NO_RETRY, RetryPolicy
 from ispa_client.types import (
@@ -202,9 +203,9 @@ class _SessionOpener:
         self._session = await self._open()
         return self._session
 
-    async def __aexit__(self, *exc_info: object) -> None:
+    async def __aexit__(self, exc_type: type[BaseException] | None, *exc_info: object) -> None:
         if self._session is not None:
-            await self._session.close()
+            await self._session.__aexit__(exc_type, *exc_info)
 
 
 class AsyncSession:
@@ -305,8 +306,13 @@ class AsyncSession:
     async def __aenter__(self) -> AsyncSession:
         return self
 
-    async def __aexit__(self, *exc_info: object) -> None:
-        await self.close()
+    async def __aexit__(self, exc_type: type[BaseException] | None, *exc_info: object) -> None:
+        if exc_type is None:
+            await self.close()
+            return
+        # Already failing: the session expires on its own; keep the original error.
+        with contextlib.suppress(IspaError):
+            await self.close()
 
 
 class AsyncAlignStream:

@@ -21,6 +21,7 @@ which also drains any steps not yet iterated):
 
 from __future__ import annotations
 
+import contextlib
 import time
 from collections.abc import Callable, Generator, Iterator
 from types import TracebackType
@@ -38,7 +39,7 @@ from ispa_client._transport import (
     remaining_time,
     secure_or_insecure,
 )
-from ispa_client.errors import Cancelled, InternalError, from_rpc_error
+from ispa_client.errors import Cancelled, InternalError, IspaError, from_rpc_error
 from ispa_client.images import ImageLike
 from ispa_client.retry import NO_RETRY, RetryPolicy
 from ispa_client.types import (
@@ -347,7 +348,12 @@ class Session:
         exc: BaseException | None,
         tb: TracebackType | None,
     ) -> None:
-        self.close()
+        if exc_type is None:
+            self.close()
+            return
+        # Already failing: the session expires on its own; keep the original error.
+        with contextlib.suppress(IspaError):
+            self.close()
 
 
 class AlignStream:

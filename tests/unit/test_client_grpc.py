@@ -584,3 +584,12 @@ def test_cli_exit_codes(target: str, capsys, png_path: str, monkeypatch) -> None
     with pytest.raises(SystemExit) as info:
         cli_main(["align", png_path])  # neither --category nor --template-id
     assert info.value.code == 2
+
+
+def test_session_exit_keeps_the_original_error(target: str, fake: FakePose) -> None:
+    with PoseClient(target, retries=NO_RETRY) as client:
+        with pytest.raises(ZeroDivisionError):
+            with client.session("chair"):
+                fake.failures["CloseSession"] = [grpc.StatusCode.INTERNAL]
+                1 / 0  # noqa: B018
+        assert fake.calls["CloseSession"] == 1
