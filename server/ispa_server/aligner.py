@@ -1,0 +1,407 @@
+"""The refinement loop (pure core: numpy + the network runner + a renderer, no grpc).
+
+One alignment of a photo I_a against a session's template:
+
+1. crop I_a to its box and compute F_a once (correspondence network);
+2. start from the caller's viewpoint, or from the top-k hypotheses of CNN_G;
+3. per iteration: render the template at the current (θ, φ) with tilt 0 — exactly
+   as in training, where template views were never tilted — crop it to its own box,
+   compute F_b, the exact disparity map and CNN_D, then CNN_R gives Δθ, Δφ and the
+   tilt ψ of I_a relative to the untilted render; update θ += Δθ, φ += Δφ, ψ = Δψ;
+4. stop when |Δθ|, |Δφ| and the change of ψ are all below τ, or after n iterations;
+5. with several hypotheses, keep the one whose final render the pose head is most
+   confident is already aligned (the probability mass of Δθ within ±5°).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from ispa_server.geometry import (
+    AZIMUTH_BINS,
+    DEFAULT_DISTANCE,
+    ELEVATION_BINS,
+    TILT_BINS,
+    MuLawBins,
+    Viewpoint,
+    wrap_angle,
+)
+from ispa_server.networks import Runner
+from ispa_server.preprocess import Box, mask_box, prepare_photo, prepare_render, square_crop_matrix
+from ispa_server.rendering import TemplateRenderer
+
+COARSE_AZIMUTH_BINS = 16
+COARSE_ELEVATION_CENTERS = np.array([-5.0, 5.0, 15.0, 25.0, 35.0, 45.0, 60.0])
+RENDER_ELEVATION_RANGE = (-10.0, 65.0)
+"""Elevations the template was rendered at in training; renders are clipped to it."""
+ALIGNED_WINDOW_DEG = 5.0
+
+
+class AlignmentCancelled(Exception):
+    """The caller went away; the loop stopped before finishing."""
+
+
+class InvalidInput(ValueError):
+    """The photo, box or options cannot be aligned (empty image, box outside it, ...)."""
+
+
+def softmax(x: np.ndarray) -> np.ndarray:
+    """Softmax over the last axis."""
+    e = np.exp(x - x.max(axis=-1, keepdims=True))
+    return e / e.sum(axis=-1, keepdims=True)
+
+
+@dataclass(frozen=True)
+class AlignOptions:
+    """How to run one alignment.
+
+    Attributes
+    ----------
+    tau : (3,) float
+        Stop when |Δθ|, |Δφ| and |Δψ| (degrees) are all below these.
+    max_iterations : int
+        At most this many render-and-compare iterations per hypothesis.
+    start : Viewpoint, optional
+        Start here instead of from the coarse classifier.
+    hypotheses : int
+        Refine from the top-k coarse azimuths and keep the best.
+    """
+
+    tau: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    max_iterations: int = 5
+    start: Viewpoint | None = None
+    hypotheses: int = 1
+
+    def validate(self) -> None:
+        """Raise :class:`InvalidInput` on out-of-range options."""
+        if len(self.tau) != 3 or not all(np.isfinite(t) and t >= 0 for t in self.tau):
+            raise InvalidInput("tau must be three finite non-negative angles in degrees")
+        if not 1 <= self.max_iterations <= 50:
+            raise InvalidInput("max_iterations must be in 1..50")
+        if not 1 <= self.hypotheses <= COARSE_AZIMUTH_BINS:
+            raise InvalidInput(f"hypotheses must be in 1..{COARSE_AZIMUTH_BINS}")
+        if self.start is not None and not all(np.isfinite(self.start.angles())):
+            raise InvalidInput("start viewpoint must be finite")
+
+
+@dataclass(frozen=True)
+class StepTimings:
+    """Milliseconds spent in one iteration."""
+
+    render_ms: float
+    features_ms: float
+    inference_ms: float
+
+
+@dataclass(frozen=True)
+class AlignStep:
+    """One iteration of the loop.
+
+    Attributes
+    ----------
+    index : int
+        0-based iteration within its hypothesis.
+    hypothesis : int
+        Which starting hypothesis (0 = the most likely coarse azimuth).
+    rendered_at : Viewpoint
+        The estimate the template was rendered at (rendered with tilt 0).
+    delta : (3,) float
+        Predicted correction (Δθ, Δφ, Δψ) in degrees; Δψ is the change of the tilt estimate.
+    updated : Viewpoint
+        The estimate after this iteration.
+    confidence : float
+        Pose head's probability that ``rendered_at`` is within ±5° azimuth of the photo.
+    timings : StepTimings
+    """
+
+    index: int
+    hypothesis: int
+    rendered_at: Viewpoint
+    delta: tuple[float, float, float]
+    updated: Viewpoint
+    confidence: float
+    timings: StepTimings
+
+
+@dataclass(frozen=True)
+class Timings:
+    """Milliseconds per stage of one alignment (decode is filled in by the caller)."""
+
+    decode_ms: float = 0.0
+    features_ms: float = 0.0
+    coarse_ms: float = 0.0
+    render_ms: float = 0.0
+    inference_ms: float = 0.0
+    total_ms: float = 0.0
+
+
+@dataclass(frozen=True)
+class AlignResult:
+    """Outcome of one alignment.
+
+    Attributes
+    ----------
+    viewpoint : Viewpoint
+        Final estimate.
+    coarse : Viewpoint
+        Starting point of the winning hypothesis (CNN_G's or the caller's).
+    trajectory : tuple of AlignStep
+        The winning hypothesis's iterations, in order.
+    converged : bool
+        True if the loop stopped because every |Δ| fell below τ.
+    iterations : int
+        Iterations of the winning hypothesis.
+    score : float
+        Confidence of the final estimate in [0, 1] (see :class:`AlignStep`).
+    hypothesis : int
+        Index of the winning hypothesis.
+    timings : Timings
+    """
+
+    viewpoint: Viewpoint
+    coarse: Viewpoint
+    trajectory: tuple[AlignStep, ...]
+    converged: bool
+    iterations: int
+    score: float
+    hypothesis: int
+    timings: Timings
+
+
+@dataclass
+class PhotoFeatures:
+    """F_a and friends, computed once per request."""
+
+    descriptors: np.ndarray  # (1, 64, 10, 10)
+    features: np.ndarray  # (1, 112, 10, 10)
+    matrix: np.ndarray  # (2, 3) photo pixels → crop pixels
+    shape: tuple[int, int]  # photo (H, W)
+    ms: float = 0.0
+
+
+@dataclass
+class _Clock:
+    render: float = 0.0
+    inference: float = 0.0
+    features: float = 0.0
+    coarse: float = 0.0
+    per_step: list[StepTimings] = field(default_factory=list)
+
+
+class Aligner:
+    """Runs the iSPA-Net refinement loop.
+
+    Parameters
+    ----------
+    runner : Runner
+        Runs the four networks (a :class:`~ispa_server.networks.NetworkSet`, or a
+        batching layer in front of one).
+    bins : (3,) MuLawBins
+        Azimuth, elevation and tilt bins of the pose head (from the manifest).
+    """
+
+    def __init__(
+        self,
+        runner: Runner,
+        bins: tuple[MuLawBins, MuLawBins, MuLawBins] = (AZIMUTH_BINS, ELEVATION_BINS, TILT_BINS),
+    ) -> None:
+        self.runner = runner
+        self.az_bins, self.el_bins, self.tilt_bins = bins
+        centers = self.az_bins.centers_deg()
+        self._aligned = np.abs(centers) < ALIGNED_WINDOW_DEG
+
+    # -- stages ---------------------------------------------------------------------
+    def photo_features(self, rgb: np.ndarray, box: Box | None = None) -> PhotoFeatures:
+        """Crop the photo to ``box`` (whole image if None) and compute F_a."""
+        if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8 or min(rgb.shape[:2]) < 1:
+            raise InvalidInput("image must be a non-empty H×W×3 uint8 RGB array")
+        h, w = rgb.shape[:2]
+        if box is not None:
+            vals = (box.x0, box.y0, box.x1, box.y1)
+            if not all(np.isfinite(vals)):
+                raise InvalidInput("box coordinates must be finite")
+            if box.x1 <= box.x0 or box.y1 <= box.y0:
+                raise InvalidInput("box must have x1 > x0 and y1 > y0")
+            if box.x0 < 0 or box.y0 < 0 or box.x1 > w or box.y1 > h:
+                raise InvalidInput(f"box {vals} lies outside the {w}×{h} image")
+        t0 = time.perf_counter()
+        x, m = prepare_photo(rgb, box)
+        out = self.runner.run("correspondence", {"image": x[None]})
+        return PhotoFeatures(
+            descriptors=out["descriptors"],
+            features=out["features"],
+            matrix=m,
+            shape=(h, w),
+            ms=(time.perf_counter() - t0) * 1000,
+        )
+
+    def coarse(self, pf: PhotoFeatures, k: int = 1) -> list[tuple[Viewpoint, float]]:
+        """CNN_G's top-k starting viewpoints with their probabilities."""
+        out = self.runner.run("coarse", {"features": pf.features})
+        p_az = softmax(out["azimuth"][0])
+        p_el = softmax(out["elevation"][0])
+        el = float(p_el @ COARSE_ELEVATION_CENTERS)
+        width = 360.0 / COARSE_AZIMUTH_BINS
+        order = np.argsort(-p_az)[:k]
+        return [
+            (Viewpoint(float(wrap_angle(-180.0 + width * (i + 0.5))), el, 0.0), float(p_az[i]))
+            for i in order
+        ]
+
+    def step(
+        self, renderer: TemplateRenderer, pf: PhotoFeatures, vp: Viewpoint
+    ) -> tuple[np.ndarray, float, StepTimings]:
+        """One render-and-compare: returns (Δθ, Δφ, ψ_a) in degrees, confidence, timings."""
+        lo, hi = RENDER_ELEVATION_RANGE
+        at = Viewpoint(vp.azimuth, float(np.clip(vp.elevation, lo, hi)), 0.0, DEFAULT_DISTANCE)
+        t0 = time.perf_counter()
+        r = renderer.render(at)
+        t1 = time.perf_counter()
+        prep = prepare_render(r.rgb, r.alpha, r.depth, at)
+        fb = self.runner.run("correspondence", {"image": prep.image[None]})
+        t2 = time.perf_counter()
+        dfeat = self.runner.run("disparity", {"disparity": prep.disparity[None]})
+        out = self.runner.run(
+            "pose",
+            {
+                "desc_a": pf.descriptors,
+                "desc_b": fb["descriptors"],
+                "alpha_b": prep.alpha[None],
+                "disparity_features": dfeat["disparity_features"],
+            },
+        )
+        t3 = time.perf_counter()
+        p_az = softmax(out["d_azimuth"][0])
+        delta = np.array(
+            [
+                float(self.az_bins.decode_probs(p_az)),
+                float(self.el_bins.decode_probs(softmax(out["d_elevation"][0]))),
+                float(self.tilt_bins.decode_probs(softmax(out["d_tilt"][0]))),
+            ]
+        )
+        conf = float(p_az[self._aligned].sum())
+        timings = StepTimings(
+            render_ms=(t1 - t0) * 1000, features_ms=(t2 - t1) * 1000, inference_ms=(t3 - t2) * 1000
+        )
+        return delta, conf, timings
+
+    # -- the loop -------------------------------------------------------------------
+    def align(
+        self,
+        renderer: TemplateRenderer,
+        rgb: np.ndarray,
+        box: Box | None = None,
+        options: AlignOptions | None = None,
+        *,
+        on_step: Callable[[AlignStep], None] | None = None,
+        cancelled: Callable[[], bool] | None = None,
+    ) -> AlignResult:
+        """Align a photo against the renderer's template.
+
+        Parameters
+        ----------
+        renderer : TemplateRenderer
+            The session's renderer (used by one thread at a time).
+        rgb : (H, W, 3) uint8
+            The photo.
+        box : Box, optional
+            Object box in the photo's pixels; the whole photo when None.
+        options : AlignOptions
+        on_step : callable, optional
+            Called with every :class:`AlignStep` as soon as it is computed.
+        cancelled : callable, optional
+            Polled before every iteration; when it returns True the loop stops with
+            :class:`AlignmentCancelled`.
+        """
+        opts = options or AlignOptions()
+        opts.validate()
+        t_start = time.perf_counter()
+        pf = self.photo_features(rgb, box)
+        return self.align_features(renderer, pf, opts, on_step=on_step, cancelled=cancelled, t_start=t_start)
+
+    def align_features(
+        self,
+        renderer: TemplateRenderer,
+        pf: PhotoFeatures,
+        opts: AlignOptions,
+        *,
+        on_step: Callable[[AlignStep], None] | None = None,
+        cancelled: Callable[[], bool] | None = None,
+        t_start: float | None = None,
+    ) -> AlignResult:
+        """:meth:`align` on precomputed photo features."""
+        t_start = t_start if t_start is not None else time.perf_counter()
+        clock = _Clock(features=pf.ms)
+        if opts.start is not None:
+            starts = [opts.start.wrapped()]
+        else:
+            t0 = time.perf_counter()
+            starts = [v for v, _ in self.coarse(pf, opts.hypotheses)]
+            clock.coarse = (time.perf_counter() - t0) * 1000
+        best: tuple[float, int, Viewpoint, list[AlignStep], bool] | None = None
+        for h, start in enumerate(starts):
+            vp = start
+            steps: list[AlignStep] = []
+            converged = False
+            conf = 0.0
+            for i in range(opts.max_iterations):
+                if cancelled is not None and cancelled():
+                    raise AlignmentCancelled()
+                delta, conf, st = self.step(renderer, pf, vp)
+                clock.render += st.render_ms
+                clock.features += st.features_ms
+                clock.inference += st.inference_ms
+                new = Viewpoint(
+                    vp.azimuth + delta[0], vp.elevation + delta[1], delta[2], vp.distance
+                ).wrapped()
+                d = (float(delta[0]), float(delta[1]), float(wrap_angle(new.tilt - vp.tilt)))
+                s = AlignStep(i, h, vp, d, new, conf, st)
+                steps.append(s)
+                if on_step is not None:
+                    on_step(s)
+                vp = new
+                if all(abs(x) < t for x, t in zip(d, opts.tau, strict=True)):
+                    converged = True
+                    break
+            if best is None or conf > best[0]:
+                best = (conf, h, start, steps, converged)
+        assert best is not None
+        conf, h, start, steps, converged = best
+        total = (time.perf_counter() - t_start) * 1000
+        return AlignResult(
+            viewpoint=steps[-1].updated,
+            coarse=start,
+            trajectory=tuple(steps),
+            converged=converged,
+            iterations=len(steps),
+            score=conf,
+            hypothesis=h,
+            timings=Timings(
+                features_ms=clock.features,
+                coarse_ms=clock.coarse,
+                render_ms=clock.render,
+                inference_ms=clock.inference,
+                total_ms=total,
+            ),
+        )
+
+    # -- pictures -------------------------------------------------------------------
+    def silhouette(self, renderer: TemplateRenderer, vp: Viewpoint, pf: PhotoFeatures) -> np.ndarray:
+        """The template's mask at ``vp`` drawn in the photo's pixel frame, (H, W) uint8 0/255.
+
+        The render is cropped to its own box as in the loop, and that crop is mapped
+        back through the inverse of the photo's crop.
+        """
+        r = renderer.render(Viewpoint(vp.azimuth, vp.elevation, vp.tilt, DEFAULT_DISTANCE))
+        b = mask_box(r.alpha) or Box(0, 0, r.alpha.shape[1], r.alpha.shape[0])
+        m_b = np.vstack([square_crop_matrix(b), [0, 0, 1]])
+        m_a = np.vstack([pf.matrix, [0, 0, 1]])
+        to_photo = (np.linalg.inv(m_a) @ m_b)[:2]
+        h, w = pf.shape
+        mask = cv2.warpAffine(r.alpha, to_photo, (w, h), flags=cv2.INTER_LINEAR)
+        return ((mask > 0.5) * 255).astype(np.uint8)

@@ -1,0 +1,122 @@
+"""The exported networks, run with onnxruntime (never torch).
+
+A model set is a folder with ``manifest.json`` and four ONNX files:
+
+==================  =========================================  ==========================
+name                inputs (batch axis 0)                      outputs
+==================  =========================================  ==========================
+``correspondence``  ``image`` (N, 3, 160, 160)                 ``descriptors`` (N, 64, 10, 10),
+                                                               ``features`` (N, 112, 10, 10)
+``coarse``          ``features``                               ``azimuth`` (N, 16), ``elevation`` (N, 7)
+``disparity``       ``disparity`` (N, 2, 40, 40)               ``disparity_features`` (N, 32, 10, 10)
+``pose``            ``desc_a``, ``desc_b``, ``alpha_b``         ``d_azimuth``, ``d_elevation``,
+                    (N, 1, 10, 10), ``disparity_features``     ``d_tilt``, ``azimuth`` (logits)
+==================  =========================================  ==========================
+
+:meth:`NetworkSet.load` refuses a set whose files do not match the manifest's sha256.
+Everything that runs networks goes through the :class:`Runner` protocol so that the
+server can put a batching layer in front of a :class:`NetworkSet`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+NETWORK_NAMES = ("correspondence", "coarse", "disparity", "pose")
+
+
+class ModelSetError(RuntimeError):
+    """The model folder is missing files or its files do not match the manifest."""
+
+
+class Runner(Protocol):
+    """Anything that runs a named network on a batch of feeds."""
+
+    def run(self, name: str, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """Run network ``name``; every feed and output has the batch on axis 0."""
+        ...
+
+
+@dataclass(frozen=True)
+class Manifest:
+    """The parts of ``manifest.json`` the serving code relies on."""
+
+    raw: dict[str, Any]
+
+    @property
+    def input_size(self) -> int:
+        """Side of the network input in pixels."""
+        return int(self.raw["input_size"])
+
+    @property
+    def template_ids(self) -> list[str]:
+        """Templates the networks were trained with."""
+        return list(self.raw["template_ids"])
+
+    @property
+    def bins(self) -> dict[str, dict[str, Any]]:
+        """μ-law bin settings per head: {"azimuth": {"n", "mu", "range_deg"}, ...}."""
+        return dict(self.raw["bins"])
+
+
+def sha256(path: Path) -> str:
+    """Hex sha256 of a file."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+class NetworkSet:
+    """The four ONNX networks of a model folder, in onnxruntime sessions.
+
+    Parameters
+    ----------
+    root : Path
+        Folder with ``manifest.json`` and the ONNX files it names.
+    threads : int, optional
+        Intra-op threads per session (onnxruntime's default when None).
+    verify : bool
+        Check every file's sha256 against the manifest.
+    """
+
+    def __init__(self, root: str | Path, *, threads: int | None = None, verify: bool = True) -> None:
+        import onnxruntime as ort
+
+        self.root = Path(root)
+        mpath = self.root / "manifest.json"
+        if not mpath.exists():
+            raise ModelSetError(f"no manifest.json in {self.root}")
+        self.manifest = Manifest(json.loads(mpath.read_text()))
+        files = self.manifest.raw.get("networks", {})
+        missing = [n for n in NETWORK_NAMES if n not in files]
+        if missing:
+            raise ModelSetError(f"manifest lacks networks {missing}")
+        opts = ort.SessionOptions()
+        if threads:
+            opts.intra_op_num_threads = threads
+            opts.inter_op_num_threads = 1
+        self._sessions: dict[str, Any] = {}
+        for name in NETWORK_NAMES:
+            entry = files[name]
+            path = self.root / entry["file"]
+            if not path.exists():
+                raise ModelSetError(f"missing model file {path}")
+            if verify and sha256(path) != entry["sha256"]:
+                raise ModelSetError(f"{path.name} does not match the manifest's sha256")
+            self._sessions[name] = ort.InferenceSession(
+                str(path), opts, providers=["CPUExecutionProvider"]
+            )
+
+    def run(self, name: str, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """Run one network; returns outputs by name."""
+        sess = self._sessions[name]
+        outs = sess.run(None, {k: np.ascontiguousarray(v, np.float32) for k, v in feeds.items()})
+        return {o.name: v for o, v in zip(sess.get_outputs(), outs, strict=True)}
