@@ -28,7 +28,9 @@ MAX_ITERATIONS_RANGE = (1, 50)
 class ServerSettings(BaseSettings):
     """Everything an ``ispa-server`` replica can be configured with (env prefix ``ISPA_``)."""
 
-    model_config = SettingsConfigDict(env_prefix="ISPA_", extra="forbid", frozen=True)
+    model_config = SettingsConfigDict(
+        env_prefix="ISPA_", extra="forbid", frozen=True, use_attribute_docstrings=True
+    )
 
     host: str = "[::]"
     """Address the gRPC server binds to."""
