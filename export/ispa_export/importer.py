@@ -126,6 +126,27 @@ def sh3d_rotation(entry: CatalogEntry) -> np.ndarray:
     return np.asarray(entry.model_rotation, dtype=np.float64).reshape(3, 3)
 
 
+def fix_black_textured_materials(scene: trimesh.Scene) -> trimesh.Scene:
+    """Textured materials with an all-zero diffuse colour show their texture, as in Sweet Home 3D.
+
+    Some Blender MTLs say ``Kd 0 0 0`` next to ``map_Kd``; glTF would multiply the
+    texture by that black base colour.
+    """
+    for g in scene.geometry.values():
+        mat = getattr(g.visual, "material", None)
+        if isinstance(mat, trimesh.visual.material.SimpleMaterial) and mat.image is not None:
+            if np.all(np.asarray(mat.diffuse)[:3] == 0):
+                mat.diffuse = np.array([255, 255, 255, np.asarray(mat.diffuse)[3]], dtype=np.uint8)
+        elif (
+            isinstance(mat, trimesh.visual.material.PBRMaterial)
+            and mat.baseColorTexture is not None
+        ):
+            f = mat.baseColorFactor
+            if f is not None and np.all(np.asarray(f)[:3] == 0):
+                mat.baseColorFactor = np.array([255, 255, 255, np.asarray(f)[3]], dtype=np.uint8)
+    return scene
+
+
 def convert_entry(entry: CatalogEntry, root: Path) -> trimesh.Scene:
     """Load one catalog OBJ and bring it to the canonical frame.
 
@@ -133,7 +154,9 @@ def convert_entry(entry: CatalogEntry, root: Path) -> trimesh.Scene:
     bounding box to the catalog's width (x), height (y) and depth (z); we do the
     same before converting frames so the proportions match the catalog.
     """
-    scene = to_scene(trimesh.load(str(root / entry.model), process=False))
+    scene = fix_black_textured_materials(
+        to_scene(trimesh.load(str(root / entry.model), process=False))
+    )
     t = np.eye(4)
     t[:3, :3] = sh3d_rotation(entry)
     for g in scene.geometry.values():
@@ -171,7 +194,9 @@ def import_sweethome3d(out: Path, cache: Path) -> list[IndexEntry]:
                 todo.append((e, root))
     missing = set(split) - {e.key for e, _ in todo}
     if missing:
-        raise RuntimeError(f"catalog entries in the split but not in the package: {sorted(missing)}")
+        raise RuntimeError(
+            f"catalog entries in the split but not in the package: {sorted(missing)}"
+        )
     (out / "meshes").mkdir(parents=True, exist_ok=True)
     index = []
     for e, root in tqdm(todo, desc="import", unit="mesh"):
@@ -200,11 +225,18 @@ def import_folder(src: Path, out: Path, category: str, up: str, front: str) -> l
     files = sorted(p for p in src.rglob("*") if p.suffix.lower() in exts)
     (out / "meshes").mkdir(parents=True, exist_ok=True)
     index = []
+    seen: set[str] = set()
     for p in tqdm(files, desc="import", unit="mesh"):
+        # The id keeps the relative path and extension, so a/chair.obj, b/chair.obj and
+        # chair.ply stay apart.
+        mid = p.relative_to(src).as_posix().replace("/", "__")
+        if mid in seen:
+            raise ValueError(f"duplicate mesh id {mid!r}")
+        seen.add(mid)
         scene = load_canonical(p, up=up, front=front)
-        rel = f"meshes/{p.stem}.glb"
+        rel = f"meshes/{mid}.glb"
         (out / rel).write_bytes(scene.export(file_type="glb"))
-        index.append(IndexEntry(p.stem, category, "test", rel, str(p), "user supplied"))
+        index.append(IndexEntry(mid, category, "test", rel, str(p), "user supplied"))
     write_index(out, index, {"source": str(src), "frame": "+z up, front -y, unit diagonal"})
     return index
 

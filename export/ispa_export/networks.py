@@ -141,13 +141,17 @@ class PoseEstimator(nn.Module):
     """CNN_R: correspondence + features + disparity → μ-law class logits."""
 
     def __init__(
-        self, az_bins: int = 90, el_bins: int = 20, tilt_bins: int = 20, aux_bins: int = AUX_AZIMUTH_BINS
+        self,
+        az_bins: int = 90,
+        el_bins: int = 20,
+        tilt_bins: int = 20,
+        aux_bins: int = AUX_AZIMUTH_BINS,
     ) -> None:
         super().__init__()
         self.inception = Inception(GRID * GRID, 128)
         self.proc_a = _conv(DESCRIPTOR_DIM, 32, 1)
         self.proc_b = _conv(DESCRIPTOR_DIM, 32, 1)
-        self.body = nn.Sequential(_conv(128 + 32 + 32 + 32, 160), _conv(160, 128, s=2))
+        self.body = nn.Sequential(_conv(128 + 32 + 32 + 32, 128, 1), _conv(128, 128, s=2))
         self.fc = nn.Sequential(
             nn.Flatten(), nn.Linear(128 * 5 * 5, 512), nn.ReLU(inplace=True), nn.Dropout(0.2)
         )
@@ -172,7 +176,7 @@ class PoseEstimator(nn.Module):
 class _GlobalClassifier(nn.Module):
     def __init__(self, outs: tuple[int, ...]) -> None:
         super().__init__()
-        self.body = nn.Sequential(_conv(TRUNK_CHANNELS, 128), _conv(128, 128, s=2))
+        self.body = nn.Sequential(_conv(TRUNK_CHANNELS, 96, 1), _conv(96, 128, s=2))
         self.fc = nn.Sequential(
             nn.Flatten(), nn.Linear(128 * 5 * 5, 384), nn.ReLU(inplace=True), nn.Dropout(0.3)
         )
@@ -216,26 +220,27 @@ def contrastive_loss(
 
     Two locations correspond when both are on the object and their canonical-frame
     surface points are closer than ``radius`` (all instances share the frame and the
-    unit-diagonal scale).  Positives pull descriptors together, negatives push them
-    at least ``margin`` apart; the two terms are averaged separately so the many
-    negatives do not drown the few positives.
+    unit-diagonal scale); locations farther than ``2·radius`` apart are negatives.
+    Positives pull descriptors together, negatives push them at least ``margin`` apart;
+    the two terms are averaged separately so the many negatives do not drown the few
+    positives.  Descriptors are unit vectors, so ‖a − b‖² = 2 − 2⟨a, b⟩.
 
     Parameters
     ----------
     fa, fb : (N, d, h, w)
+        L2-normalized descriptors.
     nocs_a, nocs_b : (N, 3, h, w)
     mask_a, mask_b : (N, 1, h, w)
     """
     n, d, h, w = fa.shape
-    a = fa.reshape(n, d, -1)
-    b = fb.reshape(n, d, -1)
-    dist = torch.cdist(a.transpose(1, 2), b.transpose(1, 2))  # (N, hw, hw)
+    sim = torch.einsum("ndk,ndl->nkl", fa.reshape(n, d, -1), fb.reshape(n, d, -1))
+    dist = torch.sqrt(torch.clamp(2.0 - 2.0 * sim, min=1e-6))
     pa = nocs_a.reshape(n, 3, -1).transpose(1, 2)
     pb = nocs_b.reshape(n, 3, -1).transpose(1, 2)
     geo = torch.cdist(pa, pb)
     valid = (mask_a.reshape(n, -1, 1) > 0.5) & (mask_b.reshape(n, 1, -1) > 0.5)
-    pos = valid & (geo < radius)
-    neg = valid & (geo > 2 * radius)
-    lp = (dist**2)[pos].mean() if pos.any() else dist.sum() * 0
-    ln = (F.relu(margin - dist) ** 2)[neg].mean() if neg.any() else dist.sum() * 0
+    pos = (valid & (geo < radius)).float()
+    neg = (valid & (geo > 2 * radius)).float()
+    lp = (pos * dist**2).sum() / pos.sum().clamp(min=1.0)
+    ln = (neg * torch.relu(margin - dist) ** 2).sum() / neg.sum().clamp(min=1.0)
     return lp + ln

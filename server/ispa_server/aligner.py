@@ -161,6 +161,9 @@ class AlignResult:
     hypothesis : int
         Index of the winning hypothesis.
     timings : Timings
+    alternatives : tuple of (Viewpoint, float)
+        Final estimate and score of every hypothesis, in hypothesis order (index 0 is
+        what a single-hypothesis alignment would have returned).
     """
 
     viewpoint: Viewpoint
@@ -171,6 +174,7 @@ class AlignResult:
     score: float
     hypothesis: int
     timings: Timings
+    alternatives: tuple[tuple[Viewpoint, float], ...] = ()
 
 
 @dataclass
@@ -322,7 +326,9 @@ class Aligner:
         opts.validate()
         t_start = time.perf_counter()
         pf = self.photo_features(rgb, box)
-        return self.align_features(renderer, pf, opts, on_step=on_step, cancelled=cancelled, t_start=t_start)
+        return self.align_features(
+            renderer, pf, opts, on_step=on_step, cancelled=cancelled, t_start=t_start
+        )
 
     def align_features(
         self,
@@ -344,6 +350,7 @@ class Aligner:
             starts = [v for v, _ in self.coarse(pf, opts.hypotheses)]
             clock.coarse = (time.perf_counter() - t0) * 1000
         best: tuple[float, int, Viewpoint, list[AlignStep], bool] | None = None
+        alternatives: list[tuple[Viewpoint, float]] = []
         for h, start in enumerate(starts):
             vp = start
             steps: list[AlignStep] = []
@@ -368,6 +375,7 @@ class Aligner:
                 if all(abs(x) < t for x, t in zip(d, opts.tau, strict=True)):
                     converged = True
                     break
+            alternatives.append((vp, conf))
             if best is None or conf > best[0]:
                 best = (conf, h, start, steps, converged)
         assert best is not None
@@ -388,10 +396,13 @@ class Aligner:
                 inference_ms=clock.inference,
                 total_ms=total,
             ),
+            alternatives=tuple(alternatives),
         )
 
     # -- pictures -------------------------------------------------------------------
-    def silhouette(self, renderer: TemplateRenderer, vp: Viewpoint, pf: PhotoFeatures) -> np.ndarray:
+    def silhouette(
+        self, renderer: TemplateRenderer, vp: Viewpoint, pf: PhotoFeatures
+    ) -> np.ndarray:
         """The template's mask at ``vp`` drawn in the photo's pixel frame, (H, W) uint8 0/255.
 
         The render is cropped to its own box as in the loop, and that crop is mapped

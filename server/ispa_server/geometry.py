@@ -37,6 +37,8 @@ def wrap_angle(deg: float | np.ndarray) -> np.ndarray | float:
     """
     a = np.asarray(deg, dtype=np.float64)
     w = 180.0 - np.mod(180.0 - a, 360.0)
+    # Rounding can land just past the open end (wrap_angle(180 + 3e-14) → −180).
+    w = np.where(w <= -180.0, w + 360.0, w)
     if np.ndim(w) == 0:
         return float(w)
     return w
@@ -297,13 +299,35 @@ class MuLawBins:
         -------
         (..., n) float32
         """
-        idx = self.encode(delta_deg)
-        k = np.arange(self.n)
-        dist = np.abs(k - np.asarray(idx)[..., None])
-        if self.circular:
-            dist = np.minimum(dist, self.n - dist)
-        w = np.exp(-dist / sigma)
-        return (w / w.sum(axis=-1, keepdims=True)).astype(np.float32)
+        return soft_class_labels(self.encode(delta_deg), self.n, sigma, self.circular)
+
+
+def soft_class_labels(
+    index: np.ndarray | int, n: int, sigma: float, circular: bool = False
+) -> np.ndarray:
+    """Soft labels ``exp(−k/σ)`` around class ``index`` (k = class distance), normalized.
+
+    Parameters
+    ----------
+    index : int or (...) int
+        True classes.
+    n : int
+        Number of classes.
+    sigma : float
+        Decay in classes.
+    circular : bool
+        Class 0 and class n−1 are neighbours (angles that wrap).
+
+    Returns
+    -------
+    (..., n) float32
+    """
+    k = np.arange(n)
+    dist = np.abs(k - np.asarray(index)[..., None])
+    if circular:
+        dist = np.minimum(dist, n - dist)
+    w = np.exp(-dist / sigma)
+    return (w / w.sum(axis=-1, keepdims=True)).astype(np.float32)
 
 
 AZIMUTH_BINS = MuLawBins(n=90, mu=20.0, range_deg=180.0, circular=True)

@@ -87,7 +87,9 @@ class NetworkSet:
         Check every file's sha256 against the manifest.
     """
 
-    def __init__(self, root: str | Path, *, threads: int | None = None, verify: bool = True) -> None:
+    def __init__(
+        self, root: str | Path, *, threads: int | None = None, verify: bool = True
+    ) -> None:
         import onnxruntime as ort
 
         self.root = Path(root)

@@ -164,6 +164,21 @@ def project(points: np.ndarray, vp: Viewpoint, size: int) -> np.ndarray:
     return np.stack([u, v], axis=1)
 
 
+def drop_unusable_texture(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
+    """A textured mesh without per-vertex UVs gets its material's flat colour instead.
+
+    pyrender would compile a texturing shader with no UV attribute and fail.
+    """
+    vis = mesh.visual
+    if isinstance(vis, trimesh.visual.TextureVisuals) and (
+        vis.uv is None or len(vis.uv) != len(mesh.vertices)
+    ):
+        color = np.asarray(vis.material.main_color, dtype=np.uint8)
+        mesh = mesh.copy()
+        mesh.visual = trimesh.visual.ColorVisuals(mesh, face_colors=color)
+    return mesh
+
+
 @dataclass
 class _Object:
     nodes: list[Any] = field(default_factory=list)
@@ -205,6 +220,7 @@ class TemplateRenderer:
         self.size = int(size)
         self._lock = threading.Lock()
         self._closed = False
+        self._background = np.asarray(background, dtype=np.uint8)
         self._scene = pyrender.Scene(bg_color=np.array([*background, 0], dtype=np.float64) / 255.0)
         self._camera = self._scene.add(
             pyrender.PerspectiveCamera(yfov=np.radians(YFOV_DEG), znear=0.05, zfar=20.0),
@@ -247,7 +263,9 @@ class TemplateRenderer:
         platform.delete_context = delete_context
         make_uncurrent()
 
-    def set_object(self, obj: Template | trimesh.Scene, *, face_parts: np.ndarray | None = None) -> None:
+    def set_object(
+        self, obj: Template | trimesh.Scene, *, face_parts: np.ndarray | None = None
+    ) -> None:
         """Replace the rendered object.
 
         Parameters
@@ -270,7 +288,7 @@ class TemplateRenderer:
             for g in scene.geometry.values():
                 if not isinstance(g, trimesh.Trimesh) or len(g.faces) == 0:
                     continue
-                mesh = pyrender.Mesh.from_trimesh(g, smooth=False)
+                mesh = pyrender.Mesh.from_trimesh(drop_unusable_texture(g), smooth=False)
                 nodes.append(self._scene.add(mesh))
                 centroids.append(g.triangles_center)
             self._object = _Object(nodes=nodes, face_centroids=np.concatenate(centroids))
@@ -315,9 +333,11 @@ class TemplateRenderer:
                 raise RuntimeError("renderer is closed")
             self._scene.set_pose(self._camera, camera_pose(vp))
             rgb, depth = self._renderer.render(self._scene, flags=flags)
-        rgb = np.ascontiguousarray(rgb[..., :3])
         depth = np.asarray(depth, dtype=np.float32)
         alpha = (depth > 0).astype(np.float32)
+        # Colour is 4× multisampled but depth is not: thin parts can tint background
+        # pixels that alpha calls empty.  Keep colour and alpha consistent.
+        rgb = np.where(alpha[..., None] > 0, rgb[..., :3], self._background).astype(np.uint8)
         out = RenderResult(rgb=rgb, alpha=alpha, depth=depth)
         if parts:
             out.parts = self._part_image(depth, vp)

@@ -57,7 +57,9 @@ def load_backgrounds(paths: Sequence[str | Path], max_side: int = 640) -> list[n
     return out
 
 
-def background_patch(rng: np.random.Generator, photos: Sequence[np.ndarray], size: int) -> np.ndarray:
+def background_patch(
+    rng: np.random.Generator, photos: Sequence[np.ndarray], size: int
+) -> np.ndarray:
     """A random (size, size, 3) crop of a random photo, or a plain/gradient fill (15%)."""
     if rng.random() < 0.15 or not photos:
         c0, c1 = rng.integers(0, 256, 3), rng.integers(0, 256, 3)
@@ -127,7 +129,9 @@ class SyntheticPhoto:
     mask: np.ndarray
 
 
-def nocs_grid(depth: np.ndarray, vp: Viewpoint, matrix: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def nocs_grid(
+    depth: np.ndarray, vp: Viewpoint, matrix: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Object-frame points at the descriptor-grid cell centres of a crop, and their mask."""
     size = depth.shape[0]
     pts, m = backproject(depth, vp)

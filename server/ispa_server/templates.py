@@ -88,7 +88,7 @@ class TemplateRegistry:
         doc = json.loads((root / "registry.json").read_text())
         out = []
         for e in doc["templates"]:
-            if not ID_PATTERN.match(e["id"]):
+            if not ID_PATTERN.fullmatch(e["id"]):
                 raise ValueError(f"bad template id in registry: {e['id']!r}")
             folder = (root / e["id"]).resolve()
             if root.resolve() not in folder.parents:
@@ -113,8 +113,8 @@ class TemplateRegistry:
 
     def get(self, template_id: str) -> Template:
         """The template with this id; :class:`UnknownTemplate` otherwise."""
-        if not isinstance(template_id, str) or not ID_PATTERN.match(template_id):
-            raise UnknownTemplate(f"no template with id {template_id[:80]!r}")
+        if not isinstance(template_id, str) or not ID_PATTERN.fullmatch(template_id):
+            raise UnknownTemplate(f"no template with id {str(template_id)[:80]!r}")
         try:
             return self._by_id[template_id]
         except KeyError:
@@ -125,7 +125,7 @@ class TemplateRegistry:
         for t in self.templates:
             if t.category == category:
                 return t
-        raise UnknownTemplate(f"no template for category {category[:80]!r}")
+        raise UnknownTemplate(f"no template for category {str(category)[:80]!r}")
 
     @property
     def categories(self) -> tuple[str, ...]:

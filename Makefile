@@ -1,0 +1,80 @@
+# ispa — make help lists the targets.
+SHELL := /bin/bash
+VENV ?= .venv
+PY := $(VENV)/bin/python
+export PYOPENGL_PLATFORM ?= egl
+APT_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6 mate-backgrounds
+PROTO := proto/ispa/pose/v1/pose.proto
+
+.PHONY: help setup apt venv serve test test-full lint typecheck proto proto-check data templates \
+        cache train export eval bench bench-render test-container clean
+
+help: ## List the targets
+	@grep -hE '^[a-zA-Z_-]+:.*## ' $(MAKEFILE_LIST) | awk 'BEGIN {FS = ":.*## "} {printf "  \033[36m%-16s\033[0m %s\n", $$1, $$2}'
+
+apt: ## Install the Debian packages (EGL/OSMesa, background photos); needs root
+	@if [ "$$(id -u)" = 0 ]; then apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $(APT_PACKAGES); \
+	else sudo apt-get update -qq && sudo DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $(APT_PACKAGES); fi
+
+$(VENV)/.installed: pyproject.toml
+	python3 -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q torch==2.13.0
+	$(PY) -m pip install -q -e '.[dev]'
+	touch $@
+
+venv: $(VENV)/.installed ## Create the virtual environment with every extra (dev = server + train + tools)
+
+setup: apt venv ## apt packages + virtual environment
+
+serve: setup ## Set up, then start the server on :50051 (metrics on :9464) with the shipped models and templates
+	$(VENV)/bin/ispa-server
+
+lint: venv ## ruff (lint + format check)
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
+
+typecheck: venv ## mypy on the packages
+	$(VENV)/bin/mypy client/ispa_client server/ispa_server export/ispa_export
+
+proto: venv ## Regenerate the gRPC stubs from proto/
+	$(PY) -m grpc_tools.protoc -Iproto --python_out=client --pyi_out=client --grpc_python_out=client $(PROTO)
+
+proto-check: proto ## Regenerate the stubs and fail if they differ from the committed ones
+	git diff --exit-code -- client/ispa/pose/v1
+
+test: setup proto-check lint typecheck ## The test command: lint, types, stubs, unit + integration tests (quick sizes)
+	$(VENV)/bin/pytest -q -m "not slow"
+
+test-full: setup ## Every test, including the long load/soak/fault runs
+	$(VENV)/bin/pytest -q
+
+data: venv ## Import Sweet Home 3D furniture into data/sweethome3d (canonical frame, fixed split)
+	$(VENV)/bin/ispa-import sweethome3d --out data/sweethome3d --cache data/cache
+
+templates: data ## Rebuild the committed template store from the import
+	$(PY) -m ispa_export.make_templates --index data/sweethome3d/index.json --out templates
+
+cache: data ## Render and featurize the training data (two processes, one per core)
+	$(PY) -m ispa_export.dataset --category chair --category bed & \
+	$(PY) -m ispa_export.dataset --category sofa --category diningtable & wait
+
+train: cache ## Train every network on the cache (resumes from runs/train/checkpoint.pt), then export
+	$(VENV)/bin/ispa-train
+	$(MAKE) export
+
+export: venv ## Export the trained networks to models/ (ONNX + manifest, parity-checked)
+	$(VENV)/bin/ispa-export --checkpoint runs/train/checkpoint.pt --out models
+
+eval: data ## Evaluate the committed models on the held-out instances; writes models/evaluation.json and the model card table
+	$(VENV)/bin/ispa-eval --index data/sweethome3d/index.json --split test --backgrounds /usr/share/backgrounds/mate/nature \
+	  --count 50 --seed 7 --json models/evaluation.json --plot docs/evaluation.png --model-card models/README.md
+
+bench-render: venv ## Render benchmark: per-frame time at 128² and 224², creation and warm-up
+	$(VENV)/bin/ispa-bench-render
+
+bench: venv ## Service benchmark (latency breakdown, overhead, throughput, memory)
+	$(VENV)/bin/ispa-bench --json build/bench.json
+
+clean: ## Remove build outputs (keeps data/ and the venv)
+	rm -rf build .pytest_cache .mypy_cache .ruff_cache

@@ -1,0 +1,384 @@
+"""Train the iSPA-Net heads on cached features (``ispa-train`` / ``make train``).
+
+Frozen: the EfficientNet-Lite0 trunk (ImageNet weights).  Trained, jointly, from
+pairs drawn on the fly from the feature cache of :mod:`ispa_export.dataset`:
+
+* the descriptor head of the Siamese correspondence network (contrastive loss, eq. 1,
+  with correspondences from canonical object coordinates, plus the pose loss through
+  the correlation layer);
+* CNN_D and CNN_R (geometric-structure-aware soft-label cross-entropy on the μ-law
+  bins: L_az + 0.5·L_el + 0.5·L_tilt + 0.5·L_aux);
+* CNN_G (16 azimuth + 7 elevation classes) and, as the baseline, the direct
+  classifier (360/90/60 one-degree classes) on the same photo features.
+
+One shared network set serves all categories (the paper's iSPA-Net_S): the template
+features tell the heads which category they look at.  A pair: photo a of a training
+instance at v_a; Δ drawn through the inverse μ-law so small differences are common;
+the template view nearest to v_a − Δ on the cached grid is I_b; the label is the
+correction v_a − v_b (tilt: ψ_a, since template views are untilted).
+
+Checkpoints every ``--ckpt-every`` steps to ``<out>/checkpoint.pt`` and resumes from
+it; validation on held-back training instances every ``--val-every`` steps; a JSON-lines
+log in ``<out>/log.jsonl``.  Deterministic for a seed (given the same cache and the
+same number of torch threads).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+from tqdm import tqdm
+
+from ispa_export import networks as N
+from ispa_server.geometry import (
+    AZIMUTH_BINS,
+    ELEVATION_BINS,
+    TILT_BINS,
+    soft_class_labels,
+    wrap_angle,
+)
+
+log = logging.getLogger(__name__)
+
+CATEGORIES = ("chair", "sofa", "diningtable", "bed")
+GRID_AZ = np.arange(-177.5, 180.0 + 1e-9, 2.5)
+GRID_EL = np.arange(-10.0, 70.0, 5.0)
+
+
+@dataclass
+class TrainConfig:
+    """Training settings (all recorded in the checkpoint and the model card)."""
+
+    categories: tuple[str, ...] = CATEGORIES
+    cache: str = "data/cache/features"
+    out: str = "runs/train"
+    steps: int = 12000
+    batch: int = 96
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    warmup: int = 300
+    contrastive_weight: float = 0.5
+    feature_dropout: float = 0.1
+    val_instances: int = 2
+    val_every: int = 1000
+    ckpt_every: int = 500
+    seed: int = 0
+    threads: int = 2
+    sigma_delta: float = 3.0
+    history: list[dict[str, float]] = field(default_factory=list)
+
+
+class Heads(nn.Module):
+    """Everything that trains: descriptor head, CNN_D, CNN_R, CNN_G and the baseline."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.descriptor = N.DescriptorHead()
+        self.disparity = N.DisparityNet()
+        self.pose = N.PoseEstimator(AZIMUTH_BINS.n, ELEVATION_BINS.n, TILT_BINS.n)
+        self.coarse = N.CoarseClassifier()
+        self.direct = N.DirectClassifier()
+
+
+class PairSource:
+    """In-memory feature cache and the pair sampler."""
+
+    def __init__(self, cfg: TrainConfig) -> None:
+        self.cats = []
+        for c in cfg.categories:
+            z = np.load(Path(cfg.cache) / f"{c}.npz")
+            inst = z["photo_instance"]
+            n_inst = int(inst.max()) + 1
+            val_ids = set(range(n_inst - min(cfg.val_instances, n_inst - 1), n_inst))
+            is_val = np.isin(inst, list(val_ids))
+            self.cats.append(
+                {
+                    "name": c,
+                    "photo_feats": torch.from_numpy(z["photo_feats"]),
+                    "photo_vp": z["photo_vp"].astype(np.float64),
+                    "photo_nocs": torch.from_numpy(z["photo_nocs"]),
+                    "photo_mask": torch.from_numpy(z["photo_mask"]),
+                    "train_idx": np.nonzero(~is_val)[0],
+                    "val_idx": np.nonzero(is_val)[0],
+                    "grid_feats": torch.from_numpy(z["grid_feats"]),
+                    "grid_vp": z["grid_vp"].astype(np.float64),
+                    "grid_alpha": torch.from_numpy(z["grid_alpha"]),
+                    "grid_disp": torch.from_numpy(z["grid_disp"]),
+                    "grid_nocs": torch.from_numpy(z["grid_nocs"]),
+                    "grid_mask": torch.from_numpy(z["grid_mask"]),
+                    "template_id": str(z["template_id"]),
+                }
+            )
+
+    def sample(
+        self, rng: np.random.Generator, batch: int, split: str = "train"
+    ) -> dict[str, torch.Tensor]:
+        """A batch of pairs with all labels."""
+        ci = rng.integers(len(self.cats), size=batch)
+        parts: dict[str, list] = {}
+        for c in np.unique(ci):
+            cat = self.cats[c]
+            n = int((ci == c).sum())
+            pool = cat[f"{split}_idx"]
+            a = pool[rng.integers(len(pool), size=n)]
+            va = cat["photo_vp"][a]
+            d_az = AZIMUTH_BINS.expand(rng.uniform(-1, 1, n))
+            d_el = ELEVATION_BINS.expand(rng.uniform(-1, 1, n))
+            az_b = np.asarray(wrap_angle(va[:, 0] - d_az))
+            el_b = np.clip(va[:, 1] - d_el, GRID_EL[0], GRID_EL[-1])
+            ia = np.round((az_b - GRID_AZ[0]) / 2.5).astype(int) % len(GRID_AZ)
+            ie = np.clip(np.round((el_b - GRID_EL[0]) / 5.0).astype(int), 0, len(GRID_EL) - 1)
+            g = ie * len(GRID_AZ) + ia
+            vb = cat["grid_vp"][g]
+            delta = np.stack(
+                [np.asarray(wrap_angle(va[:, 0] - vb[:, 0])), va[:, 1] - vb[:, 1], va[:, 2]], 1
+            )
+            t = {
+                "fa": cat["photo_feats"][a],
+                "fb": cat["grid_feats"][g],
+                "alpha_b": cat["grid_alpha"][g],
+                "disp_b": cat["grid_disp"][g],
+                "nocs_a": cat["photo_nocs"][a],
+                "nocs_b": cat["grid_nocs"][g],
+                "mask_a": cat["photo_mask"][a],
+                "mask_b": cat["grid_mask"][g],
+                "delta": torch.from_numpy(delta),
+                "va": torch.from_numpy(va),
+            }
+            for k, v in t.items():
+                parts.setdefault(k, []).append(v)
+        out = {k: torch.cat(v).float() for k, v in parts.items()}
+        return out
+
+
+def labels(b: dict[str, torch.Tensor], sigma: float) -> dict[str, torch.Tensor]:
+    """Soft labels of every head for a batch."""
+    d = b["delta"].numpy()
+    va = b["va"].numpy()
+    az_a = np.asarray(wrap_angle(va[:, 0]))
+    lab = {
+        "d_az": AZIMUTH_BINS.soft_labels(d[:, 0], sigma),
+        "d_el": ELEVATION_BINS.soft_labels(d[:, 1], sigma),
+        "d_tilt": TILT_BINS.soft_labels(d[:, 2], sigma),
+        "aux": soft_class_labels(
+            np.floor((az_a + 180) / 10).astype(int) % N.AUX_AZIMUTH_BINS,
+            N.AUX_AZIMUTH_BINS,
+            1.0,
+            True,
+        ),
+        "c_az": soft_class_labels(
+            np.floor((az_a + 180) / 22.5).astype(int) % N.COARSE_AZIMUTH_BINS,
+            N.COARSE_AZIMUTH_BINS,
+            0.5,
+            True,
+        ),
+        "c_el": soft_class_labels(
+            np.clip(np.searchsorted(N.COARSE_ELEVATION_EDGES, va[:, 1], side="right") - 1, 0, 6),
+            len(N.COARSE_ELEVATION_EDGES) - 1,
+            0.5,
+        ),
+        "x_az": soft_class_labels(
+            np.floor(az_a + 180).astype(int) % N.DIRECT_AZIMUTH_BINS,
+            N.DIRECT_AZIMUTH_BINS,
+            3.0,
+            True,
+        ),
+        "x_el": soft_class_labels(
+            np.clip(np.floor(va[:, 1] + 10).astype(int), 0, N.DIRECT_ELEVATION_BINS - 1),
+            N.DIRECT_ELEVATION_BINS,
+            3.0,
+        ),
+        "x_tilt": soft_class_labels(
+            np.clip(np.floor(va[:, 2] + 30).astype(int), 0, N.DIRECT_TILT_BINS - 1),
+            N.DIRECT_TILT_BINS,
+            3.0,
+        ),
+    }
+    return {k: torch.from_numpy(v) for k, v in lab.items()}
+
+
+def forward(
+    heads: Heads, b: dict[str, torch.Tensor], lab: dict[str, torch.Tensor], cfg: TrainConfig
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """All losses for a batch; returns (total, parts)."""
+    fa, fb = b["fa"], b["fb"]
+    if heads.training and cfg.feature_dropout > 0:
+        drop = nn.functional.dropout2d
+        fa, fb = drop(fa, cfg.feature_dropout), drop(fb, cfg.feature_dropout)
+    da, db = heads.descriptor(fa), heads.descriptor(fb)
+    dfeat = heads.disparity(b["disp_b"])
+    az, el, tilt, aux = heads.pose(da, db, b["alpha_b"], dfeat)
+    ce = N.soft_cross_entropy
+    pose = ce(az, lab["d_az"]) + 0.5 * ce(el, lab["d_el"]) + 0.5 * ce(tilt, lab["d_tilt"])
+    pose = pose + 0.5 * ce(aux, lab["aux"])
+    k = max(1, len(da) // 4)  # a quarter of the batch is plenty of location pairs
+    con = N.contrastive_loss(
+        da[:k], db[:k], b["nocs_a"][:k], b["nocs_b"][:k], b["mask_a"][:k], b["mask_b"][:k]
+    )
+    c_az, c_el = heads.coarse(fa)
+    coarse = ce(c_az, lab["c_az"]) + 0.5 * ce(c_el, lab["c_el"])
+    x_az, x_el, x_tilt = heads.direct(fa)
+    direct = ce(x_az, lab["x_az"]) + 0.5 * ce(x_el, lab["x_el"]) + 0.5 * ce(x_tilt, lab["x_tilt"])
+    total = pose + cfg.contrastive_weight * con + coarse + direct
+    outs = {"az": az, "el": el, "tilt": tilt, "c_az": c_az, "x_az": x_az}
+    return total, {"pose": pose, "contrastive": con, "coarse": coarse, "direct": direct, **outs}
+
+
+@torch.no_grad()
+def validate(heads: Heads, src: PairSource, cfg: TrainConfig) -> dict[str, float]:
+    """Pair-level validation on held-back training instances (fixed pairs)."""
+    heads.eval()
+    rng = np.random.default_rng(12345)
+    errs, small, coarse_ok, direct_err = [], [], [], []
+    for _ in range(8):
+        b = src.sample(rng, 128, "val")
+        lab = labels(b, cfg.sigma_delta)
+        _, o = forward(heads, b, lab, cfg)
+        p = torch.softmax(o["az"], 1).numpy()
+        pred = AZIMUTH_BINS.decode_probs(p)
+        true = b["delta"][:, 0].numpy()
+        e = np.abs(np.asarray(wrap_angle(pred - true)))
+        errs.append(e)
+        small.append(e[np.abs(true) < 20])
+        az_a = np.asarray(wrap_angle(b["va"][:, 0].numpy()))
+        c = o["c_az"].argmax(1).numpy()
+        coarse_ok.append(np.abs(np.asarray(wrap_angle(-180 + 22.5 * (c + 0.5) - az_a))) < 22.5)
+        x = o["x_az"].argmax(1).numpy()
+        direct_err.append(np.abs(np.asarray(wrap_angle(-180 + x + 0.5 - az_a))))
+    heads.train()
+    return {
+        "val_daz_med": float(np.median(np.concatenate(errs))),
+        "val_daz_med_small": float(np.median(np.concatenate(small))),
+        "val_coarse_acc": float(np.mean(np.concatenate(coarse_ok))),
+        "val_direct_az_med": float(np.median(np.concatenate(direct_err))),
+    }
+
+
+def lr_at(step: int, cfg: TrainConfig) -> float:
+    """Linear warm-up then cosine decay to 2% of the peak."""
+    if step < cfg.warmup:
+        return cfg.lr * (step + 1) / cfg.warmup
+    t = (step - cfg.warmup) / max(1, cfg.steps - cfg.warmup)
+    return cfg.lr * (0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * min(1.0, t))))
+
+
+def train(cfg: TrainConfig) -> Path:
+    """Train (or resume) and return the checkpoint path."""
+    torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    ckpt = out / "checkpoint.pt"
+    heads = Heads()
+    opt = torch.optim.AdamW(heads.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    rng = np.random.default_rng(cfg.seed)
+    step = 0
+    if ckpt.exists():
+        state = torch.load(ckpt, map_location="cpu", weights_only=False)
+        heads.load_state_dict(state["heads"])
+        opt.load_state_dict(state["opt"])
+        rng.bit_generator.state = state["rng"]
+        torch.set_rng_state(state["torch_rng"])
+        step = state["step"]
+        cfg.history = state["config"].get("history", [])
+        log.info("resumed from %s at step %d", ckpt, step)
+    src = PairSource(cfg)
+    template_ids = [c["template_id"] for c in src.cats]
+    logf = open(out / "log.jsonl", "a")
+
+    def save() -> None:
+        tmp = ckpt.with_suffix(".tmp")
+        torch.save(
+            {
+                "heads": heads.state_dict(),
+                "opt": opt.state_dict(),
+                "rng": rng.bit_generator.state,
+                "torch_rng": torch.get_rng_state(),
+                "step": step,
+                "config": asdict(cfg),
+                "template_ids": template_ids,
+            },
+            tmp,
+        )
+        tmp.replace(ckpt)
+
+    heads.train()
+    bar = tqdm(total=cfg.steps, initial=step, desc="train", unit="step", mininterval=10)
+    t0 = time.perf_counter()
+    while step < cfg.steps:
+        for g in opt.param_groups:
+            g["lr"] = lr_at(step, cfg)
+        b = src.sample(rng, cfg.batch)
+        lab = labels(b, cfg.sigma_delta)
+        loss, parts = forward(heads, b, lab, cfg)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        step += 1
+        bar.update()
+        if step % 50 == 0:
+            bar.set_postfix(loss=f"{loss.item():.3f}", pose=f"{parts['pose'].item():.3f}")
+        if step % cfg.val_every == 0 or step == cfg.steps:
+            v = validate(heads, src, cfg)
+            rec = {
+                "step": step,
+                "loss": loss.item(),
+                "minutes": (time.perf_counter() - t0) / 60,
+                **v,
+            }
+            rec.update(
+                {k: float(parts[k].item()) for k in ("pose", "contrastive", "coarse", "direct")}
+            )
+            cfg.history.append(rec)
+            logf.write(json.dumps(rec) + "\n")
+            logf.flush()
+            log.info("step %d %s", step, json.dumps(v))
+        if step % cfg.ckpt_every == 0 or step == cfg.steps:
+            save()
+    bar.close()
+    save()
+    return ckpt
+
+
+def main(argv: list[str] | None = None) -> None:
+    """CLI of ``ispa-train``."""
+    ap = argparse.ArgumentParser(prog="ispa-train", description=__doc__)
+    d = TrainConfig()
+    ap.add_argument("--cache", default=d.cache)
+    ap.add_argument("--out", default=d.out)
+    ap.add_argument("--steps", type=int, default=d.steps)
+    ap.add_argument("--batch", type=int, default=d.batch)
+    ap.add_argument("--lr", type=float, default=d.lr)
+    ap.add_argument("--seed", type=int, default=d.seed)
+    ap.add_argument("--threads", type=int, default=d.threads)
+    ap.add_argument("--categories", default=",".join(d.categories))
+    ap.add_argument("--val-every", type=int, default=d.val_every)
+    ap.add_argument("--ckpt-every", type=int, default=d.ckpt_every)
+    a = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
+    cfg = TrainConfig(
+        categories=tuple(a.categories.split(",")),
+        cache=a.cache,
+        out=a.out,
+        steps=a.steps,
+        batch=a.batch,
+        lr=a.lr,
+        seed=a.seed,
+        threads=a.threads,
+        val_every=a.val_every,
+        ckpt_every=a.ckpt_every,
+    )
+    train(cfg)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,388 @@
+"""Held-out evaluation with the serving loop (``ispa-eval``; onnxruntime only, no torch).
+
+Renders meshes never seen in training at PASCAL3D+-like viewpoints, lit and textured at
+random, composited over background photos not used in training, cropped to the object
+box with jitter, and runs exactly the server's :class:`~ispa_server.aligner.Aligner`.
+Reports per category the coarse classifier alone, the first iteration and the final
+estimate (MedErr, Acc_π/6, Acc_π/8, Acc_π/12), mean iterations, the share of gross
+errors (> 90°) with one and with k hypotheses, the symmetry-aware figures, and the
+direct-classification baseline on the same photos.
+
+Two sources of meshes::
+
+    ispa-eval --index data/sweethome3d/index.json --split test ...
+    ispa-eval --meshes DIR --category chair --up z --front=-y ...
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import trimesh
+
+from ispa_server.aligner import Aligner, AlignOptions, softmax
+from ispa_server.geometry import Viewpoint, acc_at, geodesic_error_deg, med_err, symmetric_error_deg
+from ispa_server.meshes import load_canonical, to_scene
+from ispa_server.networks import NetworkSet
+from ispa_server.rendering import TemplateRenderer
+from ispa_server.synthesis import load_backgrounds, sample_viewpoint, synthesize
+from ispa_server.templates import TemplateRegistry
+
+log = logging.getLogger(__name__)
+
+PHOTO_SIZE = 256
+PHOTO_DISTANCE = 3.0
+TEMPLATE_SIZE = 192
+GROSS_DEG = 90.0
+
+
+def metrics(errors: list[float] | np.ndarray) -> dict[str, float]:
+    """MedErr and Acc_π/6, Acc_π/8, Acc_π/12 of geodesic errors in degrees."""
+    e = np.asarray(errors, dtype=np.float64)
+    return {
+        "med_err_deg": round(med_err(e), 3),
+        "acc_pi_6": round(acc_at(e, 30.0), 4),
+        "acc_pi_8": round(acc_at(e, 22.5), 4),
+        "acc_pi_12": round(acc_at(e, 15.0), 4),
+    }
+
+
+def randomize_untextured(scene: trimesh.Scene, rng: np.random.Generator) -> trimesh.Scene:
+    """Give geometries without texture or colours a random flat colour (meshes from the wild)."""
+    for g in scene.geometry.values():
+        vis = g.visual
+        if isinstance(vis, trimesh.visual.ColorVisuals) and not vis.defined:
+            g.visual = trimesh.visual.ColorVisuals(g, face_colors=[*rng.integers(40, 230, 3), 255])
+    return scene
+
+
+@dataclass
+class Outcome:
+    """One evaluated photo."""
+
+    category: str
+    mesh: str
+    truth: Viewpoint
+    coarse: Viewpoint
+    first: Viewpoint
+    final: Viewpoint
+    final_k1: Viewpoint
+    per_iteration: list[Viewpoint]
+    iterations: int
+    direct: Viewpoint | None = None
+    ms: float = 0.0
+
+
+class DirectBaseline:
+    """The RenderForCNN-style classifier exported as ``direct.onnx``."""
+
+    def __init__(self, models: Path, threads: int | None) -> None:
+        import onnxruntime as ort
+
+        manifest = json.loads((models / "manifest.json").read_text())
+        opts = ort.SessionOptions()
+        if threads:
+            opts.intra_op_num_threads = threads
+        path = models / manifest["baselines"]["direct"]["file"]
+        self.session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+
+    def predict(self, features: np.ndarray) -> Viewpoint:
+        """Absolute viewpoint from trunk features (1, 112, 10, 10)."""
+        az, el, tilt = self.session.run(None, {"features": features})
+
+        def centre(logits: np.ndarray, lo: float, circular: bool) -> float:
+            p = softmax(logits[0])
+            i = int(np.argmax(p))
+            n = len(p)
+            idx = np.arange(i - 2, i + 3)
+            valid = idx if circular else idx[(idx >= 0) & (idx < n)]
+            w = p[valid % n]
+            return lo + float((w * (valid + 0.5)).sum() / w.sum())
+
+        return Viewpoint(
+            centre(az, -180.0, True), centre(el, -10.0, False), centre(tilt, -30.0, False)
+        ).wrapped()
+
+
+@dataclass
+class Evaluation:
+    """Runs the protocol over a set of meshes per category."""
+
+    aligner: Aligner
+    templates: TemplateRegistry
+    backgrounds: list[np.ndarray]
+    options: AlignOptions
+    direct: DirectBaseline | None = None
+    outcomes: list[Outcome] = field(default_factory=list)
+
+    def run_category(
+        self, category: str, meshes: list[tuple[str, trimesh.Scene]], count: int, seed: int
+    ) -> None:
+        """Evaluate ``count`` photos of ``meshes`` (cycled) for one category."""
+        rng = np.random.default_rng(seed)
+        template = self.templates.for_category(category)
+        tr = TemplateRenderer(template, TEMPLATE_SIZE)
+        pr = TemplateRenderer(meshes[0][1], PHOTO_SIZE)
+        try:
+            for i in range(count):
+                name, scene = meshes[i % len(meshes)]
+                pr.set_object(scene)
+                v = sample_viewpoint(rng)
+                truth = Viewpoint(v.azimuth, v.elevation, v.tilt, PHOTO_DISTANCE)
+                photo = synthesize(rng, pr, self.backgrounds, truth)
+                t0 = time.perf_counter()
+                pf = self.aligner.photo_features(photo.full, photo.box)
+                res = self.aligner.align_features(tr, pf, self.options)
+                ms = (time.perf_counter() - t0) * 1000
+                steps = res.trajectory
+                # The k = 1 answer is hypothesis 0; its first step is not kept when
+                # another hypothesis wins, so "first" is taken from the winner.
+                out = Outcome(
+                    category=category,
+                    mesh=name,
+                    truth=truth,
+                    coarse=self.aligner.coarse(pf, 1)[0][0],
+                    first=steps[0].updated,
+                    final=res.viewpoint,
+                    final_k1=res.alternatives[0][0] if res.alternatives else res.viewpoint,
+                    per_iteration=[s.updated for s in steps],
+                    iterations=res.iterations,
+                    ms=ms,
+                )
+                if self.direct is not None:
+                    out.direct = self.direct.predict(pf.features)
+                self.outcomes.append(out)
+        finally:
+            tr.close()
+            pr.close()
+
+    def report(self, max_iterations: int) -> dict[str, Any]:
+        """The JSON report: per category and averaged over categories."""
+        rep: dict[str, Any] = {}
+        cats = list(dict.fromkeys(o.category for o in self.outcomes))
+        for c in cats:
+            os_ = [o for o in self.outcomes if o.category == c]
+            sym = self.templates.for_category(c).symmetry
+
+            def err(vs: list[Viewpoint], os_: list[Outcome] = os_) -> np.ndarray:
+                return np.array(
+                    [geodesic_error_deg(v, o.truth) for v, o in zip(vs, os_, strict=True)]
+                )
+
+            def serr(vs: list[Viewpoint], os_: list[Outcome] = os_, sym: int = sym) -> np.ndarray:
+                return np.array(
+                    [symmetric_error_deg(v, o.truth, sym) for v, o in zip(vs, os_, strict=True)]
+                )
+
+            final = err([o.final for o in os_])
+            k1 = err([o.final_k1 for o in os_])
+            curve = []
+            for i in range(max_iterations):
+                curve.append(
+                    med_err(err([o.per_iteration[min(i, len(o.per_iteration) - 1)] for o in os_]))
+                )
+            entry: dict[str, Any] = {
+                "count": len(os_),
+                "coarse": metrics(err([o.coarse for o in os_])),
+                "first": metrics(err([o.first for o in os_])),
+                "final": metrics(final),
+                "mean_iterations": round(float(np.mean([o.iterations for o in os_])), 3),
+                "gross_error_rate": round(float(np.mean(final > GROSS_DEG)), 4),
+                "final_k1": metrics(k1),
+                "gross_error_rate_k1": round(float(np.mean(k1 > GROSS_DEG)), 4),
+                "symmetric": {
+                    "symmetry": sym,
+                    "coarse": metrics(serr([o.coarse for o in os_])),
+                    "final": metrics(serr([o.final for o in os_])),
+                },
+                "med_err_by_iteration": [round(x, 3) for x in curve],
+                "ms_per_alignment_median": round(float(np.median([o.ms for o in os_])), 1),
+                "meshes": sorted({o.mesh for o in os_}),
+            }
+            if all(o.direct is not None for o in os_):
+                d = err([o.direct for o in os_ if o.direct is not None])
+                entry["direct"] = metrics(d)
+                entry["direct_gross_error_rate"] = round(float(np.mean(d > GROSS_DEG)), 4)
+            rep[c] = entry
+        keys = ["coarse", "first", "final", "final_k1"] + (
+            ["direct"] if "direct" in rep.get(cats[0], {}) else []
+        )
+        mean: dict[str, Any] = {
+            k: {m: round(float(np.mean([rep[c][k][m] for c in cats])), 4) for m in rep[cats[0]][k]}
+            for k in keys
+        }
+        mean["gross_error_rate"] = round(
+            float(np.mean([rep[c]["gross_error_rate"] for c in cats])), 4
+        )
+        mean["gross_error_rate_k1"] = round(
+            float(np.mean([rep[c]["gross_error_rate_k1"] for c in cats])), 4
+        )
+        mean["mean_iterations"] = round(
+            float(np.mean([rep[c]["mean_iterations"] for c in cats])), 3
+        )
+        rep["mean"] = mean
+        return rep
+
+    def accuracy_curve(self, category: str) -> tuple[np.ndarray, np.ndarray]:
+        """Acc_θ for θ in 0..90° of the final estimates of one category."""
+        os_ = [o for o in self.outcomes if o.category == category]
+        e = np.array([geodesic_error_deg(o.final, o.truth) for o in os_])
+        th = np.linspace(0, 90, 91)
+        return th, np.array([acc_at(e, t) for t in th])
+
+
+def plot(ev: Evaluation, rep: dict[str, Any], path: Path) -> None:
+    """Acc_θ vs θ and MedErr vs iteration (the paper's figures) to a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cats = [c for c in rep if c != "mean"]
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 4))
+    for c in cats:
+        th, acc = ev.accuracy_curve(c)
+        a1.plot(th, acc, label=c)
+        curve = rep[c]["med_err_by_iteration"]
+        a2.plot(range(1, len(curve) + 1), curve, marker="o", label=c)
+    a1.set(xlabel="θ (degrees)", ylabel="Acc_θ", title="Accuracy vs threshold (final)", ylim=(0, 1))
+    a2.set(xlabel="iteration", ylabel="MedErr (degrees)", title="MedErr vs iteration")
+    for a in (a1, a2):
+        a.grid(alpha=0.3)
+        a.legend()
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def model_card_table(rep: dict[str, Any]) -> str:
+    """Markdown table of a report."""
+    cats = [c for c in rep if c != "mean"]
+    rows = [
+        "| category | n | coarse MedErr | iter-1 MedErr | final MedErr | final Acc π/6 | Acc π/8 | Acc π/12 | gross >90° (k=1 → k) | symmetric final MedErr | direct MedErr | direct Acc π/6 | mean iters |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for c in [*cats, "mean"]:
+        r = rep[c]
+        n = r.get("count", sum(rep[x]["count"] for x in cats))
+        sym = r["symmetric"]["final"]["med_err_deg"] if "symmetric" in r else "—"
+        d = r.get("direct", {})
+        rows.append(
+            f"| {c} | {n} | {r['coarse']['med_err_deg']:.1f}° | {r['first']['med_err_deg']:.1f}° | "
+            f"**{r['final']['med_err_deg']:.1f}°** | {r['final']['acc_pi_6']:.2f} | {r['final']['acc_pi_8']:.2f} | "
+            f"{r['final']['acc_pi_12']:.2f} | {100 * r['gross_error_rate_k1']:.1f}% → {100 * r['gross_error_rate']:.1f}% | "
+            f"{sym if isinstance(sym, str) else f'{sym:.1f}°'} | "
+            f"{d.get('med_err_deg', float('nan')):.1f}° | {d.get('acc_pi_6', float('nan')):.2f} | {r['mean_iterations']:.2f} |"
+        )
+    return "\n".join(rows)
+
+
+def write_model_card(path: Path, rep: dict[str, Any], command: str) -> None:
+    """Replace the evaluation section of the model card (between markers) with the table."""
+    begin, end = "<!-- eval:begin -->", "<!-- eval:end -->"
+    text = path.read_text() if path.exists() else f"# Model card\n\n{begin}\n{end}\n"
+    if begin not in text:
+        text += f"\n{begin}\n{end}\n"
+    head, rest = text.split(begin, 1)
+    _, tail = rest.split(end, 1)
+    body = f"\nProduced by `{command}`.\n\n{model_card_table(rep)}\n"
+    path.write_text(head + begin + body + end + tail)
+
+
+def main(argv: list[str] | None = None) -> None:
+    """CLI of ``ispa-eval``."""
+    ap = argparse.ArgumentParser(prog="ispa-eval", description=__doc__)
+    src = ap.add_mutually_exclusive_group(required=True)
+    src.add_argument("--index", type=Path, help="dataset index.json (uses --split)")
+    src.add_argument("--meshes", type=Path, help="folder of OBJ/PLY/GLB/OFF meshes of one category")
+    ap.add_argument("--split", default="test")
+    ap.add_argument(
+        "--category", action="append", help="category (repeatable; required with --meshes)"
+    )
+    ap.add_argument("--up", default="z")
+    ap.add_argument("--front", default="-y")
+    ap.add_argument("--backgrounds", type=Path, action="append", required=True)
+    ap.add_argument("--count", type=int, default=50, help="photos per category")
+    ap.add_argument("--seed", type=int, default=7)
+    ap.add_argument("--models", type=Path, default=Path("models"))
+    ap.add_argument("--templates", type=Path, default=Path("templates"))
+    ap.add_argument("--max-iterations", type=int, default=10)
+    ap.add_argument("--tau", type=float, default=1.0)
+    ap.add_argument("--hypotheses", type=int, default=2)
+    ap.add_argument("--method", choices=["ispa", "direct", "both"], default="both")
+    ap.add_argument("--threads", type=int, default=None)
+    ap.add_argument("--json", type=Path)
+    ap.add_argument("--plot", type=Path)
+    ap.add_argument("--model-card", type=Path)
+    a = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
+    os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+    nets = NetworkSet(a.models, threads=a.threads)
+    opts = AlignOptions(tau=(a.tau,) * 3, max_iterations=a.max_iterations, hypotheses=a.hypotheses)
+    ev = Evaluation(
+        aligner=Aligner(nets),
+        templates=TemplateRegistry.load(a.templates),
+        backgrounds=load_backgrounds(a.backgrounds),
+        options=opts,
+        direct=DirectBaseline(a.models, a.threads) if a.method in ("direct", "both") else None,
+    )
+    rng = np.random.default_rng(a.seed)
+    groups: dict[str, list[tuple[str, trimesh.Scene]]] = {}
+    if a.index is not None:
+        from ispa_export.importer import read_index  # light: json + dataclasses only
+
+        for e in read_index(a.index):
+            if e.split == a.split and (not a.category or e.category in a.category):
+                scene = to_scene(trimesh.load(str(a.index.parent / e.path), process=False))
+                groups.setdefault(e.category, []).append((e.id, randomize_untextured(scene, rng)))
+    else:
+        if not a.category or len(a.category) != 1:
+            ap.error("--meshes needs exactly one --category")
+        exts = {".obj", ".ply", ".glb", ".gltf", ".off", ".stl"}
+        for p in sorted(x for x in a.meshes.rglob("*") if x.suffix.lower() in exts):
+            scene = load_canonical(p, up=a.up, front=a.front)
+            groups.setdefault(a.category[0], []).append((p.name, randomize_untextured(scene, rng)))
+    if not groups:
+        ap.error("no meshes found")
+    for k, (cat, meshes) in enumerate(sorted(groups.items())):
+        t0 = time.perf_counter()
+        ev.run_category(cat, meshes, a.count, a.seed * 100 + k)
+        log.info("%s: %d photos in %.0f s", cat, a.count, time.perf_counter() - t0)
+    rep = ev.report(a.max_iterations)
+    if a.method == "direct":
+        for r in rep.values():
+            if "direct" in r:
+                r["coarse"] = r["first"] = r["final"] = r["direct"]
+    rep["config"] = {
+        "seed": a.seed,
+        "count_per_category": a.count,
+        "max_iterations": a.max_iterations,
+        "tau_deg": a.tau,
+        "hypotheses": a.hypotheses,
+        "backgrounds": [str(b) for b in a.backgrounds],
+        "source": str(a.index or a.meshes),
+        "split": a.split,
+    }
+    text = json.dumps(rep, indent=1)
+    if a.json:
+        a.json.parent.mkdir(parents=True, exist_ok=True)
+        a.json.write_text(text)
+    if a.plot:
+        plot(ev, rep, a.plot)
+    if a.model_card:
+        cmd = "make eval"
+        write_model_card(a.model_card, rep, cmd)
+    log.info("\n%s", model_card_table(rep))
+
+
+if __name__ == "__main__":
+    main()
