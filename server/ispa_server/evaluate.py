@@ -246,7 +246,7 @@ def plot(ev: Evaluation, rep: dict[str, Any], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    cats = [c for c in rep if c != "mean"]
+    cats = [c for c in rep if c not in ("mean", "config")]
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 4))
     for c in cats:
         th, acc = ev.accuracy_curve(c)
@@ -266,7 +266,7 @@ def plot(ev: Evaluation, rep: dict[str, Any], path: Path) -> None:
 
 def model_card_table(rep: dict[str, Any]) -> str:
     """Markdown table of a report."""
-    cats = [c for c in rep if c != "mean"]
+    cats = [c for c in rep if c not in ("mean", "config")]
     rows = [
         "| category | n | coarse MedErr | iter-1 MedErr | final MedErr | final Acc π/6 | Acc π/8 | Acc π/12 | gross >90° (k=1 → k) | symmetric final MedErr | direct MedErr | direct Acc π/6 | mean iters |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|",

@@ -202,9 +202,9 @@ def test_import_folder_converts_y_up_front_z_meshes(tmp_path: Path) -> None:
     (src / "sub" / "wide.ply").write_bytes(b.export(file_type="ply"))
     out = tmp_path / "out"
     entries = import_folder(src, out, "chair", up="y", front="+z")
-    assert sorted(e.id for e in entries) == ["tall", "wide"]
+    assert sorted(e.id for e in entries) == ["sub__wide.ply", "tall.obj"]
     assert read_index(out / "index.json") == entries
-    for e, mesh in zip(sorted(entries, key=lambda e: e.id), (a, b), strict=True):
+    for e, mesh in zip(sorted(entries, key=lambda e: e.id), (b, a), strict=True):
         assert (e.category, e.split, e.licence) == ("chair", "test", "user supplied")
         loaded = merged_mesh(to_scene(trimesh.load(str(out / e.path), process=False)))
         lo, hi = loaded.bounds
