@@ -1,0 +1,232 @@
+"""Align, AlignStream, relative viewpoints and sessions against a real server."""
+
+from __future__ import annotations
+
+import io
+import time
+from concurrent.futures import ThreadPoolExecutor
+
+import grpc
+import numpy as np
+import pytest
+from conftest import HeldOutPhoto, RunningServer, manifest_trained
+from PIL import Image
+
+from ispa.pose.v1 import pose_pb2, pose_pb2_grpc
+from ispa_client import PoseClient, Viewpoint
+from ispa_server.geometry import Viewpoint as ServerViewpoint
+from ispa_server.geometry import symmetric_error_deg
+from ispa_server.templates import TemplateRegistry
+
+SESSION_HEADER = "x-ispa-session"
+
+
+def png(rgb: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    Image.fromarray(rgb).save(buf, format="PNG")
+    return buf.getvalue()
+
+
+def create(stub: pose_pb2_grpc.PoseServiceStub, category: str = "chair", **options) -> str:
+    opts = pose_pb2.SessionOptions(**options)
+    return stub.CreateSession(
+        pose_pb2.CreateSessionRequest(category=category, options=opts), timeout=30
+    ).session_id
+
+
+def align_request(session_id: str, photo: HeldOutPhoto, **kw) -> pose_pb2.AlignRequest:
+    x0, y0, x1, y1 = photo.box
+    return pose_pb2.AlignRequest(
+        session_id=session_id,
+        image=pose_pb2.Image(encoded=png(photo.rgb)),
+        box=pose_pb2.Box(x0=x0, y0=y0, x1=x1, y1=y1),
+        **kw,
+    )
+
+
+def without_timings(msg: pose_pb2.AlignResponse) -> pose_pb2.AlignResponse:
+    """A copy with the wall-clock fields cleared (they differ between any two runs)."""
+    out = pose_pb2.AlignResponse()
+    out.CopyFrom(msg)
+    out.ClearField("timings")
+    for step in out.trajectory:
+        step.ClearField("timings")
+    return out
+
+
+def test_list_templates(server: RunningServer) -> None:
+    registry = TemplateRegistry.load(server.app.settings.templates_dir)
+    with PoseClient(server.target) as client:
+        templates = client.templates()
+        chairs = client.templates("chair")
+    assert [t.id for t in templates] == sorted(
+        (t.id for t in registry.templates), key=lambda i: (registry.get(i).category, i)
+    )
+    assert {t.category for t in chairs} == {"chair"}
+    assert sum(t.is_default for t in templates) == len(registry.categories)
+    chair = registry.for_category("chair")
+    assert chairs[0].part_names == chair.part_names and chairs[0].licence == chair.licence
+
+
+def test_create_session_reports_resolved_options(server: RunningServer) -> None:
+    with PoseClient(server.target) as client:
+        with client.session("sofa", max_iterations=3) as s:
+            assert s.category == "sofa" and s.template_id.startswith("sofa")
+            assert s.options.max_iterations == 3
+            assert s.options.image_size == server.app.settings.default_image_size
+            assert s.options.tau == (1.0, 1.0, 1.0)
+            assert s.session_id.startswith("v1.")
+
+
+def test_align_heldout_instance_within_30_degrees(
+    server: RunningServer, heldout_chair: HeldOutPhoto
+) -> None:
+    """The accuracy check; with an untrained model set it is reported as xfail."""
+    with PoseClient(server.target, timeout=60) as client:
+        with client.session("chair", coarse_hypotheses=3, max_iterations=5) as s:
+            symmetry = next(t.symmetry_order for t in client.templates("chair") if t.is_default)
+            result = s.align(heldout_chair.rgb, box=heldout_chair.box)
+    truth = ServerViewpoint(heldout_chair.azimuth, heldout_chair.elevation, heldout_chair.tilt)
+    v = result.viewpoint
+    err = symmetric_error_deg(ServerViewpoint(v.azimuth, v.elevation, v.tilt), truth, symmetry)
+    print(f"held-out {heldout_chair.instance}: error {err:.1f} deg, estimate {v}")
+    assert result.iterations >= 1 and len(result.trajectory) == result.iterations
+    assert result.template_id.startswith("chair")
+    if err >= 30.0 and not manifest_trained():
+        pytest.xfail(f"models/ is untrained: geodesic error {err:.1f} deg")
+    assert err < 30.0
+
+
+def test_stream_yields_every_iteration_then_the_unary_result(
+    stub: pose_pb2_grpc.PoseServiceStub, heldout_chair: HeldOutPhoto
+) -> None:
+    sid = create(stub)
+    md = ((SESSION_HEADER, sid),)
+    tau = pose_pb2.Tolerance()  # zeros: never converged, every iteration runs
+    req = align_request(sid, heldout_chair, tau=tau, max_iterations=4)
+    unary = stub.Align(req, metadata=md, timeout=60)
+    messages = list(stub.AlignStream(req, metadata=md, timeout=60))
+    steps = [m.step for m in messages[:-1]]
+    assert all(m.WhichOneof("event") == "step" for m in messages[:-1])
+    assert messages[-1].WhichOneof("event") == "result"
+    result = messages[-1].result
+    assert [s.index for s in steps] == [0, 1, 2, 3]
+    assert result.iterations == 4 and not result.converged
+    for a, b in zip(steps, result.trajectory, strict=True):
+        assert without_timings(pose_pb2.AlignResponse(trajectory=[a])) == without_timings(
+            pose_pb2.AlignResponse(trajectory=[b])
+        )
+    for prev, nxt in zip(steps, steps[1:], strict=False):
+        assert nxt.rendered == prev.updated
+    assert without_timings(result) == without_timings(unary)
+    assert unary.timings.total_ms > 0 and unary.timings.render_ms > 0
+    stub.CloseSession(pose_pb2.CloseSessionRequest(session_id=sid), metadata=md, timeout=10)
+
+
+def test_start_viewpoint_skips_the_coarse_classifier(
+    stub: pose_pb2_grpc.PoseServiceStub, heldout_chair: HeldOutPhoto
+) -> None:
+    sid = create(stub)
+    start = pose_pb2.Viewpoint(azimuth=200.0, elevation=10.0)  # wrapped to -160
+    resp = stub.Align(
+        align_request(sid, heldout_chair, start=start, max_iterations=1, return_silhouette=True),
+        metadata=((SESSION_HEADER, sid),),
+        timeout=60,
+    )
+    assert resp.coarse.azimuth == pytest.approx(-160.0) and resp.coarse.distance > 0
+    assert resp.trajectory[0].rendered.azimuth == pytest.approx(-160.0)
+    assert resp.timings.coarse_ms == 0.0
+    with Image.open(io.BytesIO(resp.silhouette_png)) as mask:
+        assert mask.mode == "L" and mask.size == (256, 256)
+
+
+def test_raw_image_and_header_only_session(
+    stub: pose_pb2_grpc.PoseServiceStub, heldout_chair: HeldOutPhoto
+) -> None:
+    sid = create(stub, max_iterations=1)
+    h, w, _ = heldout_chair.rgb.shape
+    raw = pose_pb2.RawImage(rgb=heldout_chair.rgb.tobytes(), width=w, height=h)
+    resp = stub.Align(
+        pose_pb2.AlignRequest(image=pose_pb2.Image(raw=raw)),  # session only in the header
+        metadata=((SESSION_HEADER, sid),),
+        timeout=60,
+    )
+    assert resp.iterations == 1
+
+
+def test_relative_viewpoint(server: RunningServer) -> None:
+    from conftest import render_heldout
+
+    frame = render_heldout("chair", 20.0, 10.0, 0.0, seed=5)
+    reference = render_heldout("chair", 60.0, 20.0, 0.0, seed=6)
+    with PoseClient(server.target, timeout=60) as client:
+        by_category = client.relative_viewpoint(
+            frame.rgb,
+            reference.rgb,
+            category="chair",
+            frame_box=frame.box,
+            reference_box=reference.box,
+            max_iterations=2,
+        )
+        with client.session("chair", max_iterations=2) as s:
+            in_session = s.relative_viewpoint(
+                frame.rgb, reference.rgb, frame_box=frame.box, reference_box=reference.box
+            )
+            same = s.relative_viewpoint(frame.rgb, frame.rgb, tau=1.0)
+    for r in (by_category, in_session):
+        d_az = (r.reference.azimuth - r.frame.azimuth + 180.0) % 360.0 - 180.0
+        assert r.delta.azimuth == pytest.approx(d_az, abs=1e-6)
+        assert r.delta.elevation == pytest.approx(r.reference.elevation - r.frame.elevation)
+        assert -180.0 < r.delta.tilt <= 180.0
+        assert r.timings.total_ms > 0
+    # Same session, same image twice: identical estimates, so aligned under any tau > 0.
+    assert same.delta.azimuth == 0 and same.aligned
+    assert by_category.frame == in_session.frame  # same template, same defaults
+
+
+def test_transfer_parts_is_unimplemented(stub: pose_pb2_grpc.PoseServiceStub) -> None:
+    sid = create(stub)
+    with pytest.raises(grpc.RpcError) as err:
+        stub.TransferParts(
+            pose_pb2.TransferPartsRequest(
+                session_id=sid, image=pose_pb2.Image(encoded=png(np.zeros((8, 8, 3), np.uint8)))
+            ),
+            timeout=10,
+        )
+    assert err.value.code() is grpc.StatusCode.UNIMPLEMENTED
+
+
+def test_sixteen_concurrent_clients_on_sixteen_sessions(
+    server: RunningServer, heldout_chair: HeldOutPhoto
+) -> None:
+    batches_before = server.sample("ispa_inference_batch_size_count", network="pose")
+    rows_before = server.sample("ispa_inference_batch_size_sum", network="pose")
+
+    def one(i: int) -> tuple[int, float]:
+        with PoseClient(server.target, timeout=120) as client:
+            with client.session("chair", max_iterations=2, tau=0.0) as s:
+                t0 = time.perf_counter()
+                r = s.align(heldout_chair.rgb, box=heldout_chair.box)
+                return r.iterations, time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    with ThreadPoolExecutor(16) as pool:
+        results = list(pool.map(one, range(16)))
+    wall = time.perf_counter() - t0
+    assert [n for n, _ in results] == [2] * 16
+    runs = server.sample("ispa_inference_batch_size_count", network="pose") - batches_before
+    rows = server.sample("ispa_inference_batch_size_sum", network="pose") - rows_before
+    print(
+        f"16 clients x 2 iterations: wall {wall:.2f} s, per-call "
+        f"{np.median([t for _, t in results]):.2f} s median; pose runs {runs:.0f} "
+        f"for {rows:.0f} rows (mean batch {rows / max(runs, 1):.2f})"
+    )
+    assert rows == 32
+    assert runs < rows  # the batcher merged calls from different sessions
+
+
+def test_client_viewpoint_type_round_trip(server: RunningServer, heldout_chair) -> None:
+    with PoseClient(server.target, timeout=60) as client:
+        with client.session("chair", max_iterations=1) as s:
+            r = s.align(heldout_chair.rgb, start=Viewpoint(10.0, 5.0, 0.0))
+    assert r.coarse.azimuth == pytest.approx(10.0) and r.coarse.distance > 0
