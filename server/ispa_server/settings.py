@@ -34,9 +34,9 @@ class ServerSettings(BaseSettings):
 
     host: str = "[::]"
     """Address the gRPC server binds to."""
-    port: int = Field(50051, ge=0, le=65535)
+    port: int = Field(default=50051, ge=0, le=65535)
     """gRPC port; 0 picks a free port (reported by the server after start)."""
-    metrics_port: int | None = Field(9464, ge=0, le=65535)
+    metrics_port: int | None = Field(default=9464, ge=0, le=65535)
     """Port of the Prometheus ``/metrics`` HTTP endpoint; 0 picks a free port; unset disables it."""
     metrics_host: str = "0.0.0.0"
     """Address the metrics endpoint binds to."""
@@ -47,32 +47,32 @@ class ServerSettings(BaseSettings):
     """Template store (``registry.json`` plus one folder per template)."""
     verify_models: bool = True
     """Check every ONNX file's sha256 against the manifest at start-up."""
-    inference_threads: int | None = Field(None, ge=1)
+    inference_threads: int | None = Field(default=None, ge=1)
     """onnxruntime intra-op threads per network (onnxruntime's default when unset)."""
 
-    max_sessions: int = Field(32, ge=1)
+    max_sessions: int = Field(default=32, ge=1)
     """Most sessions (each owning a warmed renderer) held at once; least recently used idle
     sessions are evicted past it, and RESOURCE_EXHAUSTED is returned when none is idle."""
-    session_ttl_s: float = Field(600.0, gt=0)
+    session_ttl_s: float = Field(default=600.0, gt=0)
     """A session unused for this many seconds is closed (a later call rebuilds it from its id)."""
-    max_workers: int = Field(16, ge=1)
+    max_workers: int = Field(default=16, ge=1)
     """Threads serving RPCs (at most this many calls run at once)."""
 
     batching: bool = True
     """Batch concurrent network calls from different sessions into one onnxruntime run."""
-    max_batch: int = Field(16, ge=1)
+    max_batch: int = Field(default=16, ge=1)
     """Largest batch (rows on axis 0) the batcher sends to one network run."""
-    max_delay_ms: float = Field(2.0, ge=0)
+    max_delay_ms: float = Field(default=2.0, ge=0)
     """How long the batcher waits for more calls after the first one of a batch, milliseconds."""
 
-    max_message_bytes: int = Field(64 * 1024 * 1024, ge=1024)
+    max_message_bytes: int = Field(default=64 * 1024 * 1024, ge=1024)
     """Largest gRPC message received or sent, bytes."""
-    max_image_pixels: int = Field(4096 * 4096, ge=1)
+    max_image_pixels: int = Field(default=4096 * 4096, ge=1)
     """Largest image accepted (width·height, pixels), checked before decoding."""
 
-    grace_period_s: float = Field(10.0, ge=0)
+    grace_period_s: float = Field(default=10.0, ge=0)
     """On SIGTERM, how long in-flight calls may run before they are cancelled, seconds."""
-    drain_delay_s: float = Field(0.0, ge=0)
+    drain_delay_s: float = Field(default=0.0, ge=0)
     """On SIGTERM, how long to keep answering (health NOT_SERVING, new calls UNAVAILABLE) before
     the listener stops, so load balancers notice; seconds."""
 
@@ -86,13 +86,15 @@ class ServerSettings(BaseSettings):
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
     """Level of the JSON-lines log written to stderr."""
 
-    default_image_size: int = Field(192, ge=IMAGE_SIZE_RANGE[0], le=IMAGE_SIZE_RANGE[1])
+    default_image_size: int = Field(default=192, ge=IMAGE_SIZE_RANGE[0], le=IMAGE_SIZE_RANGE[1])
     """Template render size of sessions that do not choose one, pixels."""
-    default_max_iterations: int = Field(5, ge=MAX_ITERATIONS_RANGE[0], le=MAX_ITERATIONS_RANGE[1])
+    default_max_iterations: int = Field(
+        default=5, ge=MAX_ITERATIONS_RANGE[0], le=MAX_ITERATIONS_RANGE[1]
+    )
     """Refinement iterations of sessions that do not choose a number."""
-    default_tau_deg: float = Field(1.0, ge=0)
+    default_tau_deg: float = Field(default=1.0, ge=0)
     """Convergence tolerance on every axis for sessions that do not choose one, degrees."""
-    default_coarse_hypotheses: int = Field(1, ge=1, le=16)
+    default_coarse_hypotheses: int = Field(default=1, ge=1, le=16)
     """Coarse hypotheses refined by sessions that do not choose a number."""
 
     @model_validator(mode="after")

@@ -28,6 +28,7 @@ import pytest
 
 from ispa.pose.v1 import pose_pb2_grpc
 from ispa_server.app import IspaServer
+from ispa_server.sessions import SessionStore
 from ispa_server.settings import ServerSettings
 
 REPO = Path(__file__).resolve().parents[2]
@@ -72,6 +73,12 @@ class RunningServer:
     def metrics_url(self) -> str:
         """URL of the Prometheus endpoint."""
         return f"http://127.0.0.1:{self.app.metrics_port}/metrics"
+
+    @property
+    def store(self) -> SessionStore:
+        """The loaded server's session store."""
+        assert self.app.core is not None, "server is not loaded"
+        return self.app.core.store
 
     def scrape(self) -> str:
         """The metrics endpoint's text."""
@@ -181,7 +188,7 @@ def render_heldout(
 
     root, entries = _heldout_index()
     entry = [e for e in entries if e["category"] == category][index]
-    scene = to_scene(trimesh.load(str(root / entry["path"])))
+    scene = to_scene(trimesh.load(str(root / entry["path"])))  # type: ignore[arg-type]
     rng = np.random.default_rng(seed)
     with TemplateRenderer(scene, 256) as renderer:
         photo = synthesize(

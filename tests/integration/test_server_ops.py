@@ -88,7 +88,7 @@ def test_health_not_serving_then_serving_then_not_serving_while_draining() -> No
             stopper.join(15)
             assert not stopper.is_alive()
     assert first.step.index == 0 and rest[-1].result.iterations == 6
-    assert len(s.app.core.store) == 0  # renderers closed after the drain
+    assert len(s.store) == 0  # renderers closed after the drain
 
 
 def test_cancelled_stream_stops_the_server_loop(

@@ -10,6 +10,7 @@ from __future__ import annotations
 import io
 import time
 from collections.abc import Iterator
+from typing import Any
 
 import grpc
 import numpy as np
@@ -56,7 +57,7 @@ def test_expired_session_is_rebuilt_transparently(ttl_server: RunningServer) -> 
     with PoseClient(s.target, timeout=60) as client:
         session = client.session("chair", max_iterations=1)
         first = session.align(IMAGE)
-        store = s.app.core.store
+        store = s.store
         assert session.session_id in store
         ttl_before = s.sample("ispa_session_evictions_total", reason="ttl")
         rebuilds_before = s.sample("ispa_session_rebuilds_total")
@@ -102,9 +103,9 @@ def test_metrics_scrape_has_every_series(ttl_server: RunningServer) -> None:
     with PoseClient(s.target, timeout=60) as client:
         session = client.session("chair", max_iterations=2, tau=0.0)
         session.align(IMAGE)
-        assert wait_for(lambda: session.session_id not in s.app.core.store)
+        assert wait_for(lambda: session.session_id not in s.store)
         session.align(IMAGE)  # rebuilt
-        samples = {}
+        samples: dict[str, list[Any]] = {}
         for family in text_string_to_metric_families(s.scrape()):
             for sample in family.samples:
                 samples.setdefault(sample.name, []).append(sample)

@@ -6,6 +6,7 @@ import io
 import struct
 import zlib
 from collections.abc import Callable
+from typing import Any
 
 import grpc
 import numpy as np
@@ -48,10 +49,10 @@ def session_id(stub: pose_pb2_grpc.PoseServiceStub) -> str:
     return stub.CreateSession(req, timeout=30).session_id
 
 
-def align(sid: str, **fields) -> Callable[[pose_pb2_grpc.PoseServiceStub], object]:
+def align(sid: str, **fields: Any) -> Callable[[pose_pb2_grpc.PoseServiceStub], Any]:
     fields.setdefault("image", GOOD_IMAGE)
 
-    def call(stub: pose_pb2_grpc.PoseServiceStub) -> object:
+    def call(stub: pose_pb2_grpc.PoseServiceStub) -> Any:
         return stub.Align(
             pose_pb2.AlignRequest(session_id=sid, **fields),
             metadata=((SESSION_HEADER, sid),),

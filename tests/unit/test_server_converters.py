@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import pytest
 
@@ -135,7 +136,7 @@ def test_settings_env_prefix_and_overrides(monkeypatch: pytest.MonkeyPatch) -> N
     assert s.max_sessions == 7 and s.batching is False
     assert ServerSettings(max_sessions=3).max_sessions == 3  # the CLI passes flags this way
     with pytest.raises(ValueError):
-        ServerSettings(tls_cert="cert.pem")
+        ServerSettings(tls_cert=Path("cert.pem"))
     with pytest.raises(ValueError):
         ServerSettings(default_image_size=50)
 

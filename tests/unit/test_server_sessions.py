@@ -5,6 +5,7 @@ from __future__ import annotations
 import base64
 import json
 import threading
+from typing import Any
 
 import pytest
 
@@ -49,7 +50,10 @@ def test_ids_are_url_and_header_safe() -> None:
     assert all(c.isalnum() or c in "._-" for c in sid)
 
 
-GOOD_DOC = {"o": {"h": 1, "i": 5, "s": 192, "t": [1.0, 0.5, 0.0]}, "t": "chair-chair"}
+GOOD_DOC: dict[str, Any] = {
+    "o": {"h": 1, "i": 5, "s": 192, "t": [1.0, 0.5, 0.0]},
+    "t": "chair-chair",
+}
 NONCE = "A" * 22
 
 
