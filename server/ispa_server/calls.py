@@ -155,7 +155,12 @@ def _reset(token: contextvars.Token[str]) -> None:
 
 
 def _log_call(method: str, code: grpc.StatusCode, seconds: float) -> None:
-    level = logging.WARNING if code is grpc.StatusCode.INTERNAL else logging.INFO
+    if code is grpc.StatusCode.INTERNAL:
+        level = logging.WARNING
+    elif method.startswith(f"/{HEALTH_SERVICE}/"):
+        level = logging.DEBUG  # probes every few seconds would drown the log
+    else:
+        level = logging.INFO
     log.log(
         level,
         "call finished",

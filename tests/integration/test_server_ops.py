@@ -155,14 +155,15 @@ def test_grpcurl_align_from_the_shell(server: RunningServer) -> None:
             "-plaintext",
             server.target,
             f"{SERVICE}/CreateSession",
-            data={"category": "chair", "options": {"maxIterations": 2}},
+            data={"category": "chair", "options": {"max_iterations": 2}},
         )
     )
     sid = created["session_id"]  # grpcurl prints the proto field names
     request = {
-        "sessionId": sid,
+        "session_id": sid,
         "image": {"encoded": base64.b64encode(IMAGE.encoded).decode()},
         "box": {"x0": 10, "y0": 5, "x1": 120, "y1": 90},
+        "max_iterations": 2,
     }
     resp = json.loads(
         grpcurl(

@@ -146,6 +146,12 @@ def test_every_setting_has_a_docstring() -> None:
         assert field.description, f"setting {name} has no docstring"
 
 
+def test_every_setting_is_in_the_docs() -> None:
+    docs = (Path(__file__).resolve().parents[2] / "docs" / "server.md").read_text()
+    for name in ServerSettings.model_fields:
+        assert f"`ISPA_{name.upper()}`" in docs, name
+
+
 def test_cli_flags_only_override_what_is_given() -> None:
     assert parse_args([]) == {}
     args = parse_args(["--port", "0", "--no-batching", "--max-delay-ms", "1.5", "--no-metrics"])
