@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 
@@ -199,12 +200,20 @@ def test_transfer_parts_is_unimplemented(stub: pose_pb2_grpc.PoseServiceStub) ->
 def test_sixteen_concurrent_clients_on_sixteen_sessions(
     server: RunningServer, heldout_chair: HeldOutPhoto
 ) -> None:
-    batches_before = server.sample("ispa_inference_batch_size_count", network="pose")
-    rows_before = server.sample("ispa_inference_batch_size_sum", network="pose")
+    nets = ("correspondence", "coarse", "disparity", "pose")
+
+    def counts() -> tuple[float, float]:
+        runs = sum(server.sample("ispa_inference_batch_size_count", network=n) for n in nets)
+        rows = sum(server.sample("ispa_inference_batch_size_sum", network=n) for n in nets)
+        return runs, rows
+
+    runs_before, rows_before = counts()
+    barrier = threading.Barrier(16)
 
     def one(i: int) -> tuple[int, float]:
         with PoseClient(server.target, timeout=120) as client:
             with client.session("chair", max_iterations=2, tau=0.0) as s:
+                barrier.wait(60)  # every session exists; now align all at once
                 t0 = time.perf_counter()
                 r = s.align(heldout_chair.rgb, box=heldout_chair.box)
                 return r.iterations, time.perf_counter() - t0
@@ -214,14 +223,14 @@ def test_sixteen_concurrent_clients_on_sixteen_sessions(
         results = list(pool.map(one, range(16)))
     wall = time.perf_counter() - t0
     assert [n for n, _ in results] == [2] * 16
-    runs = server.sample("ispa_inference_batch_size_count", network="pose") - batches_before
-    rows = server.sample("ispa_inference_batch_size_sum", network="pose") - rows_before
+    runs_after, rows_after = counts()
+    runs, rows = runs_after - runs_before, rows_after - rows_before
     print(
         f"16 clients x 2 iterations: wall {wall:.2f} s, per-call "
-        f"{np.median([t for _, t in results]):.2f} s median; pose runs {runs:.0f} "
+        f"{np.median([t for _, t in results]):.2f} s median; {runs:.0f} network runs "
         f"for {rows:.0f} rows (mean batch {rows / max(runs, 1):.2f})"
     )
-    assert rows == 32
+    assert rows == 16 * (1 + 1 + 2 * 3)  # F_a, CNN_G, then 3 networks per iteration
     assert runs < rows  # the batcher merged calls from different sessions
 
 
