@@ -44,6 +44,8 @@ GRID_ELEVATIONS = tuple(float(e) for e in range(-10, 70, 5))  # 16 values
 PHOTO_RENDER_SIZE = 256
 PHOTO_DISTANCE = 3.0
 TEMPLATE_RENDER_SIZE = 192
+PHOTOS_PER_CATEGORY = {"chair": 6000, "sofa": 6000, "diningtable": 6000, "bed": 3000}
+"""Synthetic photos per category; beds have 10 training instances and the heaviest meshes."""
 
 
 def default_backgrounds() -> list[Path]:
@@ -230,7 +232,7 @@ def main(argv: list[str] | None = None) -> None:
     """``python -m ispa_export.dataset --category chair --photos 6000``."""
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--category", action="append", required=True)
-    ap.add_argument("--photos", type=int, default=6000)
+    ap.add_argument("--photos", type=int, default=None, help="default: PHOTOS_PER_CATEGORY")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--index", type=Path, default=Path("data/sweethome3d/index.json"))
     ap.add_argument("--templates", type=Path, default=Path("templates"))
@@ -247,7 +249,9 @@ def main(argv: list[str] | None = None) -> None:
             log.info("cached: %s", c)
             continue
         cfg = CacheConfig(
-            category=c, photos=args.photos, seed=args.seed * 1000 + zlib.crc32(c.encode()) % 1000
+            category=c,
+            photos=args.photos or PHOTOS_PER_CATEGORY.get(c, 6000),
+            seed=args.seed * 1000 + zlib.crc32(c.encode()) % 1000,
         )
         p = build_category(cfg, args.index, reg, args.cache, args.grid_only)
         log.info("wrote %s", p)

@@ -35,6 +35,9 @@ if TYPE_CHECKING:
 YFOV_DEG = 30.0
 """Vertical field of view: a unit-diagonal object at distance 2.2 fills ~85% of the frame."""
 
+TEMPLATE_BACKGROUND = (128, 128, 128)
+"""Default background: mid-grey, so dark and light parts of a template both stand out."""
+
 _PLATFORM_LOCK = threading.Lock()
 _PLATFORM: str | None = None
 _PROBE = (
@@ -210,7 +213,7 @@ class TemplateRenderer:
         size: int = 160,
         *,
         light: LightConfig | None = None,
-        background: tuple[int, int, int] = (0, 0, 0),
+        background: tuple[int, int, int] = TEMPLATE_BACKGROUND,
         warmup: bool = True,
     ) -> None:
         select_platform()
