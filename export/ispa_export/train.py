@@ -61,7 +61,7 @@ class TrainConfig:
     categories: tuple[str, ...] = CATEGORIES
     cache: str = "data/cache/features"
     out: str = "runs/train"
-    steps: int = 12000
+    steps: int = 8000
     batch: int = 96
     lr: float = 1e-3
     weight_decay: float = 1e-4
