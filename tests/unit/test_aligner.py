@@ -1,0 +1,370 @@
+"""The refinement loop with a fake renderer and a fake network runner.
+
+The fake pose head is a perfect oracle: it knows the true viewpoint of the photo and
+the viewpoint the fake renderer last rendered, and puts its logits on the μ-law bin of
+the true correction.  The loop must then walk to the truth and stop below τ.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import pytest
+
+from ispa_server.aligner import (
+    COARSE_AZIMUTH_BINS,
+    RENDER_ELEVATION_RANGE,
+    Aligner,
+    AlignmentCancelled,
+    AlignOptions,
+    AlignStep,
+    InvalidInput,
+)
+from ispa_server.geometry import (
+    AZIMUTH_BINS,
+    DEFAULT_DISTANCE,
+    ELEVATION_BINS,
+    TILT_BINS,
+    Viewpoint,
+    wrap_angle,
+)
+from ispa_server.preprocess import Box, mask_box
+from ispa_server.rendering import RenderResult
+
+RENDER = 64
+
+
+def disc(h: int, w: int, cx: float, cy: float, r: float) -> np.ndarray:
+    y, x = np.mgrid[0:h, 0:w]
+    return (((x + 0.5 - cx) ** 2 + (y + 0.5 - cy) ** 2) <= r * r).astype(np.float32)
+
+
+@dataclass
+class FakeRenderer:
+    """Renders a flat disc whatever the viewpoint, and remembers the viewpoints."""
+
+    size: int = RENDER
+    rendered: list[Viewpoint] = field(default_factory=list)
+
+    def render(self, vp: Viewpoint, *, parts: bool = False) -> RenderResult:
+        self.rendered.append(vp)
+        alpha = disc(self.size, self.size, 32, 30, 14)
+        rgb = np.where(alpha[..., None] > 0, 200, 128).astype(np.uint8).repeat(3, axis=2)
+        return RenderResult(rgb=rgb, alpha=alpha, depth=alpha * 2.0)
+
+
+def logits(n: int, index: int, height: float = 50.0) -> np.ndarray:
+    x = np.zeros((1, n), np.float32)
+    x[0, index] = height
+    return x
+
+
+@dataclass
+class OracleRunner:
+    """Fake networks; the pose head answers the true correction from the last render."""
+
+    renderer: FakeRenderer
+    truth: Viewpoint
+    coarse_order: tuple[int, ...] = (5,)
+    confusion: Callable[[float], float] | None = None
+    calls: list[str] = field(default_factory=list)
+
+    def run(self, name: str, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        self.calls.append(name)
+        for v in feeds.values():
+            assert v.dtype == np.float32 and v.shape[0] == 1
+        if name == "correspondence":
+            assert feeds["image"].shape == (1, 3, 160, 160)
+            return {
+                "descriptors": np.zeros((1, 64, 10, 10), np.float32),
+                "features": np.zeros((1, 112, 10, 10), np.float32),
+            }
+        if name == "coarse":
+            az = np.zeros((1, COARSE_AZIMUTH_BINS), np.float32)
+            for rank, i in enumerate(self.coarse_order):
+                az[0, i] = 10.0 - rank
+            return {"azimuth": az, "elevation": logits(7, 2)}
+        if name == "disparity":
+            assert feeds["disparity"].shape == (1, 2, 40, 40)
+            return {"disparity_features": np.zeros((1, 32, 10, 10), np.float32)}
+        assert name == "pose"
+        assert feeds["desc_a"].shape == feeds["desc_b"].shape == (1, 64, 10, 10)
+        assert feeds["alpha_b"].shape == (1, 1, 10, 10)
+        at = self.renderer.rendered[-1]
+        d_az = float(wrap_angle(self.truth.azimuth - at.azimuth))
+        d_el = self.truth.elevation - at.elevation
+        height = 50.0 if self.confusion is None else self.confusion(d_az)
+        return {
+            "d_azimuth": logits(AZIMUTH_BINS.n, int(AZIMUTH_BINS.encode(d_az)), height),
+            "d_elevation": logits(ELEVATION_BINS.n, int(ELEVATION_BINS.encode(d_el))),
+            "d_tilt": logits(TILT_BINS.n, int(TILT_BINS.encode(self.truth.tilt))),
+            "azimuth": np.zeros((1, 36), np.float32),
+        }
+
+
+PHOTO = np.full((90, 120, 3), 90, np.uint8)
+TRUTH = Viewpoint(37.0, 12.0, 4.0)
+
+
+def setup(truth: Viewpoint = TRUTH, **kw: object) -> tuple[Aligner, FakeRenderer, OracleRunner]:
+    r = FakeRenderer()
+    runner = OracleRunner(r, truth, **kw)  # type: ignore[arg-type]
+    return Aligner(runner), r, runner
+
+
+def az_gap(a: Viewpoint, b: Viewpoint) -> float:
+    return abs(float(wrap_angle(a.azimuth - b.azimuth)))
+
+
+# -- the loop ---------------------------------------------------------------------------
+
+
+def test_loop_converges_to_the_truth_and_stops_below_tau() -> None:
+    aligner, r, _ = setup()
+    res = aligner.align(r, PHOTO, options=AlignOptions(max_iterations=10))  # type: ignore[arg-type]
+    assert res.converged
+    assert 2 <= res.iterations < 10
+    assert len(res.trajectory) == res.iterations == len(r.rendered)
+    assert az_gap(res.viewpoint, TRUTH) < 1.0
+    assert abs(res.viewpoint.elevation - TRUTH.elevation) < 1.2
+    assert abs(res.viewpoint.tilt - TRUTH.tilt) < 2.5  # one tilt bin around 4°
+    last = res.trajectory[-1].delta
+    assert all(abs(d) < 1.0 for d in last)
+    assert all(abs(d) >= 1.0 for d in res.trajectory[0].delta[:2])
+    # Renders are untilted, at the template distance.
+    assert all(v.tilt == 0.0 and v.distance == DEFAULT_DISTANCE for v in r.rendered)
+    assert res.score > 0.99 and res.hypothesis == 0
+    t = res.timings
+    assert min(t.features_ms, t.coarse_ms, t.render_ms, t.inference_ms) >= 0
+    assert t.total_ms >= t.render_ms + t.inference_ms
+
+
+def test_tau_zero_runs_exactly_max_iterations() -> None:
+    aligner, r, _ = setup()
+    res = aligner.align(r, PHOTO, options=AlignOptions(tau=(0.0, 0.0, 0.0), max_iterations=7))  # type: ignore[arg-type]
+    assert not res.converged
+    assert res.iterations == len(res.trajectory) == len(r.rendered) == 7
+    assert [s.index for s in res.trajectory] == list(range(7))
+
+
+def test_on_step_sees_every_step_in_order_and_steps_chain() -> None:
+    aligner, r, _ = setup()
+    seen: list[AlignStep] = []
+    start = Viewpoint(-20.0, 30.0, 0.0)
+    res = aligner.align(
+        r,  # type: ignore[arg-type]
+        PHOTO,
+        options=AlignOptions(tau=(0.0, 0.0, 0.0), max_iterations=4, start=start),
+        on_step=seen.append,
+    )
+    assert tuple(seen) == res.trajectory
+    assert [s.index for s in seen] == [0, 1, 2, 3]
+    assert seen[0].rendered_at == start
+    for a, b in zip(seen, seen[1:], strict=False):
+        assert b.rendered_at == a.updated
+        assert a.updated.azimuth == pytest.approx(
+            float(wrap_angle(a.rendered_at.azimuth + a.delta[0]))
+        )
+        assert a.updated.elevation == pytest.approx(a.rendered_at.elevation + a.delta[1])
+    assert res.viewpoint == seen[-1].updated
+
+
+def test_cancelled_stops_before_the_next_iteration() -> None:
+    aligner, r, _ = setup()
+    polls: list[int] = []
+    seen: list[AlignStep] = []
+
+    def cancelled() -> bool:
+        polls.append(len(seen))
+        return len(polls) == 3
+
+    with pytest.raises(AlignmentCancelled):
+        aligner.align(
+            r,  # type: ignore[arg-type]
+            PHOTO,
+            options=AlignOptions(tau=(0.0, 0.0, 0.0), max_iterations=10),
+            on_step=seen.append,
+            cancelled=cancelled,
+        )
+    assert polls == [0, 1, 2]  # polled before each iteration
+    assert len(seen) == len(r.rendered) == 2
+
+
+def test_start_skips_the_coarse_classifier() -> None:
+    aligner, r, runner = setup()
+    start = Viewpoint(200.0, 25.0, 3.0)
+    res = aligner.align(r, PHOTO, options=AlignOptions(start=start, hypotheses=3))  # type: ignore[arg-type]
+    assert "coarse" not in runner.calls
+    assert res.coarse == start.wrapped()
+    assert res.trajectory[0].rendered_at == start.wrapped()
+    assert res.timings.coarse_ms == 0.0
+    assert len(res.alternatives) == 1
+
+
+def test_coarse_gives_the_top_k_bin_centres_by_probability() -> None:
+    aligner, r, _ = setup(coarse_order=(3, 12, 0))
+    pf = aligner.photo_features(PHOTO)
+    top = aligner.coarse(pf, 3)
+    assert [v.azimuth for v, _ in top] == pytest.approx([-101.25, 101.25, -168.75])
+    probs = [p for _, p in top]
+    assert probs == sorted(probs, reverse=True) and 0 < sum(probs) <= 1
+    assert all(v.elevation == pytest.approx(15.0, abs=1e-3) and v.tilt == 0 for v, _ in top)
+
+
+def test_hypotheses_keep_the_most_confident_and_report_every_one() -> None:
+    # Coarse ranks bin 7 (−11.25°) first; the truth is 1° from bin 3's centre.
+    truth = Viewpoint(-100.25, 15.0, 0.0)
+    aligner, r, _ = setup(truth, coarse_order=(7, 3, 12))
+    opts = AlignOptions(tau=(0.0, 0.0, 0.0), max_iterations=1, hypotheses=3)
+    res = aligner.align(r, PHOTO, options=opts)  # type: ignore[arg-type]
+    assert len(res.alternatives) == 3
+    assert res.hypothesis == 1
+    assert res.coarse.azimuth == pytest.approx(-101.25)
+    assert res.viewpoint == res.alternatives[1][0]
+    assert res.score == res.alternatives[1][1] == max(s for _, s in res.alternatives)
+    assert res.alternatives[0][1] < 0.01 and res.score > 0.99
+    assert {s.hypothesis for s in res.trajectory} == {1}
+    assert len(r.rendered) == 3  # one iteration per hypothesis
+
+
+def test_the_winner_is_the_best_score_whatever_the_dynamics() -> None:
+    # A head that is less sure the farther the render is from the photo.
+    aligner, r, _ = setup(
+        Viewpoint(150.0, 20.0, 0.0),
+        coarse_order=(0, 4, 8, 15),
+        confusion=lambda d: 12.0 - abs(d) / 15.0,
+    )
+    opts = AlignOptions(tau=(0.0, 0.0, 0.0), max_iterations=2, hypotheses=4)
+    res = aligner.align(r, PHOTO, options=opts)  # type: ignore[arg-type]
+    scores = [s for _, s in res.alternatives]
+    assert len(scores) == 4
+    assert res.hypothesis == int(np.argmax(scores))
+    assert res.score == max(scores)
+    assert res.viewpoint == res.alternatives[res.hypothesis][0]
+
+
+def test_renders_are_clipped_to_the_trained_elevations() -> None:
+    aligner, r, _ = setup(Viewpoint(0.0, 30.0, 0.0))
+    opts = AlignOptions(tau=(0.0, 0.0, 0.0), max_iterations=1, start=Viewpoint(0.0, 80.0, 0.0))
+    aligner.align(r, PHOTO, options=opts)  # type: ignore[arg-type]
+    assert r.rendered[0].elevation == RENDER_ELEVATION_RANGE[1]
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="bug: aligner.py align_features adds Δφ (predicted against the render, whose "
+    "elevation step() clipped to 65°) to the unclipped estimate",
+)
+def test_elevation_correction_is_relative_to_the_rendered_elevation() -> None:
+    # The estimate starts at 80°, rendered at 65°; the photo is one elevation-bin
+    # centre (−30.05°) below the render, at 34.95°.  A perfect head answers exactly
+    # that Δφ, so one iteration must land on the photo (it lands at 80 − 30.05).
+    below = float(ELEVATION_BINS.centers_deg()[1])
+    truth = Viewpoint(0.0, RENDER_ELEVATION_RANGE[1] + below, 0.0)
+    aligner, r, _ = setup(truth)
+    opts = AlignOptions(tau=(0.0, 0.0, 0.0), max_iterations=1, start=Viewpoint(0.0, 80.0, 0.0))
+    res = aligner.align(r, PHOTO, options=opts)  # type: ignore[arg-type]
+    assert res.trajectory[0].delta[1] == pytest.approx(below, abs=1e-3)
+    assert res.viewpoint.elevation == pytest.approx(truth.elevation, abs=0.1)
+
+
+# -- options and inputs -----------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "opts",
+    [
+        AlignOptions(tau=(math.nan, 1.0, 1.0)),
+        AlignOptions(tau=(1.0, -0.1, 1.0)),
+        AlignOptions(tau=(1.0, 1.0, math.inf)),
+        AlignOptions(tau=(1.0, 1.0)),  # type: ignore[arg-type]
+        AlignOptions(max_iterations=0),
+        AlignOptions(max_iterations=51),
+        AlignOptions(hypotheses=0),
+        AlignOptions(hypotheses=COARSE_AZIMUTH_BINS + 1),
+        AlignOptions(start=Viewpoint(math.nan, 0.0, 0.0)),
+    ],
+)
+def test_validate_rejects_out_of_range_options(opts: AlignOptions) -> None:
+    with pytest.raises(InvalidInput):
+        opts.validate()
+    aligner, r, _ = setup()
+    with pytest.raises(InvalidInput):
+        aligner.align(r, PHOTO, options=opts)  # type: ignore[arg-type]
+    assert r.rendered == []
+
+
+@pytest.mark.parametrize(
+    "opts",
+    [
+        AlignOptions(),
+        AlignOptions(tau=(0.0, 0.0, 0.0), max_iterations=1),
+        AlignOptions(max_iterations=50, hypotheses=COARSE_AZIMUTH_BINS),
+        AlignOptions(start=Viewpoint(540.0, 10.0, 0.0)),
+    ],
+)
+def test_validate_accepts_the_limits(opts: AlignOptions) -> None:
+    opts.validate()
+
+
+@pytest.mark.parametrize(
+    "image",
+    [
+        np.zeros((0, 0, 3), np.uint8),
+        np.zeros((0, 10, 3), np.uint8),
+        np.zeros((20, 20), np.uint8),
+        np.zeros((20, 20, 1), np.uint8),
+        np.zeros((20, 20, 4), np.uint8),
+        np.zeros((20, 20, 3), np.float32),
+    ],
+)
+def test_photo_features_rejects_images_that_are_not_rgb(image: np.ndarray) -> None:
+    aligner, _, runner = setup()
+    with pytest.raises(InvalidInput):
+        aligner.photo_features(image)
+    assert runner.calls == []
+
+
+@pytest.mark.parametrize(
+    "box",
+    [
+        Box(-1, 0, 50, 50),
+        Box(0, 0, 121, 50),
+        Box(0, 0, 50, 91),
+        Box(130, 0, 140, 10),
+        Box(50, 10, 40, 60),  # inverted
+        Box(10, 60, 40, 50),
+        Box(10, 10, 10, 50),  # empty
+        Box(math.nan, 0, 10, 10),
+        Box(0, 0, math.inf, 10),
+    ],
+)
+def test_photo_features_rejects_bad_boxes(box: Box) -> None:
+    aligner, _, runner = setup()
+    with pytest.raises(InvalidInput):
+        aligner.photo_features(PHOTO, box)
+    assert runner.calls == []
+
+
+def test_photo_features_accepts_the_whole_image_as_a_box() -> None:
+    aligner, _, _ = setup()
+    pf = aligner.photo_features(PHOTO, Box(0, 0, 120, 90))
+    assert pf.shape == (90, 120)
+    assert pf.descriptors.shape == (1, 64, 10, 10) and pf.features.shape == (1, 112, 10, 10)
+
+
+def test_silhouette_is_drawn_in_the_photos_frame() -> None:
+    aligner, r, _ = setup()
+    truth = disc(90, 120, 70, 45, 21)
+    photo = np.where(truth[..., None] > 0, 200, 90).astype(np.uint8).repeat(3, axis=2)
+    pf = aligner.photo_features(photo, mask_box(truth))
+    sil = aligner.silhouette(r, TRUTH, pf)  # type: ignore[arg-type]
+    assert sil.shape == (90, 120) and sil.dtype == np.uint8
+    assert set(np.unique(sil)) <= {0, 255}
+    on, want = sil > 0, truth > 0
+    iou = (on & want).sum() / (on | want).sum()
+    assert iou > 0.9
+    assert r.rendered[-1].distance == DEFAULT_DISTANCE

@@ -1,0 +1,473 @@
+"""Training on a tiny synthetic feature cache: pairs, labels, schedule, checkpoints, resume.
+
+The cache has the exact layout :func:`ispa_export.dataset.build_category` writes (the
+grid has all 2,304 views since pairs index it by its layout), with small random
+float16 features.  Codes planted in the features tell which photo, which grid view
+and which category a sampled pair came from.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+pytest.importorskip("torch")
+import torch  # noqa: E402
+
+from ispa_export import dataset as D  # noqa: E402
+from ispa_export import networks as N  # noqa: E402
+from ispa_export import train as T  # noqa: E402
+from ispa_server.geometry import (  # noqa: E402
+    AZIMUTH_BINS,
+    ELEVATION_BINS,
+    TILT_BINS,
+    Viewpoint,
+    wrap_angle,
+)
+
+PHOTOS = 40
+INSTANCES = 4
+N_AZ, N_EL = len(T.GRID_AZ), len(T.GRID_EL)
+CATS = ("chair", "sofa")
+
+
+def random_features(rng: np.random.Generator, n: int) -> np.ndarray:
+    """(n, 112, 10, 10) float16, non-negative like the trunk's; 64 distinct maps, repeated."""
+    block = np.abs(rng.standard_normal((64, 112, 10, 10), np.float32)).astype(np.float16)
+    return np.resize(block, (n, 112, 10, 10))
+
+
+def write_cache(root: Path, category: int, name: str) -> None:
+    """One category's npz with every key build_photos + build_grid write."""
+    rng = np.random.default_rng(category)
+    g = D.grid_viewpoints()
+    views = len(g)
+    photo_feats = random_features(rng, PHOTOS)
+    photo_feats[:, 0, 0, 0] = np.arange(PHOTOS)  # which photo
+    photo_feats[:, 1, 0, 0] = category
+    grid_feats = random_features(rng, views)
+    grid_feats[:, 0, 0, 0] = np.tile(np.arange(N_AZ), N_EL)  # azimuth index of the view
+    grid_feats[:, 1, 0, 0] = np.repeat(np.arange(N_EL), N_AZ)  # elevation index
+    grid_feats[:, 2, 0, 0] = category
+    vps = np.stack([D.synthesize_vp(rng).angles() for _ in range(PHOTOS)]).astype(np.float32)
+    arrays: dict[str, Any] = {
+        "photo_feats": photo_feats,
+        "photo_vp": vps,
+        "photo_nocs": (rng.random((PHOTOS, 3, 10, 10)) - 0.5).astype(np.float16),
+        "photo_mask": (rng.random((PHOTOS, 1, 10, 10)) > 0.4).astype(np.float16),
+        "photo_instance": np.repeat(np.arange(INSTANCES), PHOTOS // INSTANCES),
+        "instances": np.asarray([f"{name}/i{k}" for k in range(INSTANCES)]),
+        "seed": np.asarray(category),
+        "grid_feats": grid_feats,
+        "grid_vp": np.stack([v.angles() for v in g]).astype(np.float32),
+        "grid_alpha": (rng.random((views, 1, 10, 10)) > 0.3).astype(np.float16),
+        "grid_disp": np.resize(
+            (0.02 * rng.standard_normal((64, 2, 40, 40))).astype(np.float16), (views, 2, 40, 40)
+        ),
+        "grid_nocs": (rng.random((views, 3, 10, 10)) - 0.5).astype(np.float16),
+        "grid_mask": (rng.random((views, 1, 10, 10)) > 0.4).astype(np.float16),
+        "template_id": np.asarray(f"{name}-template"),
+    }
+    np.savez(root / f"{name}.npz", **arrays)
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("cache")
+    for i, c in enumerate(CATS):
+        write_cache(root, i, c)
+    return root
+
+
+@pytest.fixture(scope="module")
+def source(cache: Path) -> T.PairSource:
+    return T.PairSource(T.TrainConfig(categories=CATS, cache=str(cache)))
+
+
+def config(cache: Path, out: Path, **kw: object) -> T.TrainConfig:
+    base: dict[str, object] = {
+        "categories": ("chair",),
+        "cache": str(cache),
+        "out": str(out),
+        "batch": 4,
+        "warmup": 100,  # the lr of the first steps does not depend on the total
+        "val_every": 1000,
+        "threads": 1,
+    }
+    base.update(kw)
+    return T.TrainConfig(**base)  # type: ignore[arg-type]
+
+
+# -- the grid ---------------------------------------------------------------------------
+
+
+def test_grid_viewpoints_match_the_layout_training_assumes() -> None:
+    g = D.grid_viewpoints()
+    assert len(g) == 2304 == N_AZ * N_EL
+    ang = np.stack([v.angles() for v in g])
+    assert np.all((ang[:, 0] > -180) & (ang[:, 0] <= 180))
+    assert np.all(ang[:, 2] == 0)
+    assert len({(round(a, 6), round(e, 6)) for a, e, _ in ang}) == len(g)
+    # train.PairSource indexes the grid as elevation-major, azimuth-minor.
+    for ie in (0, 7, N_EL - 1):
+        for ia in (0, 71, N_AZ - 1):
+            assert ang[ie * N_AZ + ia, 0] == pytest.approx(T.GRID_AZ[ia])
+            assert ang[ie * N_AZ + ia, 1] == pytest.approx(T.GRID_EL[ie])
+    assert np.allclose(np.diff(np.sort(np.unique(ang[:, 0]))), D.GRID_AZ_STEP)
+    assert tuple(np.unique(ang[:, 1])) == D.GRID_ELEVATIONS
+
+
+# -- pairs ------------------------------------------------------------------------------
+
+
+def decode(b: dict[str, torch.Tensor]) -> tuple[np.ndarray, ...]:
+    photo = b["fa"][:, 0, 0, 0].round().long().numpy()
+    cat_a = b["fa"][:, 1, 0, 0].round().long().numpy()
+    ia = b["fb"][:, 0, 0, 0].round().long().numpy()
+    ie = b["fb"][:, 1, 0, 0].round().long().numpy()
+    cat_b = b["fb"][:, 2, 0, 0].round().long().numpy()
+    return photo, cat_a, ia, ie, cat_b
+
+
+def test_pairs_carry_consistent_labels(source: T.PairSource) -> None:
+    b = source.sample(np.random.default_rng(1), 64)
+    photo, cat_a, ia, ie, cat_b = decode(b)
+    assert set(cat_a) == {0, 1}  # both categories drawn
+    assert np.array_equal(cat_a, cat_b)  # a pair never mixes categories
+    for k in range(64):
+        cat = source.cats[cat_a[k]]
+        va = cat["photo_vp"][photo[k]]
+        vb = cat["grid_vp"][ie[k] * N_AZ + ia[k]]
+        assert np.allclose(b["va"][k].numpy(), va, atol=1e-4)
+        d = b["delta"][k].numpy()
+        assert d[0] == pytest.approx(wrap_angle(va[0] - vb[0]), abs=1e-3)
+        assert d[1] == pytest.approx(va[1] - vb[1], abs=1e-3)
+        assert d[2] == pytest.approx(va[2], abs=1e-3)  # templates are untilted
+        # The other tensors come from the same photo and grid view.
+        g = ie[k] * N_AZ + ia[k]
+        assert torch.equal(b["alpha_b"][k], cat["grid_alpha"][g].float())
+        assert torch.equal(b["disp_b"][k], cat["grid_disp"][g].float())
+        assert torch.equal(b["nocs_a"][k], cat["photo_nocs"][photo[k]].float())
+        assert torch.equal(b["mask_b"][k], cat["grid_mask"][g].float())
+    assert (b["delta"][:, 0].abs() <= 180).all()
+    for v in b.values():
+        assert v.dtype == torch.float32 and len(v) == 64
+
+
+def test_the_grid_view_is_the_nearest_to_the_perturbed_viewpoint(cache: Path) -> None:
+    src = T.PairSource(T.TrainConfig(categories=("chair",), cache=str(cache)))
+    cat = src.cats[0]
+    b = src.sample(np.random.default_rng(7), 48)
+    # Replay the draws of sample() to recover the perturbation Δ it used.
+    rng = np.random.default_rng(7)
+    rng.integers(1, size=48)
+    a = cat["train_idx"][rng.integers(len(cat["train_idx"]), size=48)]
+    d_az = AZIMUTH_BINS.expand(rng.uniform(-1, 1, 48))
+    d_el = ELEVATION_BINS.expand(rng.uniform(-1, 1, 48))
+    photo, _, ia, ie, _ = decode(b)
+    assert np.array_equal(photo, a)
+    va = cat["photo_vp"][a]
+    want_az = va[:, 0] - d_az
+    want_el = np.clip(va[:, 1] - d_el, T.GRID_EL[0], T.GRID_EL[-1])
+    grid = cat["grid_vp"]
+    for k in range(48):
+        gap_az = np.abs(np.asarray(wrap_angle(grid[:, 0] - want_az[k])))
+        gap_el = np.abs(grid[:, 1] - want_el[k])
+        nearest = int(np.argmin(gap_az + 1000 * gap_el))  # nearest elevation row first
+        assert ie[k] * N_AZ + ia[k] == nearest
+        assert gap_az[nearest] <= 1.25 + 1e-6 and gap_el[nearest] <= 2.5 + 1e-6
+
+
+def test_validation_split_holds_only_the_last_instances(source: T.PairSource) -> None:
+    inst = np.repeat(np.arange(INSTANCES), PHOTOS // INSTANCES)
+    rng = np.random.default_rng(3)
+    val_photos = decode(source.sample(rng, 200, "val"))[0]
+    train_photos = decode(source.sample(rng, 200, "train"))[0]
+    assert set(inst[val_photos]) == {2, 3}
+    assert set(inst[train_photos]) == {0, 1}
+    for cat in source.cats:
+        assert set(inst[cat["val_idx"]]) == {2, 3}
+        assert len(cat["train_idx"]) + len(cat["val_idx"]) == PHOTOS
+
+
+def test_val_instances_setting_moves_the_split(cache: Path) -> None:
+    src = T.PairSource(T.TrainConfig(categories=("chair",), cache=str(cache), val_instances=1))
+    inst = np.repeat(np.arange(INSTANCES), PHOTOS // INSTANCES)
+    assert set(inst[src.cats[0]["val_idx"]]) == {3}
+    assert set(inst[src.cats[0]["train_idx"]]) == {0, 1, 2}
+    assert src.cats[0]["template_id"] == "chair-template"
+
+
+# -- labels -----------------------------------------------------------------------------
+
+
+def test_labels_are_distributions_peaking_at_the_true_class() -> None:
+    va = np.array(
+        [[0.0, 15.0, 0.0], [179.0, -10.0, -12.0], [-179.5, 59.9, 14.0], [95.0, 35.0, 3.0]]
+    )
+    delta = np.array(
+        [[0.0, 0.0, 0.0], [-170.0, 30.0, -12.0], [12.0, -41.0, 14.0], [-2.0, 4.0, 3.0]]
+    )
+    b = {
+        "va": torch.tensor(va, dtype=torch.float32),
+        "delta": torch.tensor(delta, dtype=torch.float32),
+    }
+    lab = T.labels(b, 3.0)
+    sizes = {
+        "d_az": AZIMUTH_BINS.n,
+        "d_el": ELEVATION_BINS.n,
+        "d_tilt": TILT_BINS.n,
+        "aux": N.AUX_AZIMUTH_BINS,
+        "c_az": N.COARSE_AZIMUTH_BINS,
+        "c_el": len(N.COARSE_ELEVATION_EDGES) - 1,
+        "x_az": N.DIRECT_AZIMUTH_BINS,
+        "x_el": N.DIRECT_ELEVATION_BINS,
+        "x_tilt": N.DIRECT_TILT_BINS,
+    }
+    assert set(lab) == set(sizes)
+    for k, n in sizes.items():
+        assert lab[k].shape == (4, n), k
+        assert torch.allclose(lab[k].sum(1), torch.ones(4), atol=1e-5), k
+    peak = {k: v.argmax(1).tolist() for k, v in lab.items()}
+    assert peak["d_az"] == AZIMUTH_BINS.encode(delta[:, 0]).tolist()
+    assert peak["d_el"] == ELEVATION_BINS.encode(delta[:, 1]).tolist()
+    assert peak["d_tilt"] == TILT_BINS.encode(delta[:, 2]).tolist()
+    assert peak["aux"] == [18, 35, 0, 27]  # 10° classes from −180°
+    assert peak["c_az"] == [8, 15, 0, 12]  # 22.5° classes from −180°
+    assert peak["c_el"] == [2, 0, 6, 4]  # edges −10, 0, 10, …, 50, 70
+    assert peak["x_az"] == [180, 359, 0, 275]
+    assert peak["x_el"] == [25, 0, 69, 45]
+    assert peak["x_tilt"] == [30, 18, 44, 33]
+
+
+def test_delta_labels_decode_back_to_the_delta() -> None:
+    d = np.array([-150.0, -20.0, -4.0, -0.5, 0.5, 3.0, 30.0, 170.0])
+    lab = AZIMUTH_BINS.soft_labels(d, 3.0)
+    back = AZIMUTH_BINS.decode(lab.argmax(1))
+    # μ-law bins: fine near 0, coarse far away.
+    assert np.all(np.abs(back - d) <= np.maximum(0.6, 0.12 * np.abs(d)))
+
+
+# -- schedule ---------------------------------------------------------------------------
+
+
+def test_lr_warms_up_linearly_then_decays_to_two_percent() -> None:
+    cfg = T.TrainConfig(lr=1e-3, warmup=10, steps=110)
+    assert T.lr_at(0, cfg) == pytest.approx(1e-4)
+    assert T.lr_at(4, cfg) == pytest.approx(5e-4)
+    assert T.lr_at(9, cfg) == pytest.approx(1e-3)
+    assert T.lr_at(10, cfg) == pytest.approx(1e-3)
+    assert T.lr_at(60, cfg) == pytest.approx(1e-3 * (0.02 + 0.98 * 0.5))
+    assert T.lr_at(110, cfg) == pytest.approx(2e-5)
+    assert T.lr_at(500, cfg) == pytest.approx(2e-5)
+    decay = [T.lr_at(s, cfg) for s in range(10, 111)]
+    assert all(x >= y for x, y in zip(decay, decay[1:], strict=False))
+    warm = [T.lr_at(s, cfg) for s in range(10)]
+    assert all(x < y for x, y in zip(warm, warm[1:], strict=False))
+
+
+# -- the loop ---------------------------------------------------------------------------
+
+
+def weights(ckpt: Path) -> dict[str, torch.Tensor]:
+    return torch.load(ckpt, map_location="cpu", weights_only=False)["heads"]
+
+
+def quick_validate(heads: T.Heads, src: T.PairSource, cfg: T.TrainConfig) -> dict[str, float]:
+    """Stands in for validate() (8 batches of 128: seconds) where its numbers do not matter."""
+    return {"val_daz_med": 0.0}
+
+
+class SmallBatches:
+    """A PairSource whose batches are cut to 8 pairs (validate() asks for 8 × 128)."""
+
+    def __init__(self, src: T.PairSource) -> None:
+        self.src = src
+        self.splits: list[str] = []
+
+    def sample(self, rng: np.random.Generator, batch: int, split: str = "train") -> dict:
+        self.splits.append(split)
+        return self.src.sample(rng, 8, split)
+
+
+def test_validate_reports_finite_pair_metrics(source: T.PairSource) -> None:
+    torch.manual_seed(0)
+    heads = T.Heads()
+    small = SmallBatches(source)
+    v = T.validate(heads, small, T.TrainConfig())  # type: ignore[arg-type]
+    assert small.splits and set(small.splits) == {"val"}
+    assert set(v) == {"val_daz_med", "val_daz_med_small", "val_coarse_acc", "val_direct_az_med"}
+    assert 0 <= v["val_daz_med"] <= 180 and 0 <= v["val_direct_az_med"] <= 180
+    assert 0 <= v["val_coarse_acc"] <= 1
+    assert heads.training  # back in training mode
+
+
+def test_train_checkpoints_resumes_and_is_deterministic(
+    cache: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    saved: list[int] = []
+    real_save = torch.save
+
+    def spy(obj: object, f: object, *a: object, **kw: object) -> None:
+        if isinstance(obj, dict) and "step" in obj:
+            saved.append(obj["step"])
+        real_save(obj, f, *a, **kw)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(torch, "save", spy)
+    monkeypatch.setattr(T, "validate", quick_validate)  # it touches no RNG: same weights
+    run = tmp_path / "a"
+    ckpt = T.train(config(cache, run, steps=6, ckpt_every=3))
+    assert ckpt == run / "checkpoint.pt" and ckpt.exists()
+    assert saved[:2] == [3, 6] and set(saved) == {3, 6}
+    state = torch.load(ckpt, map_location="cpu", weights_only=False)
+    assert state["step"] == 6
+    assert state["template_ids"] == ["chair-template"]
+    assert state["config"]["steps"] == 6
+    log = [json.loads(x) for x in (run / "log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in log] == [6]
+    for k in ("loss", "pose", "contrastive", "coarse", "direct", "val_daz_med", "minutes"):
+        assert np.isfinite(log[0][k]), k
+    after6 = weights(ckpt)
+
+    # Resume to 8 steps: continues from 6, appends to the log, keeps the history.
+    saved.clear()
+    T.train(config(cache, run, steps=8, ckpt_every=3))
+    assert saved and min(saved) > 6 and saved[-1] == 8
+    state = torch.load(ckpt, map_location="cpu", weights_only=False)
+    assert state["step"] == 8
+    log = [json.loads(x) for x in (run / "log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in log] == [6, 8]
+    assert [r["step"] for r in state["config"]["history"]] == [6, 8]
+    resumed8 = weights(ckpt)
+    assert any(not torch.equal(resumed8[k], after6[k]) for k in after6)
+
+    # A fresh run of 8 steps with the same seed lands on exactly the same weights:
+    # training is deterministic and resuming loses nothing (model, optimizer, both RNGs).
+    fresh8 = weights(T.train(config(cache, tmp_path / "b", steps=8, ckpt_every=100)))
+    assert fresh8.keys() == resumed8.keys()
+    for k in fresh8:
+        assert torch.equal(fresh8[k], resumed8[k]), k
+
+
+def test_another_seed_gives_other_weights(
+    cache: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(T, "validate", quick_validate)
+    a = weights(T.train(config(cache, tmp_path / "a", steps=2, seed=1)))
+    b = weights(T.train(config(cache, tmp_path / "b", steps=2, seed=2)))
+    assert any(not torch.equal(a[k], b[k]) for k in a)
+
+
+def test_synthesize_vp_is_at_the_photo_distance() -> None:
+    v = D.synthesize_vp(np.random.default_rng(0))
+    assert isinstance(v, Viewpoint) and v.distance == D.PHOTO_DISTANCE
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="bug: a category with one training instance has an empty validation pool, "
+    "so validate() fails in rng.integers(0) (train.py PairSource.__init__/sample)",
+)
+def test_a_category_with_one_instance_can_be_validated(tmp_path: Path) -> None:
+    write_cache(tmp_path, 0, "chair")
+    with np.load(tmp_path / "chair.npz") as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays["photo_instance"] = np.zeros(PHOTOS, dtype=np.int64)
+    np.savez(tmp_path / "chair.npz", **arrays)
+    src = T.PairSource(T.TrainConfig(categories=("chair",), cache=str(tmp_path)))
+    assert len(src.cats[0]["train_idx"]) == PHOTOS  # the one instance stays for training
+    v = T.validate(T.Heads(), SmallBatches(src), T.TrainConfig())  # type: ignore[arg-type]
+    assert np.isfinite(v["val_daz_med"])
+
+
+# -- the cache builder ------------------------------------------------------------------
+
+
+def test_build_photos_on_one_tiny_mesh(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import trimesh
+
+    from ispa_server.rendering import RendererUnavailable
+    from ispa_server.templates import TemplateRegistry
+
+    ext = np.array([0.6, 0.5, 0.4])
+    trimesh.creation.box(extents=ext / np.linalg.norm(ext)).export(tmp_path / "box.ply")
+    entry = {"category": "chair", "path": "box.ply", "source": "test", "licence": "CC0-1.0"}
+    index = {
+        "entries": [
+            {**entry, "id": "t/box", "split": "train"},
+            {**entry, "id": "t/held-out", "split": "test"},
+            {**entry, "id": "t/sofa", "category": "sofa", "split": "train"},
+        ]
+    }
+    (tmp_path / "index.json").write_text(json.dumps(index))
+    bg = tmp_path / "bg.png"
+    cv2 = pytest.importorskip("cv2")
+    cv2.imwrite(str(bg), np.random.default_rng(0).integers(0, 256, (64, 64, 3), dtype=np.uint8))
+    monkeypatch.setattr(D, "default_backgrounds", lambda: [bg])
+    batches: list[np.ndarray] = []
+
+    def trunk(images: list[np.ndarray]) -> np.ndarray:
+        x = np.stack(images)
+        batches.append(x)
+        return np.ones((len(x), 112, 10, 10), np.float16)
+
+    registry = TemplateRegistry.load(Path(__file__).resolve().parents[2] / "templates")
+    cfg = D.CacheConfig(category="chair", photos=4, seed=3, batch=3)
+    try:
+        out = D.build_photos(cfg, tmp_path / "index.json", registry.for_category("chair"), trunk)  # type: ignore[arg-type]
+    except RendererUnavailable as exc:
+        pytest.skip(f"no offscreen OpenGL: {exc}")
+    assert [len(b) for b in batches] == [3, 1]
+    assert batches[0].shape[1:] == (3, 160, 160) and batches[0].dtype == np.float32
+    assert out["photo_feats"].shape == (4, 112, 10, 10) and out["photo_feats"].dtype == np.float16
+    assert out["photo_vp"].shape == (4, 3) and out["photo_vp"].dtype == np.float32
+    assert out["photo_nocs"].shape == (4, 3, 10, 10) and out["photo_nocs"].dtype == np.float16
+    assert out["photo_mask"].shape == (4, 1, 10, 10)
+    assert out["photo_mask"].sum() > 0  # the box is seen
+    on = out["photo_mask"][:, 0] > 0
+    assert np.all(
+        np.abs(out["photo_nocs"].transpose(0, 2, 3, 1)[on]) <= ext / np.linalg.norm(ext) / 2 + 1e-2
+    )
+    assert out["photo_instance"].tolist() == [0, 0, 0, 0]
+    assert out["instances"].tolist() == ["t/box"]  # neither the test split nor the sofa
+    assert int(out["seed"]) == 3
+    # The keys PairSource reads from the photo half of a cache.
+    assert {"photo_feats", "photo_vp", "photo_nocs", "photo_mask", "photo_instance"} <= set(out)
+    with pytest.raises(RuntimeError, match="no training instances"):
+        D.build_photos(
+            D.CacheConfig(category="bed", photos=4, seed=0),
+            tmp_path / "index.json",
+            registry.for_category("bed"),
+            trunk,  # type: ignore[arg-type]
+        )
+
+
+def test_coarse_labels_and_the_aligners_coarse_decoding_agree() -> None:
+    from ispa_server.aligner import Aligner
+
+    class LabelRunner:
+        """Returns the training label of one photo as the coarse head's logits."""
+
+        lab: dict[str, torch.Tensor] = {}
+
+        def run(self, name: str, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+            assert name == "coarse"
+            return {
+                "azimuth": np.log(self.lab["c_az"].numpy() + 1e-12),
+                "elevation": np.log(self.lab["c_el"].numpy() + 1e-12),
+            }
+
+    runner = LabelRunner()
+    aligner = Aligner(runner)  # type: ignore[arg-type]
+    pf = type("PF", (), {"features": np.zeros((1, 112, 10, 10), np.float32)})()
+    for az in (-179.0, -100.0, -11.0, 0.0, 11.3, 95.0, 179.9):
+        for el in (-8.0, 15.0, 33.0, 58.0):
+            va = torch.tensor([[az, el, 0.0]])
+            runner.lab = T.labels({"va": va, "delta": torch.zeros(1, 3)}, 3.0)
+            (vp, p), *_ = aligner.coarse(pf, 1)  # type: ignore[arg-type]
+            assert abs(float(wrap_angle(vp.azimuth - az))) <= 11.25 + 1e-6
+            assert abs(vp.elevation - el) < 10.0
