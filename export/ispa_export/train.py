@@ -100,6 +100,9 @@ class PairSource:
             n_inst = int(inst.max()) + 1
             val_ids = set(range(n_inst - min(cfg.val_instances, n_inst - 1), n_inst))
             is_val = np.isin(inst, list(val_ids))
+            if not is_val.any():
+                # A single training instance: validate on it rather than on nothing.
+                is_val = np.ones_like(is_val)
             self.cats.append(
                 {
                     "name": c,
@@ -107,7 +110,7 @@ class PairSource:
                     "photo_vp": z["photo_vp"].astype(np.float64),
                     "photo_nocs": torch.from_numpy(z["photo_nocs"]),
                     "photo_mask": torch.from_numpy(z["photo_mask"]),
-                    "train_idx": np.nonzero(~is_val)[0],
+                    "train_idx": np.nonzero(~is_val | (n_inst == 1))[0],
                     "val_idx": np.nonzero(is_val)[0],
                     "grid_feats": torch.from_numpy(z["grid_feats"]),
                     "grid_vp": z["grid_vp"].astype(np.float64),
@@ -345,6 +348,7 @@ def train(cfg: TrainConfig) -> Path:
         if step % cfg.ckpt_every == 0 or step == cfg.steps:
             save()
     bar.close()
+    logf.close()
     save()
     return ckpt
 

@@ -157,7 +157,8 @@ class AlignResult:
     iterations : int
         Iterations of the winning hypothesis.
     score : float
-        Confidence of the final estimate in [0, 1] (see :class:`AlignStep`).
+        The pose head's confidence at the last rendered viewpoint, in [0, 1] (see
+        :class:`AlignStep`); hypotheses are ranked by it.
     hypothesis : int
         Index of the winning hypothesis.
     timings : Timings
@@ -363,8 +364,10 @@ class Aligner:
                 clock.render += st.render_ms
                 clock.features += st.features_ms
                 clock.inference += st.inference_ms
+                # Δφ is relative to the elevation actually rendered (clipped in step()).
+                rendered_el = float(np.clip(vp.elevation, *RENDER_ELEVATION_RANGE))
                 new = Viewpoint(
-                    vp.azimuth + delta[0], vp.elevation + delta[1], delta[2], vp.distance
+                    vp.azimuth + delta[0], rendered_el + delta[1], delta[2], vp.distance
                 ).wrapped()
                 d = (float(delta[0]), float(delta[1]), float(wrap_angle(new.tilt - vp.tilt)))
                 s = AlignStep(i, h, vp, d, new, conf, st)

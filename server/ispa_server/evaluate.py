@@ -290,8 +290,8 @@ def write_model_card(path: Path, rep: dict[str, Any], command: str) -> None:
     """Replace the evaluation section of the model card (between markers) with the table."""
     begin, end = "<!-- eval:begin -->", "<!-- eval:end -->"
     text = path.read_text() if path.exists() else f"# Model card\n\n{begin}\n{end}\n"
-    if begin not in text:
-        text += f"\n{begin}\n{end}\n"
+    if begin not in text or end not in text.split(begin, 1)[1]:
+        text = text.replace(begin, "") + f"\n{begin}\n{end}\n"
     head, rest = text.split(begin, 1)
     _, tail = rest.split(end, 1)
     body = f"\nProduced by `{command}`.\n\n{model_card_table(rep)}\n"

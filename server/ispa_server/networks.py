@@ -96,8 +96,11 @@ class NetworkSet:
         mpath = self.root / "manifest.json"
         if not mpath.exists():
             raise ModelSetError(f"no manifest.json in {self.root}")
-        self.manifest = Manifest(json.loads(mpath.read_text()))
-        files = self.manifest.raw.get("networks", {})
+        try:
+            self.manifest = Manifest(json.loads(mpath.read_text()))
+            files = dict(self.manifest.raw["networks"])
+        except (ValueError, KeyError, TypeError) as exc:
+            raise ModelSetError(f"malformed manifest.json in {self.root}: {exc}") from exc
         missing = [n for n in NETWORK_NAMES if n not in files]
         if missing:
             raise ModelSetError(f"manifest lacks networks {missing}")

@@ -253,11 +253,6 @@ def test_renders_are_clipped_to_the_trained_elevations() -> None:
     assert r.rendered[0].elevation == RENDER_ELEVATION_RANGE[1]
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="bug: aligner.py align_features adds Δφ (predicted against the render, whose "
-    "elevation step() clipped to 65°) to the unclipped estimate",
-)
 def test_elevation_correction_is_relative_to_the_rendered_elevation() -> None:
     # The estimate starts at 80°, rendered at 65°; the photo is one elevation-bin
     # centre (−30.05°) below the render, at 34.95°.  A perfect head answers exactly

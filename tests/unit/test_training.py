@@ -367,11 +367,6 @@ def test_synthesize_vp_is_at_the_photo_distance() -> None:
     assert isinstance(v, Viewpoint) and v.distance == D.PHOTO_DISTANCE
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="bug: a category with one training instance has an empty validation pool, "
-    "so validate() fails in rng.integers(0) (train.py PairSource.__init__/sample)",
-)
 def test_a_category_with_one_instance_can_be_validated(tmp_path: Path) -> None:
     write_cache(tmp_path, 0, "chair")
     with np.load(tmp_path / "chair.npz") as z:
