@@ -124,6 +124,7 @@ class IspaServer:
             _executor(s.max_workers),
             interceptors=[self.metrics.interceptor(), CallContextInterceptor(token)],
             options=options,
+            maximum_concurrent_rpcs=s.max_concurrent_rpcs,
         )
         pose_pb2_grpc.add_PoseServiceServicer_to_server(self.servicer, server)
         health_pb2_grpc.add_HealthServicer_to_server(self.health, server)

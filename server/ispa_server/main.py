@@ -35,6 +35,7 @@ _FLAGS: tuple[tuple[str, str, Any, str], ...] = (
     ("--max-sessions", "max_sessions", int, "most sessions held at once"),
     ("--session-ttl", "session_ttl_s", float, "idle seconds before a session is closed"),
     ("--max-workers", "max_workers", int, "RPC threads"),
+    ("--max-concurrent-rpcs", "max_concurrent_rpcs", int, "calls accepted at once (shed beyond)"),
     ("--max-batch", "max_batch", int, "largest inference batch (rows)"),
     ("--max-delay-ms", "max_delay_ms", float, "batching delay, milliseconds"),
     ("--max-message-bytes", "max_message_bytes", int, "largest gRPC message, bytes"),

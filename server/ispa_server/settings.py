@@ -56,7 +56,10 @@ class ServerSettings(BaseSettings):
     session_ttl_s: float = Field(default=600.0, gt=0)
     """A session unused for this many seconds is closed (a later call rebuilds it from its id)."""
     max_workers: int = Field(default=16, ge=1)
-    """Threads serving RPCs (at most this many calls run at once)."""
+    """Threads serving RPCs (at most this many calls run at once; more wait in a queue)."""
+    max_concurrent_rpcs: int | None = Field(default=None, ge=1)
+    """Calls accepted at once (running plus queued); beyond it RESOURCE_EXHAUSTED (load
+    shedding). Unlimited when unset."""
 
     batching: bool = True
     """Batch concurrent network calls from different sessions into one onnxruntime run."""

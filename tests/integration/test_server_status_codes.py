@@ -298,3 +298,22 @@ def test_token_auth_and_not_ready_without_loading() -> None:
             health = health_pb2_grpc.HealthStub(ch)
             status = health.Check(health_pb2.HealthCheckRequest(service=""), timeout=10).status
             assert status == health_pb2.HealthCheckResponse.NOT_SERVING
+
+
+def test_load_shedding_is_resource_exhausted() -> None:
+    """Past max_concurrent_rpcs, calls are refused at once instead of queueing."""
+    from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+    settings = test_settings(max_concurrent_rpcs=1, metrics_port=None)
+    with running_server(settings, load=False) as s:
+        with grpc.insecure_channel(s.target) as ch:
+            watch = health_pb2_grpc.HealthStub(ch).Watch(
+                health_pb2.HealthCheckRequest(service=""), timeout=30
+            )
+            next(watch)  # a call that stays in flight
+            with pytest.raises(grpc.RpcError) as err:
+                pose_pb2_grpc.PoseServiceStub(ch).ListTemplates(
+                    pose_pb2.ListTemplatesRequest(), timeout=10
+                )
+            assert err.value.code() is C.RESOURCE_EXHAUSTED
+            watch.cancel()
