@@ -9,12 +9,15 @@ in-process (port 0, metrics on a free port, the repo's ``models/`` and
             ...
 
 The ``server`` fixture is one such server for the whole test session; tests that
-need other settings (tiny TTL, auth, drain) start their own.
+need other settings (tiny TTL, auth, drain) start their own. ``ISPA_TEST_MODELS_DIR``
+points every test server at another model set (e.g. a fresh export) without touching
+``models/``.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import urllib.request
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -32,7 +35,8 @@ from ispa_server.sessions import SessionStore
 from ispa_server.settings import ServerSettings
 
 REPO = Path(__file__).resolve().parents[2]
-MODELS = REPO / "models"
+MODELS = Path(os.environ.get("ISPA_TEST_MODELS_DIR") or REPO / "models")
+"""The model set under test: the repo's, or a candidate set named by $ISPA_TEST_MODELS_DIR."""
 TEMPLATES = REPO / "templates"
 
 
