@@ -7,7 +7,6 @@ import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 
-import grpc
 import numpy as np
 import pytest
 from conftest import HeldOutPhoto, RunningServer, manifest_trained
@@ -183,18 +182,6 @@ def test_relative_viewpoint(server: RunningServer) -> None:
     # Same session, same image twice: identical estimates, so aligned under any tau > 0.
     assert same.delta.azimuth == 0 and same.aligned
     assert by_category.frame == in_session.frame  # same template, same defaults
-
-
-def test_transfer_parts_is_unimplemented(stub: pose_pb2_grpc.PoseServiceStub) -> None:
-    sid = create(stub)
-    with pytest.raises(grpc.RpcError) as err:
-        stub.TransferParts(
-            pose_pb2.TransferPartsRequest(
-                session_id=sid, image=pose_pb2.Image(encoded=png(np.zeros((8, 8, 3), np.uint8)))
-            ),
-            timeout=10,
-        )
-    assert err.value.code() is grpc.StatusCode.UNIMPLEMENTED
 
 
 def test_sixteen_concurrent_clients_on_sixteen_sessions(
