@@ -504,6 +504,7 @@ def run(cfg: BenchConfig, sections: Sequence[str]) -> dict[str, Any]:
             "cpu_count": os.cpu_count(),
             "opengl_platform": select_platform(),
             "models_trained": bool(manifest.get("training", {}).get("trained", False)),
+            "models_pose_sha256": str(manifest["networks"]["pose"]["sha256"])[:16],
             "quick": cfg.sizes == QUICK,
             "sizes": asdict(cfg.sizes),
         }
@@ -616,6 +617,8 @@ def main(argv: list[str] | None = None) -> int:
         seed=a.seed,
     )
     report = run(cfg, a.only or SECTIONS)
+    report["environment"]["command"] = " ".join(["ispa-bench", *(argv or sys.argv[1:])])
+    report["environment"]["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
     sys.stdout.write(format_report(report))
     if a.json is not None:
         a.json.parent.mkdir(parents=True, exist_ok=True)

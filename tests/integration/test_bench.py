@@ -1,0 +1,65 @@
+"""The benchmark's building blocks: the reference loop's optical-flow disparity and loop.
+
+``ispa-bench`` compares our loop with one shaped like the authors' released pipeline;
+that comparison is only fair if the flow-based disparity has the same layout and
+scale as our exact one, which is checked here on real renders.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+from conftest import MODELS, TEMPLATES, HeldOutPhoto
+
+from ispa_server.aligner import Aligner
+from ispa_server.geometry import Viewpoint
+from ispa_server.networks import NetworkSet
+from ispa_server.preprocess import DISPARITY_SHIFT, DISPARITY_SIZE, prepare_render
+from ispa_server.reference_loop import ReferenceLoop, flow_disparity
+from ispa_server.rendering import TemplateRenderer
+from ispa_server.templates import TemplateRegistry
+
+
+@pytest.fixture(scope="module")
+def renderer() -> Iterator[TemplateRenderer]:
+    registry = TemplateRegistry.load(TEMPLATES)
+    with TemplateRenderer(registry.for_category("chair"), 192) as r:
+        yield r
+
+
+@pytest.mark.parametrize(
+    "vp", [Viewpoint(30.0, 15.0), Viewpoint(-120.0, 35.0), Viewpoint(170.0, 5.0)]
+)
+def test_flow_disparity_has_the_exact_maps_layout_and_scale(
+    renderer: TemplateRenderer, vp: Viewpoint
+) -> None:
+    a = renderer.render(vp)
+    b = renderer.render(vp.moved(DISPARITY_SHIFT))
+    prep = prepare_render(a.rgb, a.alpha, a.depth, vp)
+    flow = flow_disparity(a.rgb, b.rgb, a.alpha, prep.matrix)
+    exact = prep.disparity
+    assert flow.shape == exact.shape == (2, DISPARITY_SIZE, DISPARITY_SIZE)
+    assert flow.dtype == np.float32
+    on = np.abs(exact).sum(0) > 0
+    assert on.mean() > 0.1 and np.all(np.isfinite(flow))
+    assert np.all(flow[:, ~on] == 0)  # zero off the object, as the exact map is
+    # Same units: mean |displacement| agrees within a factor of three, and the two
+    # fields point the same way on the object.
+    ratio = np.abs(flow[:, on]).mean() / np.abs(exact[:, on]).mean()
+    assert 1 / 3 < ratio < 3, ratio
+    corr = np.corrcoef(flow[:, on].ravel(), exact[:, on].ravel())[0, 1]
+    assert corr > 0.1, corr  # flow on flat-shaded renders is noisy, but not unrelated
+
+
+def test_reference_loop_runs_its_fixed_iterations(
+    renderer: TemplateRenderer, heldout_chair: HeldOutPhoto
+) -> None:
+    aligner = Aligner(NetworkSet(MODELS, threads=1))
+    loop = ReferenceLoop(aligner, iterations=3)
+    res = loop.align(renderer, heldout_chair.rgb, None, np.random.default_rng(0))
+    again = loop.align(renderer, heldout_chair.rgb, None, np.random.default_rng(0))
+    assert res.iterations == 3 and res.start == again.start
+    assert res.viewpoint == again.viewpoint  # deterministic for a seed
+    assert res.timings.render_ms > 0 and res.timings.total_ms >= res.timings.render_ms
