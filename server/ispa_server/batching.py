@@ -5,8 +5,9 @@ with a batch of one.  :class:`BatchingRunner` puts every call on a queue per net
 one worker thread per network takes the first waiting call, gathers more for at most
 ``max_delay_ms`` (or until ``max_batch`` rows), concatenates the feeds on axis 0, runs
 the inner runner once and hands each caller its rows of the outputs.  N clients then
-cost one onnxruntime run per network per step instead of N.  An exception of the inner
-run is raised in every caller of that batch.
+cost one onnxruntime run per network per step instead of N.  When a merged run raises,
+its calls are run again one by one, so that only the caller whose input fails gets the
+exception and the others their outputs.
 
 Calls whose feeds differ in names, trailing shapes or dtypes are never mixed: they go
 into separate runs.
@@ -180,21 +181,35 @@ class BatchingRunner:
         return batch
 
     def _execute(self, name: str, batch: list[_Call]) -> None:
-        try:
-            if len(batch) == 1:
-                outs = [self.inner.run(name, batch[0].feeds)]
-            else:
-                feeds = {k: np.concatenate([c.feeds[k] for c in batch]) for k in batch[0].feeds}
-                merged = self.inner.run(name, feeds)
-                cuts = np.cumsum([c.rows for c in batch])[:-1]
-                split = {k: np.split(v, cuts) for k, v in merged.items()}
-                outs = [{k: parts[i] for k, parts in split.items()} for i in range(len(batch))]
-        except BaseException as exc:  # every caller of the batch sees the inner failure
-            for c in batch:
-                c.future.set_exception(exc)
+        if len(batch) == 1:
+            self._run_alone(name, batch[0])
             return
-        finally:
-            if self._on_batch is not None:
-                self._on_batch(name, len(batch))
+        try:
+            feeds = {k: np.concatenate([c.feeds[k] for c in batch]) for k in batch[0].feeds}
+            merged = self.inner.run(name, feeds)
+            cuts = np.cumsum([c.rows for c in batch])[:-1]
+            split = {k: np.split(v, cuts) for k, v in merged.items()}
+            outs = [{k: parts[i] for k, parts in split.items()} for i in range(len(batch))]
+        except Exception:
+            self._report(name, len(batch))
+            # One bad input must not fail its batch-mates: retry each call on its own.
+            for c in batch:
+                self._run_alone(name, c)
+            return
+        self._report(name, len(batch))
         for c, out in zip(batch, outs, strict=True):
             c.future.set_result(out)
+
+    def _run_alone(self, name: str, call: _Call) -> None:
+        try:
+            out = self.inner.run(name, call.feeds)
+        except BaseException as exc:  # the caller sees the inner failure
+            call.future.set_exception(exc)
+        else:
+            call.future.set_result(out)
+        finally:
+            self._report(name, 1)
+
+    def _report(self, name: str, calls: int) -> None:
+        if self._on_batch is not None:
+            self._on_batch(name, calls)

@@ -115,6 +115,7 @@ class CallContextInterceptor(grpc.ServerInterceptor):
                 reset, start = begin(context)
                 code = grpc.StatusCode.UNKNOWN
                 try:
+                    _refuse_undecodable(request, context)
                     response = behavior(request, context)
                     code = final_code(context, grpc.StatusCode.OK)
                     return response
@@ -131,6 +132,7 @@ class CallContextInterceptor(grpc.ServerInterceptor):
                 reset, start = begin(context)
                 code = grpc.StatusCode.UNKNOWN
                 try:
+                    _refuse_undecodable(request, context)
                     yield from behavior(request, context)
                     code = final_code(context, grpc.StatusCode.OK)
                 except GeneratorExit:
@@ -144,7 +146,45 @@ class CallContextInterceptor(grpc.ServerInterceptor):
 
             return wrapped
 
-        return wrap_handler(handler, unary, stream)
+        wrapped = wrap_handler(handler, unary, stream)
+        if handler.request_streaming or handler.request_deserializer is None:
+            return wrapped
+        return _with_tolerant_deserializer(wrapped)
+
+
+class Undecodable:
+    """Stands in for a request whose bytes are not a valid message of its type."""
+
+    def __init__(self, error: Exception) -> None:
+        self.error = error
+
+
+def _refuse_undecodable(request: Any, context: grpc.ServicerContext) -> None:
+    if isinstance(request, Undecodable):
+        context.abort(
+            grpc.StatusCode.INVALID_ARGUMENT, "request bytes are not a valid protobuf message"
+        )
+
+
+def _with_tolerant_deserializer(handler: grpc.RpcMethodHandler) -> grpc.RpcMethodHandler:
+    """Make a parse failure reach the behaviour (as :class:`Undecodable`), not grpcio.
+
+    grpcio answers INTERNAL ("Exception deserializing request!") when the deserializer
+    raises; malformed bytes are the client's fault, so the behaviour turns them into
+    INVALID_ARGUMENT instead.
+    """
+    parse = handler.request_deserializer
+
+    def tolerant(data: bytes) -> Any:
+        try:
+            return parse(data)
+        except Exception as exc:
+            return Undecodable(exc)
+
+    kw = {"request_deserializer": tolerant, "response_serializer": handler.response_serializer}
+    if handler.unary_unary is not None:
+        return grpc.unary_unary_rpc_method_handler(handler.unary_unary, **kw)
+    return grpc.unary_stream_rpc_method_handler(handler.unary_stream, **kw)
 
 
 def _reset(token: contextvars.Token[str]) -> None:

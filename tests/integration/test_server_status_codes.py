@@ -317,3 +317,16 @@ def test_load_shedding_is_resource_exhausted() -> None:
                 )
             assert err.value.code() is C.RESOURCE_EXHAUSTED
             watch.cancel()
+
+
+@pytest.mark.parametrize("method", ["Align", "AlignStream", "CreateSession"])
+def test_request_bytes_that_are_not_a_message_are_invalid_argument(
+    channel: grpc.Channel, method: str
+) -> None:
+    path = f"/ispa.pose.v1.PoseService/{method}"
+    with pytest.raises(grpc.RpcError) as err:
+        if method == "AlignStream":
+            list(channel.unary_stream(path)(b"\xff\xff\xff\xff", timeout=10))
+        else:
+            channel.unary_unary(path)(b"\xff\xff\xff\xff", timeout=10)
+    assert err.value.code() is C.INVALID_ARGUMENT

@@ -156,3 +156,32 @@ def test_invalid_configuration() -> None:
         BatchingRunner(FakeInner(), max_batch=0)
     with pytest.raises(ValueError):
         BatchingRunner(FakeInner(), max_delay_ms=-1)
+
+
+class FailsOnNegative(FakeInner):
+    """Rejects any run that contains a negative value (like onnxruntime on a bad input)."""
+
+    def run(self, name: str, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        if (feeds["x"] < 0).any():
+            with self.lock:
+                self.batches.append((name, feeds["x"].shape[0]))
+            raise RuntimeError("bad input")
+        return super().run(name, feeds)
+
+
+def test_a_failing_call_does_not_fail_its_batch_mates() -> None:
+    inner = FailsOnNegative(delay=0.02)
+    runner = BatchingRunner(inner, max_batch=8, max_delay_ms=50)
+    values = [1.0, 2.0, -1.0, 3.0]
+
+    def call(v: float) -> object:
+        try:
+            return float(runner.run("net", {"x": np.full((1, 1), v)})["double"][0, 0])
+        except RuntimeError as exc:
+            return str(exc)
+
+    with ThreadPoolExecutor(4) as pool:
+        results = list(pool.map(call, values))
+    assert results == [2.0, 4.0, "bad input", 6.0]
+    assert any(b > 1 for _, b in inner.batches)  # the merged run happened and failed
+    runner.close()
