@@ -5,7 +5,13 @@
     ispa align IMAGE --category chair [--box x0,y0,x1,y1] [--tau a[,b,c]]
                [--max-iterations N] [--start az,el,tilt] [--overlay OUT.png] [--json]
     ispa localize FRAME REFERENCE --category chair [--json]
-    ispa parts IMAGE --category chair --out labels.png [--json]
+    ispa localize --simulate --mesh MESH --reference IMAGE --category chair
+                  [--strip OUT.png] [--start az,el,tilt] [--steps N] [--tau a[,b,c]]
+    ispa parts IMAGE --category chair --out labels.png [--overlay OUT.png] [--json]
+
+``localize --simulate`` plays the camera itself: it renders MESH from the camera's
+viewpoint, asks the server how to move, moves, and repeats. It runs server-side code
+(rendering), so it needs the server extra installed next to the client.
 
 The server is ``--server`` or ``$ISPA_SERVER`` (default localhost:50051), the
 bearer token ``--token`` or ``$ISPA_TOKEN``. Human-readable output by default
@@ -126,12 +132,49 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser(
         "localize", parents=[common], help="how to move the camera so FRAME matches REFERENCE"
     )
-    p.add_argument("frame")
-    p.add_argument("reference")
+    p.add_argument("frame", nargs="?")
+    p.add_argument("reference", nargs="?")
     _add_target(p)
     p.add_argument("--frame-box", type=_floats(4), default=None, metavar="x0,y0,x1,y1")
     p.add_argument("--reference-box", type=_floats(4), default=None, metavar="x0,y0,x1,y1")
-    p.add_argument("--tau", type=_tau, default=None, metavar="a[,b,c]")
+    p.add_argument(
+        "--tau",
+        type=_tau,
+        default=None,
+        metavar="a[,b,c]",
+        help="tolerance in degrees (with --simulate: stop once every |move| < tau, default 2.5)",
+    )
+    sim = p.add_argument_group("simulation (needs the server extra)")
+    sim.add_argument(
+        "--simulate", action="store_true", help="play the camera around --mesh until aligned"
+    )
+    sim.add_argument("--mesh", metavar="MESH", help="the object the simulated camera sees")
+    sim.add_argument(
+        "--mesh-frame",
+        default="z,-y",
+        metavar="UP,FRONT",
+        help="the mesh file's up and front axes (default z,-y: the canonical frame)",
+    )
+    sim.add_argument(
+        "--reference", dest="reference_image", metavar="IMAGE", help="the reference image"
+    )
+    sim.add_argument(
+        "--start",
+        type=_floats(3),
+        default=None,
+        metavar="az,el,tilt",
+        help="camera's start viewpoint in degrees (default: drawn from --seed)",
+    )
+    sim.add_argument("--steps", type=int, default=8, metavar="N", help="at most N moves")
+    sim.add_argument(
+        "--backgrounds",
+        action="append",
+        default=None,
+        metavar="DIR",
+        help="background photos (default /usr/share/backgrounds/mate/nature if present)",
+    )
+    sim.add_argument("--seed", type=int, default=0)
+    sim.add_argument("--strip", metavar="OUT.png", help="write the camera's view at every step")
     p.set_defaults(handler=_localize)
 
     p = sub.add_parser("parts", parents=[common], help="transfer part labels to an image")
@@ -143,6 +186,12 @@ def build_parser() -> argparse.ArgumentParser:
         required=True,
         metavar="labels.png",
         help="where to write the 8-bit label PNG (0 = background)",
+    )
+    p.add_argument(
+        "--overlay",
+        default=None,
+        metavar="OUT.png",
+        help="also write the image with the parts in colour and a legend",
     )
     p.set_defaults(handler=_parts)
     return parser
@@ -215,6 +264,11 @@ def _align(client: PoseClient, args: argparse.Namespace) -> int:
 
 
 def _localize(client: PoseClient, args: argparse.Namespace) -> int:
+    if args.simulate:
+        return _simulate(client, args)
+    if not (args.frame and args.reference) or args.reference_image or args.mesh:
+        _err("ispa: error: localize needs FRAME and REFERENCE (or --simulate --mesh --reference)")
+        return 2
     if args.template_id:
         with client.session(template_id=args.template_id) as s:
             rel = s.relative_viewpoint(
@@ -249,11 +303,144 @@ def _localize(client: PoseClient, args: argparse.Namespace) -> int:
     return 0
 
 
+_SIMULATE_NEEDS = (
+    "--simulate runs the renderer: install the server extra (pip install 'ispa[server]')"
+)
+_DEFAULT_BACKGROUNDS = "/usr/share/backgrounds/mate/nature"
+
+
+def _simulate(client: PoseClient, args: argparse.Namespace) -> int:
+    if args.frame or args.reference or not (args.mesh and args.reference_image):
+        _err("ispa: error: localize --simulate needs --mesh MESH and --reference IMAGE only")
+        return 2
+    try:
+        # Server-side code, imported only here so that the client install stays light.
+        from ispa_server.geometry import Viewpoint as ServerViewpoint
+        from ispa_server.localization import simulate_with_service
+    except ImportError as exc:
+        _fail(f"{_SIMULATE_NEEDS} ({exc})")
+        return 1
+    up, _, front = args.mesh_frame.partition(",")
+    backgrounds = args.backgrounds
+    if backgrounds is None:
+        backgrounds = [_DEFAULT_BACKGROUNDS] if os.path.isdir(_DEFAULT_BACKGROUNDS) else []
+    with open(args.reference_image, "rb") as f:
+        reference = f.read()
+    with client.session(args.category, template_id=args.template_id) as s:
+        symmetry = next(t.symmetry_order for t in client.templates() if t.id == s.template_id)
+        sim = simulate_with_service(
+            s,
+            symmetry,
+            args.mesh,
+            reference,
+            reference_box=args.reference_box,
+            start=ServerViewpoint(*args.start) if args.start else None,
+            tau=args.tau or 2.5,
+            max_steps=args.steps,
+            backgrounds=backgrounds,
+            seed=args.seed,
+            up=up,
+            front=front or "-y",
+        )
+    ep = sim.episode
+    if args.strip:
+        from PIL import Image
+
+        Image.fromarray(sim.strip).save(args.strip)
+    steps = [
+        {
+            "camera": _vp_dict(st.camera),
+            "estimate": _vp_dict(st.answer.frame),
+            "move": dict(zip(("azimuth", "elevation", "tilt"), st.answer.move, strict=True)),
+            "moved": st.moved,
+        }
+        for st in ep.steps
+    ]
+    if args.json:
+        _print_json(
+            {
+                "reference_estimate": _vp_dict(ep.reference),
+                "start": _vp_dict(ep.start),
+                "final": _vp_dict(ep.final),
+                "steps": steps,
+                "converged": ep.converged,
+                "calls": sim.calls,
+                "strip": args.strip,
+            }
+        )
+        return 0
+    rows = [("STEP", "CAMERA az/el/tilt", "ESTIMATE az/el/tilt", "MOVE")]
+    for i, (st, d) in enumerate(zip(ep.steps, steps, strict=True)):
+        m = st.answer.move
+        rows.append(
+            (
+                str(i),
+                "/".join(_angles(_client_vp(st.camera))),
+                "/".join(_angles(_client_vp(st.answer.frame))),
+                f"{m[0]:+.1f},{m[1]:+.1f},{m[2]:+.1f}" if d["moved"] else "stay",
+            )
+        )
+    _print_table(rows)
+    f = ep.final
+    state = "aligned" if ep.converged else "not aligned"
+    _out(
+        f"{state} after {len(ep.steps)} steps: camera at az {f.azimuth:.1f} el {f.elevation:.1f} "
+        f"tilt {f.tilt:.1f}; reference estimated at {'/'.join(_angles(_client_vp(ep.reference)))}"
+    )
+    if args.strip:
+        _out(f"wrote {args.strip}")
+    return 0
+
+
+def _vp_dict(v: Any) -> dict[str, float]:
+    return {k: round(float(getattr(v, k)), 2) for k in ("azimuth", "elevation", "tilt")}
+
+
+def _client_vp(v: Any) -> Viewpoint:
+    return Viewpoint(v.azimuth, v.elevation, v.tilt)
+
+
+_PART_COLOURS = (
+    (230, 60, 60),
+    (60, 200, 60),
+    (70, 120, 255),
+    (240, 200, 0),
+    (200, 60, 220),
+    (0, 210, 210),
+    (255, 140, 0),
+    (150, 150, 150),
+)
+
+
+def _parts_overlay(rgb: np.ndarray, labels: np.ndarray, names: Sequence[str]) -> Any:
+    """The image with each part tinted in its colour, outlined, and a legend (pillow only)."""
+    from PIL import Image, ImageDraw
+
+    palette = np.array([(0, 0, 0), *(_PART_COLOURS * 8)[: max(len(names), 1)]], np.float32)
+    lab = np.clip(labels, 0, len(palette) - 1)
+    on = (lab > 0)[..., None]
+    mixed = np.where(on, 0.45 * rgb + 0.55 * palette[lab], rgb).astype(np.uint8)
+    edge = np.zeros(lab.shape, bool)
+    edge[:-1] |= lab[:-1] != lab[1:]
+    edge[:, :-1] |= lab[:, :-1] != lab[:, 1:]
+    mixed[edge] = 255
+    canvas = Image.fromarray(mixed, "RGB")
+    draw = ImageDraw.Draw(canvas)
+    for i, name in enumerate(names):
+        y = 4 + 14 * i
+        draw.rectangle((4, y, 14, y + 10), fill=tuple(int(c) for c in palette[i + 1]))
+        draw.text((18, y - 1), f"{i + 1} {name}", fill=(255, 255, 255))
+    return canvas
+
+
 def _parts(client: PoseClient, args: argparse.Namespace) -> int:
     with client.session(args.category, template_id=args.template_id) as s:
         parts = s.transfer_parts(args.image, args.box)
     with open(args.out, "wb") as f:
         f.write(parts.label_png)
+    if args.overlay:
+        rgb = load_rgb(args.image)
+        _parts_overlay(rgb, parts.labels, parts.part_names).save(args.overlay)
     counts = np.bincount(parts.labels.ravel(), minlength=len(parts.part_names) + 1)
     pixels = {name: int(counts[i + 1]) for i, name in enumerate(parts.part_names)}
     if args.json:
@@ -266,6 +453,8 @@ def _parts(client: PoseClient, args: argparse.Namespace) -> int:
         + [(str(i + 1), n, str(pixels[n])) for i, n in enumerate(parts.part_names)]
     )
     _out(f"wrote {args.out} ({parts.labels.shape[1]}x{parts.labels.shape[0]})")
+    if args.overlay:
+        _out(f"wrote {args.overlay}")
     return 0
 
 

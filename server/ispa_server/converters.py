@@ -75,6 +75,26 @@ class RelativeResult:
     timings: Timings
 
 
+@dataclass(frozen=True)
+class PartTransfer:
+    """What the core returns for one TransferParts call.
+
+    Attributes
+    ----------
+    labels : (H, W) uint8
+        0 background, i = ``part_names[i-1]``, in the input image's pixels.
+    part_names : tuple of str
+    viewpoint : Viewpoint
+        The viewpoint the labels were transferred from.
+    timings : Timings
+    """
+
+    labels: np.ndarray
+    part_names: tuple[str, ...]
+    viewpoint: Viewpoint
+    timings: Timings
+
+
 # --- inbound ---------------------------------------------------------------------------
 
 
@@ -280,4 +300,14 @@ def relative_response(r: RelativeResult) -> pose_pb2.EstimateRelativeViewpointRe
         reference_viewpoint=viewpoint_msg(r.reference),
         aligned=r.aligned,
         timings=timings_msg(r.timings),
+    )
+
+
+def parts_response(p: PartTransfer) -> pose_pb2.TransferPartsResponse:
+    """``PartTransfer`` → ``TransferPartsResponse`` (labels as an 8-bit greyscale PNG)."""
+    return pose_pb2.TransferPartsResponse(
+        label_png=encode_png_u8(p.labels),
+        part_names=list(p.part_names),
+        viewpoint=viewpoint_msg(p.viewpoint),
+        timings=timings_msg(p.timings),
     )

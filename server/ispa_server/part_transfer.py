@@ -1,20 +1,26 @@
 """Part-segmentation transfer from the aligned template (section 5 of the paper).
 
-After alignment, the template is rendered at the estimate with its part labels and
-its correspondence descriptors F_b are computed.  Every photo pixel takes the label of
-the template location whose descriptor correlates best with the photo's descriptor
-there, searched in a window around the same position (the two images are aligned, so
-a part can only have moved a little); labels are kept inside the object's silhouette
-(GrabCut seeded by the box and the aligned render) and smoothed with superpixels
-(median label per SLIC region).  The trivial baseline — pasting the aligned render's
-labels — is returned alongside, so the value of the correlation step can be measured.
+After alignment the template is rendered at the estimate with its part labels and its
+correspondence descriptors F_b are computed.  Every photo location gets a distribution
+over the template's parts: a softmax, over the template's on-object cells, of the
+descriptor correlation with the photo's descriptor there plus a spatial prior (the
+two images are aligned, so a part can only have moved a little).  Labels are kept
+inside the object's silhouette (GrabCut seeded by the aligned render and the box) and
+made to follow image edges with superpixels: each SLIC region inside the silhouette
+takes the part with the most probability mass in it (the paper takes the median
+label; for categorical labels a vote is what is meant, and it measures better, see
+``docs/applications.md``).  The trivial baseline — pasting the aligned render's labels
+— is returned alongside, so the value of the transfer can be measured.
 
-All of it happens in the 160² crop frame of the photo and is mapped back to the
-photo's pixels at the end.
+Everything happens in the 160² crop frame of the photo and is mapped back to the
+photo's pixels at the end.  ``TransferSettings`` holds the knobs; its defaults are the
+values chosen by measurement (``python -m ispa_server.applications_eval parts``).
 """
 
 from __future__ import annotations
 
+import math
+import time
 from dataclasses import dataclass
 
 import cv2
@@ -22,18 +28,43 @@ import numpy as np
 
 from ispa_server.aligner import Aligner, PhotoFeatures
 from ispa_server.geometry import DEFAULT_DISTANCE, Viewpoint
-from ispa_server.preprocess import (
-    INPUT_SIZE,
-    Box,
-    mask_box,
-    prepare_render,
-    square_crop_matrix,
-    warp,
-)
+from ispa_server.preprocess import INPUT_SIZE, Box, mask_box, normalize, square_crop_matrix, warp
 from ispa_server.rendering import TemplateRenderer
 
 MATCH_GRID = 40
 """Descriptors are upsampled to this grid for matching (4 px cells in the crop)."""
+
+
+@dataclass(frozen=True)
+class TransferSettings:
+    """How labels are transferred.
+
+    Attributes
+    ----------
+    window_px : float
+        σ (crop pixels) of the Gaussian spatial prior on where a photo location's
+        match may lie in the aligned render.
+    temperature : float
+        Softmax temperature on descriptor cosine similarity; ``math.inf`` ignores the
+        descriptors (each location takes the labels of the render near it).
+    silhouette : str
+        ``"grabcut"`` (GrabCut seeded by the render and the box), or ``"render"`` (the
+        aligned render's own mask, i.e. no segmentation of the photo).
+    superpixels : int
+        Number of SLIC regions to vote in; 0 labels every pixel on its own.
+    vote : str
+        ``"mass"`` (part with the most probability in a region) or ``"median"`` (the
+        paper's median of per-pixel labels).
+    """
+
+    window_px: float = 14.0
+    temperature: float = 0.05
+    silhouette: str = "grabcut"
+    superpixels: int = 150
+    vote: str = "mass"
+
+
+DEFAULT_SETTINGS = TransferSettings()
 
 
 @dataclass(frozen=True)
@@ -48,11 +79,15 @@ class PartLabels:
         The aligned render's labels pasted as they are (no correlation, no silhouette).
     silhouette : (H, W) bool
         The object mask the labels were kept inside.
+    render_ms, inference_ms : float
+        Time spent rendering the template and running the correspondence network.
     """
 
     labels: np.ndarray
     baseline: np.ndarray
     silhouette: np.ndarray
+    render_ms: float = 0.0
+    inference_ms: float = 0.0
 
 
 def _upsample(desc: np.ndarray, size: int) -> np.ndarray:
@@ -63,11 +98,15 @@ def _upsample(desc: np.ndarray, size: int) -> np.ndarray:
     return up / np.maximum(np.linalg.norm(up, axis=1, keepdims=True), 1e-6)
 
 
-def grabcut_silhouette(crop_rgb: np.ndarray, prior: np.ndarray, iterations: int = 3) -> np.ndarray:
+def grabcut_silhouette(
+    crop_rgb: np.ndarray, prior: np.ndarray, box: np.ndarray | None = None, iterations: int = 3
+) -> np.ndarray:
     """Object mask of a crop by GrabCut, seeded with the aligned render's mask.
 
-    The render's eroded interior is probable foreground, its surroundings probable
-    background and the crop border definite background.
+    The render's eroded interior is foreground, its dilated surroundings probable
+    foreground, the rest probable background; the crop border and, when ``box`` (a
+    (S, S) bool mask of the object box) is given, everything outside the box are
+    definite background.
     """
     mask = np.full(prior.shape, cv2.GC_PR_BGD, np.uint8)
     k = np.ones((5, 5), np.uint8)
@@ -75,36 +114,117 @@ def grabcut_silhouette(crop_rgb: np.ndarray, prior: np.ndarray, iterations: int 
     near = cv2.dilate(prior.astype(np.uint8), k, iterations=3) > 0
     mask[near] = cv2.GC_PR_FGD
     mask[inner] = cv2.GC_FGD if inner.sum() > 50 else cv2.GC_PR_FGD
+    if box is not None:
+        mask[~box] = cv2.GC_BGD
     border = 3
     mask[:border], mask[-border:], mask[:, :border], mask[:, -border:] = (cv2.GC_BGD,) * 4
-    if not (mask == cv2.GC_PR_FGD).any() and not (mask == cv2.GC_FGD).any():
+    fg = (mask == cv2.GC_PR_FGD) | (mask == cv2.GC_FGD)
+    bg = (mask == cv2.GC_PR_BGD) | (mask == cv2.GC_BGD)
+    if not fg.any() or not bg.any():
         return prior.astype(bool)
     bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
     try:
-        cv2.grabCut(crop_rgb, mask, None, bgd, fgd, iterations, cv2.GC_INIT_WITH_MASK)
+        cv2.grabCut(crop_rgb, mask, (0, 0, 1, 1), bgd, fgd, iterations, cv2.GC_INIT_WITH_MASK)
     except cv2.error:
         return prior.astype(bool)
     return (mask == cv2.GC_FGD) | (mask == cv2.GC_PR_FGD)
 
 
-def superpixel_median(
-    labels: np.ndarray, rgb: np.ndarray, keep: np.ndarray, n: int = 150
-) -> np.ndarray:
-    """Replace labels by the median label of each SLIC superpixel inside ``keep``."""
+def _slic(rgb: np.ndarray, keep: np.ndarray, n: int) -> np.ndarray:
+    """SLIC regions inside ``keep`` (−1 outside), (S, S) int."""
     from skimage.segmentation import slic
 
+    if keep.sum() < 2:
+        return np.full(keep.shape, -1, np.int64)
     seg = slic(rgb, n_segments=n, compactness=10.0, start_label=0, mask=keep)
-    out = labels.copy()
-    for s in np.unique(seg[keep]):
-        if s < 0:
-            continue
-        region = (seg == s) & keep
+    return np.where(keep, seg, -1)
+
+
+def region_vote(probs: np.ndarray, seg: np.ndarray) -> np.ndarray:
+    """Per region of ``seg`` (≥ 0), the label with the most probability mass.
+
+    Parameters
+    ----------
+    probs : (S, S, L) float
+        Per-pixel label probabilities (label 0 = background column, unused).
+    seg : (S, S) int
+        Region index per pixel, −1 = not in any region.
+
+    Returns
+    -------
+    (S, S) uint8, 0 where ``seg`` < 0.
+    """
+    out = np.zeros(seg.shape, np.uint8)
+    inside = seg >= 0
+    if not inside.any():
+        return out
+    ids = seg[inside]
+    n = int(ids.max()) + 1
+    mass = np.zeros((n, probs.shape[-1]))
+    for c in range(1, probs.shape[-1]):
+        mass[:, c] = np.bincount(ids, weights=probs[..., c][inside], minlength=n)
+    out[inside] = np.argmax(mass[:, 1:], axis=1)[ids] + 1
+    return out
+
+
+def region_median(labels: np.ndarray, seg: np.ndarray) -> np.ndarray:
+    """Per region of ``seg`` (≥ 0), the median of the non-zero labels (the paper's rule)."""
+    out = np.zeros(seg.shape, np.uint8)
+    for s in np.unique(seg[seg >= 0]):
+        region = seg == s
         vals = labels[region]
         vals = vals[vals > 0]
-        if len(vals):
-            out[region] = int(np.median(vals))
-    out[~keep] = 0
+        out[region] = int(np.median(vals)) if len(vals) else 0
     return out
+
+
+def label_probabilities(
+    desc_a: np.ndarray,
+    desc_b: np.ndarray,
+    parts_b: np.ndarray,
+    n_labels: int,
+    settings: TransferSettings,
+) -> np.ndarray:
+    """Per crop pixel, the distribution over part labels of its matches in the render.
+
+    Parameters
+    ----------
+    desc_a, desc_b : (d, g, g) float
+        Descriptors of the photo crop and of the render crop.
+    parts_b : (S, S) uint8
+        Part labels of the render crop (0 off the object).
+    n_labels : int
+        Number of labels including background (probabilities have this many columns).
+    settings : TransferSettings
+
+    Returns
+    -------
+    (S, S, n_labels) float32; column 0 is 0 (matches are only among object cells), and
+    all zeros when the render has no object cell.
+    """
+    g = MATCH_GRID
+    lab_b = cv2.resize(parts_b, (g, g), interpolation=cv2.INTER_NEAREST).reshape(-1)
+    on_b = lab_b > 0
+    probs = np.zeros((g * g, n_labels), np.float32)
+    if not on_b.any():
+        return np.zeros((INPUT_SIZE, INPUT_SIZE, n_labels), np.float32)
+    cell = INPUT_SIZE / g
+    yy, xx = np.mgrid[0:g, 0:g]
+    pos = (np.stack([xx.reshape(-1), yy.reshape(-1)], 1) + 0.5) * cell
+    pos_b = pos[on_b]
+    d2 = ((pos[:, None, :] - pos_b[None, :, :]) ** 2).sum(-1)
+    logit = -d2 / (2.0 * settings.window_px**2)
+    if math.isfinite(settings.temperature):
+        sim = _upsample(desc_a, g) @ _upsample(desc_b, g)[on_b].T  # (g², n_b)
+        logit = logit + sim / settings.temperature
+    logit -= logit.max(axis=1, keepdims=True)
+    w = np.exp(logit)
+    w /= w.sum(axis=1, keepdims=True)
+    for c in range(1, n_labels):
+        probs[:, c] = w[:, lab_b[on_b] == c].sum(axis=1)
+    return cv2.resize(
+        probs.reshape(g, g, n_labels), (INPUT_SIZE, INPUT_SIZE), interpolation=cv2.INTER_LINEAR
+    ).reshape(INPUT_SIZE, INPUT_SIZE, n_labels)
 
 
 def transfer_parts(
@@ -113,9 +233,8 @@ def transfer_parts(
     rgb: np.ndarray,
     pf: PhotoFeatures,
     viewpoint: Viewpoint,
-    *,
-    window_px: float = 14.0,
-    temperature: float = 0.05,
+    n_parts: int,
+    settings: TransferSettings = DEFAULT_SETTINGS,
 ) -> PartLabels:
     """Transfer the template's part labels onto the photo.
 
@@ -130,58 +249,55 @@ def transfer_parts(
     pf : PhotoFeatures
         F_a and the crop of the photo (from :meth:`Aligner.photo_features`).
     viewpoint : Viewpoint
-        The aligned viewpoint.
-    window_px : float
-        σ (crop pixels) of the spatial prior on where a photo pixel's match may lie.
-    temperature : float
-        Softmax temperature on descriptor cosine similarity.
+        The aligned viewpoint (tilt included; distance is ignored, the render is cropped
+        to its own box like every template render).
+    n_parts : int
+        Number of parts of the template (labels are 1..n_parts).
+    settings : TransferSettings
     """
-    # The loop's view (untilted, as in training) gives F_b; the tilted view gives the paste.
-    flat = Viewpoint(viewpoint.azimuth, viewpoint.elevation, 0.0, DEFAULT_DISTANCE)
-    r = renderer.render(flat, parts=True)
-    prep = prepare_render(r.rgb, r.alpha, r.depth, flat)
-    fb = aligner.runner.run("correspondence", {"image": prep.image[None]})["descriptors"][0]
-    parts_b = warp(r.parts, prep.matrix, nearest=True)
-    alpha_b = warp(r.alpha, prep.matrix, nearest=True) > 0.5
-
-    tilted = renderer.render(
-        Viewpoint(viewpoint.azimuth, viewpoint.elevation, viewpoint.tilt, DEFAULT_DISTANCE),
-        parts=True,
-    )
-    tbox = mask_box(tilted.alpha) or Box(0, 0, tilted.alpha.shape[1], tilted.alpha.shape[0])
+    if settings.silhouette not in ("grabcut", "render") or settings.vote not in ("mass", "median"):
+        raise ValueError(f"unknown transfer settings {settings}")
+    t0 = time.perf_counter()
+    vp = Viewpoint(viewpoint.azimuth, viewpoint.elevation, viewpoint.tilt, DEFAULT_DISTANCE)
+    r = renderer.render(vp, parts=True)
+    assert r.parts is not None
+    t1 = time.perf_counter()
+    # The render, cropped to its own box exactly as the loop crops it, is both the source
+    # of the descriptors F_b and the pasted baseline (same tilt as the estimate).
+    tbox = mask_box(r.alpha) or Box(0, 0, r.alpha.shape[1], r.alpha.shape[0])
     m_t = square_crop_matrix(tbox)
-    paste = warp(tilted.parts, m_t, nearest=True)
-    paste_alpha = warp(tilted.alpha, m_t, nearest=True) > 0.5
-
-    # Match photo pixels to template pixels on a MATCH_GRID² grid.
-    g = MATCH_GRID
-    cell = INPUT_SIZE / g
-    da = _upsample(pf.descriptors[0], g)
-    db = _upsample(fb, g)
-    lab_b = cv2.resize(parts_b, (g, g), interpolation=cv2.INTER_NEAREST).reshape(-1)
-    on_b = (
-        cv2.resize(alpha_b.astype(np.uint8), (g, g), interpolation=cv2.INTER_NEAREST).reshape(-1)
-        > 0
+    paste = warp(r.parts, m_t, nearest=True)
+    paste_alpha = warp(r.alpha, m_t, nearest=True) > 0.5
+    paste = np.where(paste_alpha, paste, 0).astype(np.uint8)
+    n_labels = n_parts + 1
+    need_desc = math.isfinite(settings.temperature)
+    t2 = time.perf_counter()
+    if need_desc:
+        image = normalize(warp(r.rgb, m_t))
+        fb = aligner.runner.run("correspondence", {"image": image[None]})["descriptors"][0]
+    t3 = time.perf_counter()
+    probs = label_probabilities(
+        pf.descriptors[0], fb if need_desc else pf.descriptors[0], paste, n_labels, settings
     )
-    labels_crop = np.zeros((INPUT_SIZE, INPUT_SIZE), np.uint8)
-    if on_b.any():
-        yy, xx = np.mgrid[0:g, 0:g]
-        pos = np.stack([xx.reshape(-1), yy.reshape(-1)], 1) * cell
-        pos_b = pos[on_b]
-        sim = da @ db[on_b].T  # (g², n_b)
-        d2 = ((pos[:, None, :] - pos_b[None, :, :]) ** 2).sum(-1)
-        logit = sim / temperature - d2 / (2 * window_px**2)
-        best = np.argmax(logit, axis=1)
-        grid_labels = lab_b[on_b][best].reshape(g, g).astype(np.uint8)
-        labels_crop = cv2.resize(
-            grid_labels, (INPUT_SIZE, INPUT_SIZE), interpolation=cv2.INTER_NEAREST
-        )
 
     crop_rgb = warp(rgb, pf.matrix)
-    sil = grabcut_silhouette(crop_rgb, paste_alpha | alpha_b)
-    # Inside the silhouette but unmatched pixels fall back to the pasted label.
-    labels_crop = np.where(labels_crop > 0, labels_crop, paste)
-    labels_crop = superpixel_median(labels_crop, crop_rgb, sil)
+    if settings.silhouette == "grabcut":
+        h, w = pf.shape
+        inside = warp(np.ones((h, w), np.uint8), pf.matrix, nearest=True) > 0
+        sil = grabcut_silhouette(crop_rgb, paste_alpha, inside)
+    else:
+        sil = paste_alpha.copy()
+    if settings.superpixels > 0:
+        seg = _slic(crop_rgb, sil, settings.superpixels)
+    else:
+        seg = np.where(sil, np.arange(sil.size).reshape(sil.shape), -1)
+    if settings.vote == "mass" or settings.superpixels == 0:
+        labels_crop = region_vote(probs, seg)
+    else:
+        per_pixel = (np.argmax(probs[..., 1:], axis=-1) + 1).astype(np.uint8)
+        labels_crop = region_median(per_pixel, seg)
+    if not probs[..., 1:].any():  # nothing rendered: nothing to transfer
+        labels_crop[:] = 0
 
     # Back to the photo's pixels.
     h, w = pf.shape
@@ -192,6 +308,8 @@ def transfer_parts(
 
     return PartLabels(
         labels=to_photo(labels_crop),
-        baseline=to_photo(np.where(paste_alpha, paste, 0).astype(np.uint8)),
+        baseline=to_photo(paste),
         silhouette=to_photo(sil.astype(np.uint8)) > 0,
+        render_ms=(t1 - t0) * 1000,
+        inference_ms=(t3 - t2) * 1000,
     )

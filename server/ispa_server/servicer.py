@@ -38,13 +38,13 @@ from ispa_server.aligner import Timings as AlignTimings
 from ispa_server.calls import metadata_value, request_id_var
 from ispa_server.errors import (
     InvalidRequest,
-    NotImplementedYet,
     NotReady,
     UnknownSession,
     status_for,
 )
 from ispa_server.geometry import Viewpoint, wrap_angle
 from ispa_server.metrics import ServerMetrics
+from ispa_server.part_transfer import transfer_parts
 from ispa_server.sessions import (
     SessionOptions,
     SessionSpec,
@@ -190,9 +190,38 @@ class PoseCore:
         timings = _sum_timings(results[0].timings, results[1].timings, t0)
         return conv.RelativeResult(delta, vf, vr, aligned, timings)
 
-    def transfer_parts(self, session_id: str) -> None:
-        """Not implemented yet (part transfer arrives with issue 6)."""
-        raise NotImplementedYet("TransferParts is not implemented by this server yet")
+    def transfer_parts(
+        self,
+        session_id: str,
+        photo: conv.Photo,
+        viewpoint: Viewpoint | None,
+        *,
+        cancelled: Callable[[], bool],
+    ) -> conv.PartTransfer:
+        """Align (session defaults) unless ``viewpoint`` is given, then transfer part labels."""
+        t0 = time.perf_counter()
+        spec, template = self._session_template(session_id)
+        with self.store.acquire(session_id) as session:
+            pf = self.aligner.photo_features(photo.rgb, photo.box)
+            t = AlignTimings()
+            if viewpoint is None:
+                opts = self._options(spec.options, None, None)
+                aligned = self._run(session.renderer, pf, opts, cancelled, None)
+                viewpoint, t = aligned.viewpoint, aligned.timings
+            if cancelled():
+                raise AlignmentCancelled()
+            parts = transfer_parts(
+                self.aligner, session.renderer, photo.rgb, pf, viewpoint, len(template.part_names)
+            )
+        timings = AlignTimings(
+            decode_ms=photo.decode_ms,
+            features_ms=pf.ms,
+            coarse_ms=t.coarse_ms,
+            render_ms=t.render_ms + parts.render_ms,
+            inference_ms=max(t.features_ms - pf.ms, 0.0) + t.inference_ms + parts.inference_ms,
+            total_ms=(time.perf_counter() - t0) * 1000 + photo.decode_ms,
+        )
+        return conv.PartTransfer(parts.labels, template.part_names, viewpoint, timings)
 
     def _options(
         self, session: SessionOptions, tau: conv.Tau | None, max_iterations: int | None
@@ -409,9 +438,17 @@ class PoseServicer(pose_pb2_grpc.PoseServiceServicer):
 
     @_unary
     def TransferParts(self, request: pose_pb2.TransferPartsRequest, context: Any) -> Any:
-        """Not implemented yet: UNIMPLEMENTED."""
-        self.core.transfer_parts(_session_id(request.session_id, context))
-        return pose_pb2.TransferPartsResponse()
+        """Align (unless a viewpoint is given), then transfer the template's part labels."""
+        core = self.core
+        session_id = _session_id(request.session_id, context)
+        photo = conv.photo(request.image, request, "box", self.max_image_pixels)
+        vp = (
+            conv.viewpoint_in(request.viewpoint, "viewpoint")
+            if request.HasField("viewpoint")
+            else None
+        )
+        result = core.transfer_parts(session_id, photo, vp, cancelled=_gone(context))
+        return conv.parts_response(result)
 
 
 def _session_id(field_value: str, context: grpc.ServicerContext) -> str:

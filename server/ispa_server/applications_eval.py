@@ -1,0 +1,501 @@
+"""Measurements of the two applications of section 5 (onnxruntime only, in-process).
+
+Both run the server's own :class:`~ispa_server.aligner.Aligner` with the server's
+default session options (the template rendered at the default ``image_size``) on
+held-out meshes (the dataset index's test split) over background photos not used in
+training; no gRPC is involved, so the figures are the service's without transport::
+
+    python -m ispa_server.applications_eval localize --episodes 50 --json build/localize.json
+    python -m ispa_server.applications_eval parts --images 50 --json build/parts.json
+
+``localize``: per category, ``--episodes`` episodes of :mod:`ispa_server.localization`.
+Each pairs two *different* test instances: the reference image shows one of them at a
+PASCAL3D+-like viewpoint, the camera looks at the other and starts at an independent
+such viewpoint.  Reported: the median final error (geodesic, camera's final viewpoint
+vs the reference's true viewpoint, both in the canonical frame), the share within 15°,
+the median number of steps, and the same error modulo the template's symmetry.
+
+``parts``: per category, ``--images`` photos of test instances whose true labels come
+from their own faces (:func:`ispa_server.parts.label_faces`); labels are transferred
+after the method's own alignment and compared with the truth as IoU per part
+(intersections and unions summed over the images), side by side with pasting the
+aligned render's labels.  ``--tune`` instead scores a grid of
+:class:`~ispa_server.part_transfer.TransferSettings` on *train*-split meshes (never the
+reported ones), aligning each photo once.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import trimesh
+
+from ispa_server.aligner import Aligner, AlignOptions
+from ispa_server.app import bins_from_manifest, default_options
+from ispa_server.evaluate import PHOTO_DISTANCE, PHOTO_SIZE, randomize_untextured
+from ispa_server.geometry import Viewpoint, geodesic_error_deg
+from ispa_server.localization import (
+    CameraSimulator,
+    CoreLocalizer,
+    clip_box,
+    run_episode,
+    strip_image,
+)
+from ispa_server.meshes import merged_mesh, to_scene
+from ispa_server.networks import NetworkSet
+from ispa_server.part_transfer import DEFAULT_SETTINGS, TransferSettings, transfer_parts
+from ispa_server.parts import label_faces
+from ispa_server.rendering import TemplateRenderer
+from ispa_server.settings import ServerSettings
+from ispa_server.synthesis import load_backgrounds, sample_viewpoint, synthesize
+from ispa_server.templates import TemplateRegistry
+
+log = logging.getLogger("ispa_server.applications_eval")
+
+CATEGORIES = ("chair", "sofa", "diningtable", "bed")
+SUCCESS_DEG = 15.0
+
+
+@dataclass
+class Setup:
+    """What both measurements share."""
+
+    aligner: Aligner
+    registry: TemplateRegistry
+    options: AlignOptions
+    image_size: int
+    backgrounds: list[np.ndarray]
+    index: Path
+    trained: bool
+
+    def meshes(self, category: str, split: str, rng: np.random.Generator) -> list[Any]:
+        """(id, scene) of one category's meshes of a split, untextured ones coloured."""
+        doc = json.loads(self.index.read_text())
+        out = []
+        for e in doc["entries"]:
+            if e["split"] == split and e["category"] == category:
+                loaded = trimesh.load(str(self.index.parent / e["path"]), process=False)
+                scene = to_scene(loaded)  # type: ignore[arg-type]
+                out.append((e["id"], randomize_untextured(scene, rng)))
+        return out
+
+
+def load_setup(a: argparse.Namespace) -> Setup:
+    """Networks, templates, options and backgrounds from the command line."""
+    os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+    settings = ServerSettings(models_dir=a.models, templates_dir=a.templates, metrics_port=None)
+    nets = NetworkSet(a.models, threads=a.threads)
+    defaults = default_options(settings)
+    options = AlignOptions(
+        tau=defaults.tau,
+        max_iterations=a.max_iterations or defaults.max_iterations,
+        hypotheses=a.hypotheses or defaults.coarse_hypotheses,
+    )
+    return Setup(
+        aligner=Aligner(nets, bins_from_manifest(nets.manifest.raw)),
+        registry=TemplateRegistry.load(a.templates),
+        options=options,
+        image_size=defaults.image_size,
+        backgrounds=load_backgrounds(a.backgrounds),
+        index=a.index,
+        trained=bool(nets.manifest.raw.get("training", {}).get("trained", False)),
+    )
+
+
+def _vp(v: Viewpoint) -> list[float]:
+    return [round(float(x), 2) for x in (v.azimuth, v.elevation, v.tilt)]
+
+
+def _photo_viewpoint(rng: np.random.Generator) -> Viewpoint:
+    v = sample_viewpoint(rng)
+    return Viewpoint(v.azimuth, v.elevation, v.tilt, PHOTO_DISTANCE)
+
+
+# --- localization ----------------------------------------------------------------------
+
+
+def localize_category(
+    setup: Setup,
+    category: str,
+    episodes: int,
+    seed: int,
+    *,
+    tau: float,
+    max_steps: int,
+    warm_start: bool,
+    strips: Path | None = None,
+    n_strips: int = 0,
+) -> list[dict[str, Any]]:
+    """Run ``episodes`` episodes of one category; one record per episode."""
+    rng = np.random.default_rng(seed)
+    meshes = setup.meshes(category, "test", rng)
+    if len(meshes) < 2:
+        raise ValueError(f"{category}: need two test instances, found {len(meshes)}")
+    template = setup.registry.for_category(category)
+    out: list[dict[str, Any]] = []
+    with (
+        TemplateRenderer(template, setup.image_size) as tr,
+        TemplateRenderer(meshes[0][1], PHOTO_SIZE) as ref_r,
+        TemplateRenderer(meshes[0][1], PHOTO_SIZE) as cam_r,
+    ):
+        for e in range(episodes):
+            i = e % len(meshes)
+            j = (i + 1 + int(rng.integers(len(meshes) - 1))) % len(meshes)
+            reference, start = _photo_viewpoint(rng), _photo_viewpoint(rng)
+            ref_seed, cam_seed = (int(x) for x in rng.integers(0, 2**31, 2))
+            ref_r.set_object(meshes[j][1])
+            ref_rgb, ref_box = CameraSimulator(ref_r, setup.backgrounds, ref_seed).frame(reference)
+            cam_r.set_object(meshes[i][1])
+            camera = CameraSimulator(cam_r, setup.backgrounds, cam_seed)
+            t0 = time.perf_counter()
+            loc = CoreLocalizer(
+                setup.aligner,
+                tr,
+                ref_rgb,
+                ref_box,
+                setup.options,
+                template.symmetry,
+                warm_start=warm_start,
+            )
+            keep = strips is not None and e < n_strips
+            ep = run_episode(
+                camera,
+                loc,
+                start,
+                reference,
+                tau=tau,
+                max_steps=max_steps,
+                symmetry=template.symmetry,
+                keep_frames=keep,
+            )
+            if keep and strips is not None:
+                from PIL import Image
+
+                strips.mkdir(parents=True, exist_ok=True)
+                Image.fromarray(strip_image(ref_rgb, ep)).save(strips / f"{category}-{e:03d}.png")
+            out.append(
+                {
+                    "category": category,
+                    "camera_mesh": meshes[i][0],
+                    "reference_mesh": meshes[j][0],
+                    "reference": _vp(reference),
+                    "reference_estimate": _vp(loc.reference),
+                    "reference_estimate_error_deg": round(
+                        geodesic_error_deg(loc.reference, reference), 2
+                    ),
+                    "start": _vp(start),
+                    "final": _vp(ep.final),
+                    "start_error_deg": round(geodesic_error_deg(start, reference), 2),
+                    "error_by_step_deg": [round(s.error_deg, 2) for s in ep.steps],
+                    "final_error_deg": round(ep.error_deg, 2),
+                    "symmetric_final_error_deg": round(ep.symmetric_error_deg, 2),
+                    "steps": len(ep.steps),
+                    "converged": ep.converged,
+                    "alignments": loc.alignments,
+                    "seconds": round(time.perf_counter() - t0, 2),
+                }
+            )
+    return out
+
+
+def localization_summary(records: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Median final error, success rate, steps (and the symmetric figures) of episodes."""
+    err = np.array([r["final_error_deg"] for r in records])
+    sym = np.array([r["symmetric_final_error_deg"] for r in records])
+    steps = np.array([r["steps"] for r in records])
+    ref = np.array([r["reference_estimate_error_deg"] for r in records])
+    return {
+        "episodes": len(records),
+        "median_final_error_deg": round(float(np.median(err)), 2),
+        "within_15deg": round(float(np.mean(err <= SUCCESS_DEG)), 3),
+        "median_symmetric_final_error_deg": round(float(np.median(sym)), 2),
+        "symmetric_within_15deg": round(float(np.mean(sym <= SUCCESS_DEG)), 3),
+        "median_steps": float(np.median(steps)),
+        "mean_steps": round(float(np.mean(steps)), 2),
+        "converged": round(float(np.mean([r["converged"] for r in records])), 3),
+        "median_start_error_deg": round(
+            float(np.median([r["start_error_deg"] for r in records])), 2
+        ),
+        "median_reference_estimate_error_deg": round(float(np.median(ref)), 2),
+        "seconds": round(float(sum(r["seconds"] for r in records)), 1),
+    }
+
+
+# --- part transfer ---------------------------------------------------------------------
+
+
+def iou_counts(pred: np.ndarray, truth: np.ndarray, n_labels: int) -> np.ndarray:
+    """(2, n_labels) int: per label, |pred ∩ truth| and |pred ∪ truth| in pixels."""
+    p, t = pred.ravel().astype(np.int64), truth.ravel().astype(np.int64)
+    inter = np.bincount(p[p == t], minlength=n_labels)[:n_labels]
+    cp = np.bincount(p, minlength=n_labels)[:n_labels]
+    ct = np.bincount(t, minlength=n_labels)[:n_labels]
+    return np.stack([inter, cp + ct - inter])
+
+
+@dataclass
+class PartsScore:
+    """IoU accumulators of one method on one category."""
+
+    counts: np.ndarray  # (2, n_labels) summed over images
+    per_image_miou: list[float]
+
+    @classmethod
+    def empty(cls, n_labels: int) -> PartsScore:
+        """No images yet."""
+        return cls(np.zeros((2, n_labels), np.int64), [])
+
+    def add(self, pred: np.ndarray, truth: np.ndarray) -> None:
+        """Count one image."""
+        c = iou_counts(pred, truth, self.counts.shape[1])
+        self.counts += c
+        present = c[1, 1:] > 0
+        if present.any():
+            self.per_image_miou.append(float((c[0, 1:][present] / c[1, 1:][present]).mean()))
+
+    def report(self, names: Sequence[str]) -> dict[str, Any]:
+        """IoU per part (and background), their mean over parts, per-image mean mIoU."""
+        iou = self.counts[0] / np.maximum(self.counts[1], 1)
+        return {
+            "iou": {n: round(float(iou[i + 1]), 4) for i, n in enumerate(names)},
+            "background_iou": round(float(iou[0]), 4),
+            "miou": round(float(iou[1:].mean()), 4),
+            "per_image_miou": round(float(np.mean(self.per_image_miou or [0.0])), 4),
+        }
+
+
+def parts_category(
+    setup: Setup,
+    category: str,
+    images: int,
+    seed: int,
+    candidates: Sequence[TransferSettings],
+    *,
+    split: str = "test",
+    with_truth: bool = False,
+) -> dict[str, Any]:
+    """Transfer labels onto ``images`` photos of one category with every candidate.
+
+    Each photo is aligned once (the method's own alignment); every candidate and the
+    paste baseline reuse it. With ``with_truth`` the default settings are also run from
+    the true viewpoint (a diagnostic that separates alignment error from transfer error).
+    """
+    rng = np.random.default_rng(seed)
+    meshes = [
+        (name, scene, label_faces(merged_mesh(scene), category))
+        for name, scene in setup.meshes(category, split, rng)
+    ]
+    if not meshes:
+        raise ValueError(f"{category}: no {split}-split meshes")
+    template = setup.registry.for_category(category)
+    names = template.part_names
+    n_labels = len(names) + 1
+    scores = {i: PartsScore.empty(n_labels) for i in range(len(candidates))}
+    paste = PartsScore.empty(n_labels)
+    truth_scores = {"transfer": PartsScore.empty(n_labels), "paste": PartsScore.empty(n_labels)}
+    align_err: list[float] = []
+    t0 = time.perf_counter()
+    with (
+        TemplateRenderer(template, setup.image_size) as tr,
+        TemplateRenderer(meshes[0][1], PHOTO_SIZE) as pr,
+    ):
+        for k in range(images):
+            _, scene, fparts = meshes[k % len(meshes)]
+            pr.set_object(scene, face_parts=fparts)
+            vp = _photo_viewpoint(rng)
+            photo = synthesize(rng, pr, setup.backgrounds, vp, occlusion=0.0)
+            gt = pr.render(vp, parts=True).parts
+            assert gt is not None
+            box = clip_box(photo.box, photo.full.shape)
+            pf = setup.aligner.photo_features(photo.full, box)
+            est = setup.aligner.align_features(tr, pf, setup.options).viewpoint
+            align_err.append(geodesic_error_deg(est, vp))
+            for i, s in enumerate(candidates):
+                out = transfer_parts(setup.aligner, tr, photo.full, pf, est, len(names), s)
+                scores[i].add(out.labels, gt)
+                if i == 0:
+                    paste.add(out.baseline, gt)
+            if with_truth:
+                out = transfer_parts(setup.aligner, tr, photo.full, pf, vp, len(names))
+                truth_scores["transfer"].add(out.labels, gt)
+                truth_scores["paste"].add(out.baseline, gt)
+    rep: dict[str, Any] = {
+        "images": images,
+        "split": split,
+        "part_names": list(names),
+        "median_alignment_error_deg": round(float(np.median(align_err)), 2),
+        "transfer": [
+            {"settings": asdict(s), **scores[i].report(names)} for i, s in enumerate(candidates)
+        ],
+        "paste_baseline": paste.report(names),
+        "seconds": round(time.perf_counter() - t0, 1),
+    }
+    if with_truth:
+        rep["from_true_viewpoint"] = {k: v.report(names) for k, v in truth_scores.items()}
+    return rep
+
+
+TUNING_GRID: dict[str, Sequence[Any]] = {
+    "window_px": (8.0, 14.0, 24.0),
+    "temperature": (0.02, 0.05, 0.1, float("inf")),
+    "silhouette": ("grabcut", "render"),
+    "superpixels": (0, 150, 300),
+    "vote": ("mass", "median"),
+}
+
+
+def tuning_candidates(grid: dict[str, Sequence[Any]]) -> list[TransferSettings]:
+    """One-at-a-time variations of the defaults (the defaults first)."""
+    out = [DEFAULT_SETTINGS]
+    for name, values in grid.items():
+        for v in values:
+            s = replace(DEFAULT_SETTINGS, **{name: v})
+            if s not in out:
+                out.append(s)
+    return out
+
+
+# --- command line ----------------------------------------------------------------------
+
+
+def markdown_localization(rep: dict[str, Any]) -> str:
+    """Markdown table of a localization report."""
+    rows = [
+        "| category | episodes | median final error | within 15° | median steps | "
+        "symmetric: median / within 15° | reference alone: median error |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for c, r in rep["categories"].items():
+        rows.append(
+            f"| {c} | {r['episodes']} | {r['median_final_error_deg']:.1f}° | "
+            f"{100 * r['within_15deg']:.0f}% | {r['median_steps']:.0f} | "
+            f"{r['median_symmetric_final_error_deg']:.1f}° / {100 * r['symmetric_within_15deg']:.0f}% | "
+            f"{r['median_reference_estimate_error_deg']:.1f}° |"
+        )
+    return "\n".join(rows)
+
+
+def markdown_parts(rep: dict[str, Any]) -> str:
+    """Markdown table of a parts report (transfer with the first settings vs paste)."""
+    rows = ["| category | part | transfer IoU | paste IoU |", "|---|---|---|---|"]
+    for c, r in rep["categories"].items():
+        t, p = r["transfer"][0], r["paste_baseline"]
+        for n in r["part_names"]:
+            rows.append(f"| {c} | {n} | {t['iou'][n]:.3f} | {p['iou'][n]:.3f} |")
+        rows.append(f"| {c} | **mean** | **{t['miou']:.3f}** | **{p['miou']:.3f}** |")
+    return "\n".join(rows)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command line (see the module docstring)."""
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--index", type=Path, default=Path("data/sweethome3d/index.json"))
+    common.add_argument(
+        "--backgrounds", type=Path, action="append", default=None,
+        help="background photo folder (default /usr/share/backgrounds/mate/nature)",
+    )  # fmt: skip
+    common.add_argument("--models", type=Path, default=Path("models"))
+    common.add_argument("--templates", type=Path, default=Path("templates"))
+    common.add_argument("--category", action="append", help="repeatable; default all four")
+    common.add_argument("--seed", type=int, default=11)
+    common.add_argument("--threads", type=int, default=None)
+    common.add_argument("--max-iterations", type=int, default=None, help="default: server's")
+    common.add_argument("--hypotheses", type=int, default=None, help="default: server's")
+    common.add_argument("--json", type=Path)
+    ap = argparse.ArgumentParser(prog="python -m ispa_server.applications_eval")
+    sub = ap.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("localize", parents=[common], help="active viewpoint localization")
+    p.add_argument("--episodes", type=int, default=50, help="per category")
+    p.add_argument("--tau", type=float, default=2.5, help="stop when |Δ| < tau (degrees)")
+    p.add_argument("--max-steps", type=int, default=8)
+    p.add_argument("--cold", action="store_true", help="no warm start: coarse classifier each step")
+    p.add_argument("--strips", type=Path, help="folder for strip pictures of the first episodes")
+    p.add_argument("--n-strips", type=int, default=2, help="strips per category")
+    p = sub.add_parser("parts", parents=[common], help="part-segmentation transfer")
+    p.add_argument("--images", type=int, default=50, help="per category")
+    p.add_argument("--tune", action="store_true", help="score a settings grid on train meshes")
+    p.add_argument("--with-truth", action="store_true", help="also transfer from the true view")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Run one measurement and print its table."""
+    a = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
+    a.backgrounds = a.backgrounds or [Path("/usr/share/backgrounds/mate/nature")]
+    setup = load_setup(a)
+    cats = a.category or list(CATEGORIES)
+    config = {
+        "seed": a.seed,
+        "backgrounds": [str(b) for b in a.backgrounds],
+        "index": str(a.index),
+        "align_options": {
+            "tau_deg": list(setup.options.tau),
+            "max_iterations": setup.options.max_iterations,
+            "hypotheses": setup.options.hypotheses,
+            "template_image_size": setup.image_size,
+        },
+        "models_trained": setup.trained,
+    }
+    rep: dict[str, Any] = {"command": a.command, "config": config, "categories": {}}
+    if a.command == "localize":
+        config.update(
+            episodes=a.episodes, tau_deg=a.tau, max_steps=a.max_steps, warm_start=not a.cold
+        )
+        records: list[dict[str, Any]] = []
+        for k, c in enumerate(cats):
+            recs = localize_category(
+                setup, c, a.episodes, a.seed * 100 + k, tau=a.tau, max_steps=a.max_steps,
+                warm_start=not a.cold, strips=a.strips, n_strips=a.n_strips,
+            )  # fmt: skip
+            records += recs
+            rep["categories"][c] = localization_summary(recs)
+            log.info("%s: %s", c, rep["categories"][c])
+        rep["all"] = localization_summary(records)
+        rep["episodes"] = records
+        table = markdown_localization(rep)
+    else:
+        candidates = tuning_candidates(TUNING_GRID) if a.tune else [DEFAULT_SETTINGS]
+        split = "train" if a.tune else "test"
+        config.update(images=a.images, split=split)
+        for k, c in enumerate(cats):
+            rep["categories"][c] = parts_category(
+                setup, c, a.images, a.seed * 100 + k, candidates, split=split,
+                with_truth=a.with_truth,
+            )  # fmt: skip
+            log.info("%s: %.0f s", c, rep["categories"][c]["seconds"])
+        if a.tune:
+            rep["tuning"] = tuning_table(rep, candidates)
+        table = markdown_parts(rep)
+    if a.json:
+        a.json.parent.mkdir(parents=True, exist_ok=True)
+        a.json.write_text(json.dumps(rep, indent=1))
+    log.info("\n%s", table)
+    if a.command == "parts" and a.tune:
+        log.info("\n%s", "\n".join(rep["tuning"]))
+
+
+def tuning_table(rep: dict[str, Any], candidates: Sequence[TransferSettings]) -> list[str]:
+    """One line per candidate: mean over categories of mIoU (paste baseline last)."""
+    cats = list(rep["categories"].values())
+    lines = []
+    for i, s in enumerate(candidates):
+        m = float(np.mean([c["transfer"][i]["miou"] for c in cats]))
+        per = " ".join(f"{c['transfer'][i]['miou']:.3f}" for c in cats)
+        lines.append(f"{m:.4f}  [{per}]  {asdict(s)}")
+    p = float(np.mean([c["paste_baseline"]["miou"] for c in cats]))
+    lines.append(f"{p:.4f}  paste baseline")
+    return lines
+
+
+if __name__ == "__main__":
+    main()

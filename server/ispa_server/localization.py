@@ -1,0 +1,471 @@
+"""Active viewpoint localization, simulated (section 5 of the paper).
+
+A camera looks at an object; a reference image shows *another* instance of the same
+category from the viewpoint the camera should reach.  Every step the camera sends its
+current frame, the service answers how the camera must move (Δazimuth, Δelevation,
+Δtilt = reference − frame, both estimated against the category's template, so both in
+the shared canonical frame), and the camera moves by the answer.  The episode ends when
+every component of the answer is below τ (the camera is where it should be) or after
+``max_steps`` answers.
+
+:class:`CameraSimulator` plays the camera: it renders a mesh from the camera's current
+viewpoint as a synthetic photo (:func:`~ispa_server.synthesis.synthesize`, with one seed
+per episode, so the light, colours and background stay put while the camera moves, as
+they would in a room).  Who answers is a :class:`Localizer`:
+
+* :class:`CoreLocalizer` — the server's aligner in-process (what the measurement in
+  :mod:`ispa_server.applications_eval` uses: no transport, same numbers);
+* :class:`ServiceLocalizer` — a running server, through the client SDK (what
+  ``ispa localize --simulate`` uses).
+
+Both estimate the reference's viewpoint once per episode and cache it (the reference
+does not change), and compute the move exactly as ``EstimateRelativeViewpoint`` does
+(:func:`ispa_server.servicer.relative_delta`, azimuth modulo 360°/n for templates with
+n-fold symmetry).  From the second step on they start the frame's alignment from where
+the camera should now be (the previous estimate plus the commanded move), which is
+what a tracker would do; ``warm_start=False`` runs the coarse classifier every step.
+"""
+
+from __future__ import annotations
+
+import io
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import TYPE_CHECKING, Protocol
+
+import cv2
+import numpy as np
+
+from ispa_server.aligner import Aligner, AlignOptions
+from ispa_server.geometry import Viewpoint, geodesic_error_deg, symmetric_error_deg, wrap_angle
+from ispa_server.preprocess import Box
+from ispa_server.rendering import TemplateRenderer
+from ispa_server.servicer import relative_delta
+from ispa_server.synthesis import synthesize
+
+if TYPE_CHECKING:
+    from ispa_client import Session as ClientSession
+
+CAMERA_DISTANCE = 3.0
+"""Camera distance of the simulated frames, template diagonals (as ``ispa-eval``)."""
+FRAME_SIZE = 256
+"""Side of the simulated frames, pixels."""
+ELEVATION_LIMITS = (-30.0, 85.0)
+"""The simulated camera cannot go below or above these elevations, degrees."""
+
+Move = tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class Answer:
+    """What the service said about one frame.
+
+    Attributes
+    ----------
+    move : (3,) float
+        (Δθ, Δφ, Δψ) degrees: reference − frame.
+    frame : Viewpoint
+        Estimated viewpoint of the frame.
+    reference : Viewpoint
+        Estimated viewpoint of the reference (cached for the episode).
+    """
+
+    move: Move
+    frame: Viewpoint
+    reference: Viewpoint
+
+
+class Localizer(Protocol):
+    """Answers "how must the camera move?" for one frame of an episode."""
+
+    def __call__(self, frame: np.ndarray, box: Box, predicted: Viewpoint | None) -> Answer:
+        """``predicted`` is where the camera should be after the last move (None at first)."""
+        ...
+
+
+class CoreLocalizer:
+    """The server's aligner, in-process, against one template renderer.
+
+    Parameters
+    ----------
+    aligner : Aligner
+    renderer : TemplateRenderer
+        The category template's renderer (used by this thread only).
+    reference : (H, W, 3) uint8
+        The reference image.
+    reference_box : Box or None
+        Object box in ``reference``; None = the whole image.
+    options : AlignOptions
+        Alignment options of every image (the server's session defaults).
+    symmetry : int
+        The template's symmetry order (see :func:`relative_delta`).
+    warm_start : bool
+        Start the frame's alignment from the predicted viewpoint after the first move.
+    """
+
+    def __init__(
+        self,
+        aligner: Aligner,
+        renderer: TemplateRenderer,
+        reference: np.ndarray,
+        reference_box: Box | None,
+        options: AlignOptions,
+        symmetry: int,
+        *,
+        warm_start: bool = True,
+    ) -> None:
+        self.aligner = aligner
+        self.renderer = renderer
+        self.options = options
+        self.symmetry = symmetry
+        self.warm_start = warm_start
+        self.reference = aligner.align(renderer, reference, reference_box, options).viewpoint
+        self.alignments = 1
+
+    def __call__(self, frame: np.ndarray, box: Box, predicted: Viewpoint | None) -> Answer:
+        """Align the frame (from ``predicted`` when warm-starting) and compare."""
+        start = predicted if self.warm_start else None
+        est = self.aligner.align(
+            self.renderer, frame, box, replace(self.options, start=start)
+        ).viewpoint
+        self.alignments += 1
+        return Answer(relative_delta(est, self.reference, self.symmetry), est, self.reference)
+
+
+class ServiceLocalizer:
+    """A running server, through the SDK, in one session.
+
+    The first frame goes through ``EstimateRelativeViewpoint`` (which aligns both images
+    and returns the reference's viewpoint, cached from then on); later frames are aligned
+    with ``Align`` (warm-started) and compared with the cached reference, so the reference
+    is not re-aligned every step. ``cache_reference=False`` sends every frame through
+    ``EstimateRelativeViewpoint`` instead (stateless, twice the work).
+
+    Parameters
+    ----------
+    session : ispa_client.Session
+        An open session on the category's template.
+    reference : bytes or (H, W, 3) uint8
+        The reference image (encoded file bytes or RGB pixels).
+    reference_box : (x0, y0, x1, y1) or None
+    symmetry : int
+        The template's symmetry order (``Template.symmetry_order``).
+    """
+
+    def __init__(
+        self,
+        session: ClientSession,
+        reference: bytes | np.ndarray,
+        reference_box: tuple[float, float, float, float] | None,
+        symmetry: int,
+        *,
+        cache_reference: bool = True,
+        warm_start: bool = True,
+    ) -> None:
+        self.session = session
+        self.reference_image = reference
+        self.reference_box = reference_box
+        self.symmetry = symmetry
+        self.cache_reference = cache_reference
+        self.warm_start = warm_start
+        self.reference: Viewpoint | None = None
+        self.calls = 0
+
+    def __call__(self, frame: np.ndarray, box: Box, predicted: Viewpoint | None) -> Answer:
+        """Ask the server about one frame."""
+        from ispa_client import Viewpoint as ClientViewpoint
+
+        fbox = (box.x0, box.y0, box.x1, box.y1)
+        self.calls += 1
+        if self.reference is None or not self.cache_reference:
+            rel = self.session.relative_viewpoint(
+                frame, self.reference_image, frame_box=fbox, reference_box=self.reference_box
+            )
+            self.reference = _from_client(rel.reference)
+            d = rel.delta
+            return Answer((d.azimuth, d.elevation, d.tilt), _from_client(rel.frame), self.reference)
+        start = None
+        if self.warm_start and predicted is not None:
+            start = ClientViewpoint(predicted.azimuth, predicted.elevation, predicted.tilt)
+        est = _from_client(self.session.align(frame, fbox, start=start).viewpoint)
+        return Answer(relative_delta(est, self.reference, self.symmetry), est, self.reference)
+
+
+def _from_client(v: object) -> Viewpoint:
+    return Viewpoint(v.azimuth, v.elevation, v.tilt, v.distance)  # type: ignore[attr-defined]
+
+
+def move_camera(camera: Viewpoint, move: Move) -> Viewpoint:
+    """The camera after moving by (Δθ, Δφ, Δψ): angles wrapped, elevation limited."""
+    lo, hi = ELEVATION_LIMITS
+    return Viewpoint(
+        float(wrap_angle(camera.azimuth + move[0])),
+        float(np.clip(camera.elevation + move[1], lo, hi)),
+        float(wrap_angle(camera.tilt + move[2])),
+        camera.distance,
+    )
+
+
+@dataclass(frozen=True)
+class Step:
+    """One step of an episode: the frame the camera took and what it did next.
+
+    Attributes
+    ----------
+    camera : Viewpoint
+        True viewpoint of the camera when it took the frame.
+    answer : Answer
+    error_deg : float
+        Geodesic error between ``camera`` and the reference's true viewpoint.
+    moved : bool
+        False on the last step of a converged episode (the camera stayed).
+    """
+
+    camera: Viewpoint
+    answer: Answer
+    error_deg: float
+    moved: bool
+
+
+@dataclass
+class Episode:
+    """One localization episode.
+
+    Attributes
+    ----------
+    reference : Viewpoint
+        True viewpoint of the reference image (of another instance), or the service's
+        estimate of it when the truth is unknown.
+    start, final : Viewpoint
+        True camera viewpoints at the start and at the end.
+    steps : list of Step
+        One per answer; ``len(steps)`` is the episode's step count.
+    converged : bool
+        True when the last answer was within τ on every axis.
+    error_deg : float
+        Geodesic error between ``final`` and ``reference``.
+    symmetric_error_deg : float
+        The same, modulo the template's symmetry about +z.
+    frames : list of (H, W, 3) uint8
+        The camera's frames, one per step plus the final view (when kept).
+    """
+
+    reference: Viewpoint
+    start: Viewpoint
+    final: Viewpoint
+    steps: list[Step]
+    converged: bool
+    error_deg: float
+    symmetric_error_deg: float
+    frames: list[np.ndarray] = field(default_factory=list)
+
+
+@dataclass
+class CameraSimulator:
+    """Renders a mesh from wherever the simulated camera is.
+
+    Parameters
+    ----------
+    renderer : TemplateRenderer
+        A :data:`FRAME_SIZE`² renderer showing the camera's object (``set_object``).
+    backgrounds : list of (H, W, 3) uint8
+        Background photos.
+    seed : int
+        Light, colours, background and box jitter of every frame (fixed per episode).
+    """
+
+    renderer: TemplateRenderer
+    backgrounds: Sequence[np.ndarray]
+    seed: int
+
+    def frame(self, camera: Viewpoint) -> tuple[np.ndarray, Box]:
+        """The camera's frame at ``camera`` and the object's (detector-like) box in it."""
+        v = Viewpoint(camera.azimuth, camera.elevation, camera.tilt, CAMERA_DISTANCE)
+        photo = synthesize(
+            np.random.default_rng(self.seed), self.renderer, self.backgrounds, v, occlusion=0.0
+        )
+        return photo.full, clip_box(photo.box, photo.full.shape)
+
+
+def clip_box(b: Box, shape: tuple[int, ...]) -> Box:
+    """The box limited to the image (the server refuses boxes outside it)."""
+    h, w = shape[:2]
+    return Box(max(0.0, b.x0), max(0.0, b.y0), min(float(w), b.x1), min(float(h), b.y1))
+
+
+def run_episode(
+    camera: CameraSimulator,
+    localizer: Localizer,
+    start: Viewpoint,
+    reference: Viewpoint | None,
+    *,
+    tau: float | Move = 2.5,
+    max_steps: int = 8,
+    symmetry: int = 1,
+    keep_frames: bool = False,
+) -> Episode:
+    """Move the camera by the localizer's answers until within ``tau`` or ``max_steps``.
+
+    Parameters
+    ----------
+    camera : CameraSimulator
+    localizer : Localizer
+    start : Viewpoint
+        The camera's true starting viewpoint.
+    reference : Viewpoint or None
+        The reference image's true viewpoint (only used to score the episode); None
+        when it is unknown: the episode is then scored against the service's estimate
+        of it (the distance still left to go by the service's account).
+    tau : float or (3,) float
+        Stop when |Δ| < tau degrees on every axis (one value, or one per axis).
+    max_steps : int
+        At most this many answers (and moves).
+    symmetry : int
+        Template symmetry order, for :attr:`Episode.symmetric_error_deg`.
+    keep_frames : bool
+        Keep every frame (and the final view) for a strip picture.
+    """
+    taus = (tau, tau, tau) if isinstance(tau, int | float) else tuple(tau)
+    pos = start
+    predicted: Viewpoint | None = None
+    steps: list[Step] = []
+    frames: list[np.ndarray] = []
+    converged = False
+    for _ in range(max_steps):
+        rgb, box = camera.frame(pos)
+        if keep_frames:
+            frames.append(rgb)
+        ans = localizer(rgb, box, predicted)
+        goal = reference or ans.reference
+        err = geodesic_error_deg(pos, goal)
+        if all(abs(d) < t for d, t in zip(ans.move, taus, strict=True)):
+            steps.append(Step(pos, ans, err, moved=False))
+            converged = True
+            break
+        steps.append(Step(pos, ans, err, moved=True))
+        pos = move_camera(pos, ans.move)
+        predicted = move_camera(ans.frame, ans.move)
+    if keep_frames and (not steps or steps[-1].moved):
+        frames.append(camera.frame(pos)[0])
+    goal = reference or (steps[-1].answer.reference if steps else start)
+    return Episode(
+        reference=goal,
+        start=start,
+        final=pos,
+        steps=steps,
+        converged=converged,
+        error_deg=geodesic_error_deg(pos, goal),
+        symmetric_error_deg=symmetric_error_deg(pos, goal, symmetry),
+        frames=frames,
+    )
+
+
+def strip_image(
+    reference: np.ndarray, episode: Episode, tile: int = 160, captions: bool = True
+) -> np.ndarray:
+    """A strip picture: the reference, then the camera's view at every step.
+
+    Returns
+    -------
+    (tile + 20, (1 + n)·tile, 3) uint8, captions (viewpoint, move) under each tile.
+    """
+    tiles = [reference] + list(episode.frames)
+    labels = ["reference"]
+    for i, s in enumerate(episode.steps):
+        c, m = s.camera, s.answer.move
+        text = f"{i}: {c.azimuth:.0f}/{c.elevation:.0f}/{c.tilt:.0f}"
+        if s.moved:
+            text += f" -> {m[0]:+.0f},{m[1]:+.0f},{m[2]:+.0f}"
+        labels.append(text)
+    if len(labels) < len(tiles):
+        f = episode.final
+        labels.append(f"end: {f.azimuth:.0f}/{f.elevation:.0f}/{f.tilt:.0f}")
+    pad = 20 if captions else 0
+    out = np.zeros((tile + pad, tile * len(tiles), 3), np.uint8)
+    for i, (img, text) in enumerate(zip(tiles, labels, strict=True)):
+        h, w = img.shape[:2]
+        s = tile / max(h, w)
+        small = cv2.resize(img, (max(1, round(w * s)), max(1, round(h * s))))
+        y, x = (tile - small.shape[0]) // 2, i * tile + (tile - small.shape[1]) // 2
+        out[y : y + small.shape[0], x : x + small.shape[1]] = small
+        if captions:
+            cv2.putText(
+                out, text, (i * tile + 3, tile + 14), cv2.FONT_HERSHEY_SIMPLEX, 0.33,
+                (255, 255, 255), 1, cv2.LINE_AA,
+            )  # fmt: skip
+    return out
+
+
+@dataclass
+class Simulation:
+    """A simulated episode against a running server (``ispa localize --simulate``).
+
+    Attributes
+    ----------
+    episode : Episode
+    reference : (H, W, 3) uint8
+        The reference image as decoded.
+    strip : (h, w, 3) uint8
+        Reference, then the camera's view at every step and at the end.
+    calls : int
+        RPCs sent (EstimateRelativeViewpoint once, then one Align per step).
+    """
+
+    episode: Episode
+    reference: np.ndarray
+    strip: np.ndarray
+    calls: int
+
+
+def simulate_with_service(
+    session: ClientSession,
+    symmetry: int,
+    mesh: str | Path,
+    reference: bytes,
+    *,
+    reference_box: tuple[float, float, float, float] | None = None,
+    start: Viewpoint | None = None,
+    tau: float | Move = 2.5,
+    max_steps: int = 8,
+    backgrounds: Sequence[str | Path] = (),
+    seed: int = 0,
+    up: str = "z",
+    front: str = "-y",
+) -> Simulation:
+    """Play the camera around ``mesh`` until the server says its view matches ``reference``.
+
+    Parameters
+    ----------
+    session : ispa_client.Session
+        Open session on the mesh's category template.
+    symmetry : int
+        That template's ``symmetry_order``.
+    mesh : path
+        The object the camera looks at (OBJ/PLY/GLB/...), ``up``/``front`` its frame.
+    reference : bytes
+        The reference image file (JPEG/PNG/WebP), sent as is.
+    start : Viewpoint, optional
+        The camera's starting viewpoint (drawn like PASCAL3D+ from ``seed`` when None).
+    backgrounds : paths
+        Background photo files or folders (a plain gradient when empty).
+    """
+    from PIL import Image
+
+    from ispa_server.meshes import load_canonical
+    from ispa_server.synthesis import load_backgrounds, sample_viewpoint
+
+    rng = np.random.default_rng(seed)
+    start = start or sample_viewpoint(rng)
+    with Image.open(io.BytesIO(reference)) as im:
+        ref_rgb = np.asarray(im.convert("RGB"))
+    bgs = load_backgrounds(list(backgrounds)) if backgrounds else []
+    scene = load_canonical(mesh, up=up, front=front)
+    loc = ServiceLocalizer(session, reference, reference_box, symmetry)
+    with TemplateRenderer(scene, FRAME_SIZE) as r:
+        camera = CameraSimulator(r, bgs, int(rng.integers(0, 2**31)))
+        ep = run_episode(
+            camera, loc, start, None, tau=tau, max_steps=max_steps, symmetry=symmetry,
+            keep_frames=True,
+        )  # fmt: skip
+    return Simulation(ep, ref_rgb, strip_image(ref_rgb, ep), loc.calls)

@@ -1,0 +1,219 @@
+"""The two applications over a real server: part transfer and active localization.
+
+Small on purpose (one or two held-out images, one or two iterations per alignment):
+these pin the contracts — label maps in the image's pixel frame with the template's
+part names, the camera moving by exactly the service's answers, the CLI's pictures.
+Accuracy is measured by ``python -m ispa_server.applications_eval`` (docs/applications.md).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import grpc
+import numpy as np
+import pytest
+import skimage
+import trimesh
+from conftest import RunningServer, _backgrounds, _heldout_index
+from PIL import Image
+
+from ispa.pose.v1 import pose_pb2, pose_pb2_grpc
+from ispa_client import PoseClient, Viewpoint
+from ispa_client.cli import main as cli_main
+from ispa_server.geometry import Viewpoint as ServerViewpoint
+from ispa_server.geometry import geodesic_error_deg
+from ispa_server.localization import (
+    CameraSimulator,
+    ServiceLocalizer,
+    move_camera,
+    run_episode,
+)
+from ispa_server.meshes import merged_mesh, to_scene
+from ispa_server.parts import label_faces
+from ispa_server.preprocess import BOX_MARGIN
+from ispa_server.rendering import TemplateRenderer
+from ispa_server.servicer import relative_delta
+from ispa_server.synthesis import synthesize
+
+SKIMAGE_DATA = Path(skimage.__file__).parent / "data"
+"""Background photos of the tests (the same as conftest's)."""
+
+
+@dataclass(frozen=True)
+class PartsPhoto:
+    """A held-out photo with its true part labels."""
+
+    rgb: np.ndarray
+    box: tuple[float, float, float, float]
+    truth: ServerViewpoint
+    parts: np.ndarray  # (H, W) uint8, 0 = background
+    mesh: Path
+
+
+def heldout_with_parts(category: str, vp: ServerViewpoint, seed: int, index: int = 0) -> PartsPhoto:
+    """A test-split mesh rendered as a photo, with labels from its own faces."""
+    root, entries = _heldout_index()
+    entry = [e for e in entries if e["category"] == category][index]
+    path = root / entry["path"]
+    scene = to_scene(trimesh.load(str(path), process=False))  # type: ignore[arg-type]
+    with TemplateRenderer(scene, 256) as r:
+        r.set_object(scene, face_parts=label_faces(merged_mesh(scene), category))
+        photo = synthesize(np.random.default_rng(seed), r, _backgrounds(), vp, occlusion=0.0)
+        parts = r.render(vp, parts=True).parts
+    assert parts is not None
+    b = photo.box
+    box = (max(0.0, b.x0), max(0.0, b.y0), min(256.0, b.x1), min(256.0, b.y1))
+    return PartsPhoto(photo.full, box, vp, parts, path)
+
+
+@pytest.fixture(scope="module")
+def chair_parts() -> PartsPhoto:
+    return heldout_with_parts("chair", ServerViewpoint(35.0, 15.0, 0.0, 3.0), seed=3)
+
+
+def png(rgb: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    Image.fromarray(rgb).save(buf, format="PNG")
+    return buf.getvalue()
+
+
+# --- part transfer ---------------------------------------------------------------------
+
+
+def test_transfer_parts_labels_the_object_in_the_image_frame(
+    server: RunningServer, chair_parts: PartsPhoto
+) -> None:
+    p = chair_parts
+    h, w = p.rgb.shape[:2]
+    with PoseClient(server.target, timeout=60) as client:
+        names = next(t for t in client.templates("chair") if t.is_default).part_names
+        with client.session("chair", max_iterations=2) as s:
+            aligned = s.transfer_parts(p.rgb, p.box)
+            given = s.transfer_parts(
+                p.rgb, p.box, viewpoint=Viewpoint(p.truth.azimuth, p.truth.elevation, 0.0)
+            )
+    for r in (aligned, given):
+        assert r.labels.shape == (h, w) and r.labels.dtype == np.uint8
+        assert r.part_names == names
+        assert 0 < int((r.labels > 0).sum()) and int(r.labels.max()) <= len(names)
+        # Labels only inside the box's square crop (with its margin), nowhere else.
+        x0, y0, x1, y1 = p.box
+        half = max(x1 - x0, y1 - y0) * (1 + 2 * BOX_MARGIN) / 2 + 1
+        ys, xs = np.nonzero(r.labels)
+        assert abs(xs - (x0 + x1) / 2).max() <= half and abs(ys - (y0 + y1) / 2).max() <= half
+        assert r.timings.total_ms > 0 and r.timings.render_ms > 0
+        with Image.open(io.BytesIO(r.label_png)) as im:
+            assert im.mode == "L" and im.size == (w, h)
+    assert given.viewpoint.azimuth == pytest.approx(p.truth.azimuth)
+    assert given.viewpoint.elevation == pytest.approx(p.truth.elevation)
+    assert aligned.timings.coarse_ms > 0 and given.timings.coarse_ms == 0
+    # From the true viewpoint the silhouette covers the object: foreground IoU.
+    fg, truth = given.labels > 0, p.parts > 0
+    assert (fg & truth).sum() / (fg | truth).sum() > 0.5
+
+
+def test_transfer_parts_status_codes(stub: pose_pb2_grpc.PoseServiceStub) -> None:
+    sid = stub.CreateSession(
+        pose_pb2.CreateSessionRequest(
+            category="chair", options=pose_pb2.SessionOptions(max_iterations=1)
+        ),
+        timeout=60,
+    ).session_id
+    img = pose_pb2.Image(encoded=png(np.full((48, 64, 3), 120, np.uint8)))
+    cases = [
+        (pose_pb2.TransferPartsRequest(session_id=sid, image=pose_pb2.Image(encoded=b"nope")),
+         grpc.StatusCode.INVALID_ARGUMENT),
+        (pose_pb2.TransferPartsRequest(session_id=sid, image=img,
+                                       viewpoint=pose_pb2.Viewpoint(elevation=95.0)),
+         grpc.StatusCode.INVALID_ARGUMENT),
+        (pose_pb2.TransferPartsRequest(session_id=sid, image=img,
+                                       box=pose_pb2.Box(x0=10, y0=10, x1=200, y1=20)),
+         grpc.StatusCode.INVALID_ARGUMENT),
+        (pose_pb2.TransferPartsRequest(image=img), grpc.StatusCode.INVALID_ARGUMENT),
+    ]  # fmt: skip
+    for req, code in cases:
+        with pytest.raises(grpc.RpcError) as err:
+            stub.TransferParts(req, timeout=30)
+        assert err.value.code() is code, req
+    # A featureless image still gets an answer (labels may be anywhere in its box).
+    r = stub.TransferParts(pose_pb2.TransferPartsRequest(session_id=sid, image=img), timeout=30)
+    assert list(r.part_names) == ["back", "seat", "legs", "arms"] and r.label_png
+
+
+# --- active viewpoint localization -----------------------------------------------------
+
+
+def test_simulated_camera_moves_by_the_service_answers(server: RunningServer) -> None:
+    """Two steps of an episode against the real server, every number checked."""
+    ref = heldout_with_parts("chair", ServerViewpoint(-40.0, 20.0, 0.0, 3.0), seed=5, index=1)
+    root, entries = _heldout_index()
+    cam_entry = [e for e in entries if e["category"] == "chair"][0]
+    scene = to_scene(trimesh.load(str(root / cam_entry["path"]), process=False))  # type: ignore[arg-type]
+    start = ServerViewpoint(60.0, 10.0, 0.0, 3.0)
+    with (
+        PoseClient(server.target, timeout=60) as client,
+        client.session("chair", max_iterations=2) as s,
+        TemplateRenderer(scene, 256) as r,
+    ):
+        symmetry = next(t for t in client.templates("chair") if t.is_default).symmetry_order
+        loc = ServiceLocalizer(s, png(ref.rgb), ref.box, symmetry)
+        camera = CameraSimulator(r, _backgrounds(), seed=1)
+        ep = run_episode(camera, loc, start, ref.truth, tau=0.0, max_steps=2, keep_frames=True)
+        # Step 0 went through EstimateRelativeViewpoint: the same request gives the same answer.
+        frame0, box0 = camera.frame(start)
+        rel = s.relative_viewpoint(
+            frame0, png(ref.rgb), frame_box=(box0.x0, box0.y0, box0.x1, box0.y1),
+            reference_box=ref.box,
+        )  # fmt: skip
+    assert len(ep.steps) == 2 and not ep.converged and loc.calls == 2
+    first = ep.steps[0].answer
+    assert first.move == pytest.approx((rel.delta.azimuth, rel.delta.elevation, rel.delta.tilt))
+    pos = start
+    for st in ep.steps:
+        a = st.answer
+        assert st.camera == pos and st.moved
+        assert a.reference == first.reference  # estimated once, cached
+        assert a.move == pytest.approx(relative_delta(a.frame, a.reference, symmetry), abs=1e-6)
+        pos = move_camera(pos, a.move)
+    assert ep.final == pos and len(ep.frames) == 3  # one per step plus the final view
+    assert ep.steps[0].error_deg == pytest.approx(geodesic_error_deg(start, ref.truth))
+    assert ep.error_deg == pytest.approx(geodesic_error_deg(pos, ref.truth))
+
+
+def test_cli_localize_simulate_writes_a_strip_and_parts_an_overlay(
+    server: RunningServer,
+    chair_parts: PartsPhoto,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    ref = tmp_path / "reference.png"
+    ref.write_bytes(png(heldout_with_parts("chair", ServerViewpoint(-30, 20, 0, 3.0), 7, 2).rgb))
+    strip = tmp_path / "strip.png"
+    argv = ["localize", "--simulate", "--mesh", str(chair_parts.mesh), "--reference", str(ref),
+            "--category", "chair", "--steps", "1", "--start", "50,10,0", "--strip", str(strip),
+            "--backgrounds", str(SKIMAGE_DATA), "--server", server.target, "--json"]  # fmt: skip
+    assert cli_main(argv) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert len(out["steps"]) == 1 and out["calls"] == 1
+    assert out["start"] == {"azimuth": 50.0, "elevation": 10.0, "tilt": 0.0}
+    with Image.open(strip) as im:
+        n = 1 + len(out["steps"]) + (0 if out["converged"] else 1)
+        assert im.size == (160 * n, 180) and im.mode == "RGB"
+
+    assert (
+        cli_main(["localize", "--simulate", "--category", "chair", "--server", server.target]) == 2
+    )
+
+    labels, overlay = tmp_path / "labels.png", tmp_path / "overlay.png"
+    img = tmp_path / "chair.png"
+    img.write_bytes(png(chair_parts.rgb))
+    argv = ["parts", str(img), "--category", "chair", "--box", ",".join(map(str, chair_parts.box)),
+            "--out", str(labels), "--overlay", str(overlay), "--server", server.target]  # fmt: skip
+    assert cli_main(argv) == 0
+    assert "wrote" in capsys.readouterr().out
+    with Image.open(labels) as a, Image.open(overlay) as b:
+        assert a.mode == "L" and b.mode == "RGB" and a.size == b.size == (256, 256)
