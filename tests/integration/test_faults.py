@@ -334,11 +334,6 @@ class BlackImageFails:
         return self.inner.run(name, feeds)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="an inference error of one call fails every call batched with it; the batcher "
-    "should re-run a failed batch call by call (change requested from the server owner)",
-)
 def test_inference_error_does_not_fail_the_calls_batched_with_it() -> None:
     # A long batching window puts both first network calls into one batch.
     settings = test_settings(metrics_port=None, max_batch=2, max_delay_ms=1000.0)

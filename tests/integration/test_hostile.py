@@ -5,7 +5,9 @@ server stays up (health SERVING, a valid alignment still works) and its memory s
 bounded. Requests mix random and truncated bytes, corrupt PNG/JPEG/WebP, images that
 declare huge dimensions (decompression bombs), 1-pixel, greyscale, 16-bit, palette
 and alpha images, boxes outside the image or inverted, NaN/inf/negative parameters,
-huge strings, forged session ids and unknown fields. Most fail validation before the
+huge strings, forged session ids, unknown fields, and request bytes that are truncated
+or not a protobuf message at all. (ispa.pose.v1 has no enum fields, so there are no
+unknown enum values to send.) Most fail validation before the
 loop; requests that could be valid ask for one iteration.
 
 Quick run: ~1,000 requests (CI). ``make test-full``: 10,000.
@@ -326,11 +328,25 @@ def with_unknown_fields(msg: Any, extra: bytes) -> bytes:
 unknown_fields = st.sampled_from(
     [
         b"",
+        b"",
         b"\xf8\x07\x01",  # field 127, varint
         b"\x82\x7f\x03abc",  # field 2032, bytes
         b"\xa5\x06\x00\x00\x80\x7f",  # field 100, fixed32 (+inf)
+        b"\x10\x05",  # field 2 (a message) sent as a varint
     ]
 )
+
+
+@st.composite
+def wire_payloads(draw: st.DrawFn, msg: Any) -> bytes:
+    """Mostly the message (plus unknown fields); sometimes truncated or random bytes."""
+    data = with_unknown_fields(msg, draw(unknown_fields))
+    kind = draw(st.sampled_from(["message"] * 6 + ["truncated", "random"]))
+    if kind == "truncated" and data:
+        return data[: draw(st.integers(0, len(data) - 1))]
+    if kind == "random":
+        return draw(st.binary(max_size=512))
+    return data
 
 
 # --- the test ------------------------------------------------------------------------------
@@ -380,11 +396,11 @@ def fuzz(server: RunningServer, examples: int, seed_value: int) -> dict[str, int
         )
         @given(
             st.one_of(align_requests(valid), align_requests(valid), other_requests(valid)),
-            unknown_fields,
+            st.data(),
         )
-        def one(item: tuple[str, Any, tuple], extra: bytes) -> None:
+        def one(item: tuple[str, Any, tuple], data: st.DataObject) -> None:
             method, msg, md = item
-            code = call(ch, method, with_unknown_fields(msg, extra), md)
+            code = call(ch, method, data.draw(wire_payloads(msg)), md)
             codes[code.name] = codes.get(code.name, 0) + 1
             if code in FORBIDDEN:
                 bad.append(f"{method} -> {code.name}: {str(msg)[:300]!r} md={md!r}")
@@ -420,7 +436,7 @@ def assert_still_serving(server: RunningServer) -> None:
 def test_generated_hostile_requests_never_crash_or_leak(
     hostile_server: RunningServer, examples: int
 ) -> None:
-    fuzz(hostile_server, 150, seed_value=1)  # warm every code path once before measuring
+    fuzz(hostile_server, 500, seed_value=1)  # reach the allocator's plateau before measuring
     before = rss_mb()
     codes = fuzz(hostile_server, examples, seed_value=2)
     after = rss_mb()
@@ -463,11 +479,6 @@ def test_decompression_bombs_are_rejected_from_the_header(hostile_server: Runnin
             assert rss_mb() - before < 64
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="grpcio answers INTERNAL ('Exception deserializing request!') for bytes that are "
-    "not a protobuf message; the server should map it to INVALID_ARGUMENT (hook requested)",
-)
 def test_undecodable_request_bytes_are_invalid_argument(hostile_server: RunningServer) -> None:
     with open_channel(hostile_server.target) as ch:
         for payload in (b"\xff\xff\xff\xff", b"\x0a\x05ab", b"\x12\xff\xff\xff\xff\x0f"):
