@@ -61,7 +61,9 @@ class TrainConfig:
     categories: tuple[str, ...] = CATEGORIES
     cache: str = "data/cache/features"
     out: str = "runs/train"
-    steps: int = 8000
+    steps: int = 5600
+    horizon: int | None = None
+    anneal_from: int | None = None
     batch: int = 96
     lr: float = 1e-3
     weight_decay: float = 1e-4
@@ -266,12 +268,26 @@ def validate(heads: Heads, src: PairSource, cfg: TrainConfig) -> dict[str, float
     }
 
 
+def _cosine(step: int, cfg: TrainConfig, horizon: int) -> float:
+    t = (step - cfg.warmup) / max(1, horizon - cfg.warmup)
+    return cfg.lr * (0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * min(1.0, t))))
+
+
 def lr_at(step: int, cfg: TrainConfig) -> float:
-    """Linear warm-up then cosine decay to 2% of the peak."""
+    """Linear warm-up, cosine decay to 2% of the peak over ``horizon`` steps.
+
+    With ``anneal_from`` set, the cosine is cut there and the rate falls linearly to 2%
+    of the peak at ``steps`` (the committed run: cosine planned over 8,000 steps, cut
+    at 5,000 because the shared CPU ran slower than planned, annealed to 5,600).
+    """
     if step < cfg.warmup:
         return cfg.lr * (step + 1) / cfg.warmup
-    t = (step - cfg.warmup) / max(1, cfg.steps - cfg.warmup)
-    return cfg.lr * (0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * min(1.0, t))))
+    horizon = cfg.horizon or cfg.steps
+    if cfg.anneal_from is None or step < cfg.anneal_from:
+        return _cosine(step, cfg, horizon)
+    start = _cosine(cfg.anneal_from, cfg, horizon)
+    t = (step - cfg.anneal_from) / max(1, cfg.steps - cfg.anneal_from)
+    return start + (0.02 * cfg.lr - start) * min(1.0, t)
 
 
 def train(cfg: TrainConfig) -> Path:
@@ -360,6 +376,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--cache", default=d.cache)
     ap.add_argument("--out", default=d.out)
     ap.add_argument("--steps", type=int, default=d.steps)
+    # The defaults reproduce the committed models' run (see lr_at).
+    ap.add_argument("--horizon", type=int, default=8000, help="cosine horizon (0: --steps)")
+    ap.add_argument("--anneal-from", type=int, default=5000, help="cut the cosine here (0: never)")
     ap.add_argument("--batch", type=int, default=d.batch)
     ap.add_argument("--lr", type=float, default=d.lr)
     ap.add_argument("--seed", type=int, default=d.seed)
@@ -374,6 +393,8 @@ def main(argv: list[str] | None = None) -> None:
         cache=a.cache,
         out=a.out,
         steps=a.steps,
+        horizon=a.horizon or None,
+        anneal_from=a.anneal_from or None,
         batch=a.batch,
         lr=a.lr,
         seed=a.seed,

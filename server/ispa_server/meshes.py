@@ -51,8 +51,8 @@ def frame_rotation(up: str, front: str) -> np.ndarray:
     return np.stack([right, back, u])
 
 
-def to_scene(loaded: trimesh.Trimesh | trimesh.Scene) -> trimesh.Scene:
-    """Flatten whatever trimesh loaded into a scene with transforms applied."""
+def to_scene(loaded: object) -> trimesh.Scene:
+    """Flatten whatever ``trimesh.load`` returned into a scene with transforms applied."""
     if isinstance(loaded, trimesh.Trimesh):
         return trimesh.Scene(loaded)
     if isinstance(loaded, trimesh.Scene):
@@ -105,4 +105,6 @@ def load_canonical(path: str | Path, up: str = "z", front: str = "-y") -> trimes
 def merged_mesh(scene: trimesh.Scene) -> trimesh.Trimesh:
     """All geometries of a scene as one mesh (materials dropped)."""
     parts = [trimesh.Trimesh(g.vertices, g.faces, process=False) for g in scene.geometry.values()]
-    return trimesh.util.concatenate(parts)
+    merged = trimesh.util.concatenate(parts)
+    assert isinstance(merged, trimesh.Trimesh)
+    return merged

@@ -294,12 +294,11 @@ class TemplateRenderer:
                 mesh = pyrender.Mesh.from_trimesh(drop_unusable_texture(g), smooth=False)
                 nodes.append(self._scene.add(mesh))
                 centroids.append(g.triangles_center)
-            self._object = _Object(nodes=nodes, face_centroids=np.concatenate(centroids))
+            all_centroids = np.concatenate(centroids)
+            self._object = _Object(nodes=nodes, face_centroids=all_centroids)
             if parts is not None:
-                if len(parts) != len(self._object.face_centroids):
-                    raise ValueError(
-                        f"{len(parts)} part labels for {len(self._object.face_centroids)} faces"
-                    )
+                if len(parts) != len(all_centroids):
+                    raise ValueError(f"{len(parts)} part labels for {len(all_centroids)} faces")
                 self._object.face_parts = np.asarray(parts, dtype=np.uint8)
 
     def set_light(self, light: LightConfig) -> None:
