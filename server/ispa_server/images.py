@@ -22,6 +22,9 @@ FORMATS = ("JPEG", "PNG", "WEBP")
 """Encoded formats accepted (Pillow format names)."""
 
 
+_PILLOW_LIMIT = 0
+
+
 def configure_pillow(max_pixels: int) -> None:
     """Set Pillow's process-wide decompression-bomb limit to ``max_pixels``.
 
@@ -31,7 +34,12 @@ def configure_pillow(max_pixels: int) -> None:
     header check rejects those images, so the warning is silenced (it would only repeat
     the rejection on stderr).
     """
-    Image.MAX_IMAGE_PIXELS = int(max_pixels)
+    # Process-wide: with several servers in one process (tests) keep the largest limit,
+    # so one server's small limit never rejects another's images; each server's own
+    # limit is enforced by check_pixels on the header.
+    global _PILLOW_LIMIT
+    _PILLOW_LIMIT = max(_PILLOW_LIMIT, int(max_pixels))
+    Image.MAX_IMAGE_PIXELS = _PILLOW_LIMIT
     warnings.filterwarnings("ignore", category=Image.DecompressionBombWarning)
 
 

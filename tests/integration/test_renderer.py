@@ -22,7 +22,13 @@ from scipy.spatial import cKDTree
 from ispa_server import bench_render
 from ispa_server.geometry import Viewpoint, camera_pose
 from ispa_server.meshes import merged_mesh
-from ispa_server.rendering import RenderResult, TemplateRenderer, backproject, project
+from ispa_server.rendering import (
+    TEMPLATE_BACKGROUND,
+    RenderResult,
+    TemplateRenderer,
+    backproject,
+    project,
+)
 from ispa_server.templates import Template, TemplateRegistry
 
 REPO = Path(__file__).resolve().parents[2]
@@ -130,7 +136,7 @@ def test_rgb_shows_nothing_that_alpha_misses(
     stray = {}
     for vp, res in sweeps[category]:
         rim = ndimage.binary_dilation(res.alpha > 0)
-        n = int(((res.rgb.max(axis=-1) > 0) & ~rim).sum())
+        n = int((np.any(res.rgb != TEMPLATE_BACKGROUND, axis=-1) & ~rim).sum())
         if n:
             stray[vp.azimuth] = f"{n} px ({n / res.alpha.sum():.1%} of the mask)"
     assert not stray, f"coloured pixels beyond the alpha rim, by azimuth: {stray}"
