@@ -3,7 +3,7 @@ SHELL := /bin/bash
 VENV ?= .venv
 PY := $(VENV)/bin/python
 export PYOPENGL_PLATFORM ?= egl
-APT_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6 mate-backgrounds
+APT_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6 mate-backgrounds nginx
 PROTO := proto/ispa/pose/v1/pose.proto
 
 .PHONY: help setup apt venv serve test test-full grpcurl lint typecheck proto proto-check data templates \
