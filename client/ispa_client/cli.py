@@ -142,7 +142,7 @@ def build_parser() -> argparse.ArgumentParser:
         type=_tau,
         default=None,
         metavar="a[,b,c]",
-        help="tolerance in degrees (with --simulate: stop once every |move| < tau, default 2.5)",
+        help="tolerance in degrees (with --simulate: stop once every |move| < tau, default 5)",
     )
     sim = p.add_argument_group("simulation (needs the server extra)")
     sim.add_argument(
@@ -172,6 +172,14 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         metavar="DIR",
         help="background photos (default /usr/share/backgrounds/mate/nature if present)",
+    )
+    sim.add_argument(
+        "--controller",
+        choices=("latest", "gated", "fused"),
+        default="fused",
+        help="fused (default): move by the consensus of every frame's estimate, carried "
+        "by the camera's own motion; gated: by each answer unless it contradicts that "
+        "consensus; latest: by each answer as the server gives it",
     )
     sim.add_argument("--seed", type=int, default=0)
     sim.add_argument("--strip", metavar="OUT.png", help="write the camera's view at every step")
@@ -335,8 +343,9 @@ def _simulate(client: PoseClient, args: argparse.Namespace) -> int:
             reference,
             reference_box=args.reference_box,
             start=ServerViewpoint(*args.start) if args.start else None,
-            tau=args.tau or 2.5,
+            tau=args.tau or 5.0,
             max_steps=args.steps,
+            controller=args.controller,
             backgrounds=backgrounds,
             seed=args.seed,
             up=up,
@@ -351,7 +360,7 @@ def _simulate(client: PoseClient, args: argparse.Namespace) -> int:
         {
             "camera": _vp_dict(st.camera),
             "estimate": _vp_dict(st.answer.frame),
-            "move": dict(zip(("azimuth", "elevation", "tilt"), st.answer.move, strict=True)),
+            "move": dict(zip(("azimuth", "elevation", "tilt"), st.move, strict=True)),
             "moved": st.moved,
         }
         for st in ep.steps
@@ -371,7 +380,7 @@ def _simulate(client: PoseClient, args: argparse.Namespace) -> int:
         return 0
     rows = [("STEP", "CAMERA az/el/tilt", "ESTIMATE az/el/tilt", "MOVE")]
     for i, (st, d) in enumerate(zip(ep.steps, steps, strict=True)):
-        m = st.answer.move
+        m = st.move
         rows.append(
             (
                 str(i),
@@ -381,11 +390,12 @@ def _simulate(client: PoseClient, args: argparse.Namespace) -> int:
             )
         )
     _print_table(rows)
-    f = ep.final
+    end = ep.final
     state = "aligned" if ep.converged else "not aligned"
     _out(
-        f"{state} after {len(ep.steps)} steps: camera at az {f.azimuth:.1f} el {f.elevation:.1f} "
-        f"tilt {f.tilt:.1f}; reference estimated at {'/'.join(_angles(_client_vp(ep.reference)))}"
+        f"{state} after {len(ep.steps)} steps: camera at az {end.azimuth:.1f} "
+        f"el {end.elevation:.1f} tilt {end.tilt:.1f}; reference estimated at "
+        f"{'/'.join(_angles(_client_vp(ep.reference)))}"
     )
     if args.strip:
         _out(f"wrote {args.strip}")

@@ -44,6 +44,9 @@ from ispa_server.app import bins_from_manifest, default_options
 from ispa_server.evaluate import PHOTO_DISTANCE, PHOTO_SIZE, randomize_untextured
 from ispa_server.geometry import Viewpoint, geodesic_error_deg
 from ispa_server.localization import (
+    CONTROLLERS,
+    DEFAULT_STEPS,
+    DEFAULT_TAU,
     CameraSimulator,
     CoreLocalizer,
     clip_box,
@@ -111,6 +114,45 @@ def load_setup(a: argparse.Namespace) -> Setup:
     )
 
 
+def rotational_symmetry(scene: trimesh.Scene, points: int = 4000, ratio: float = 1.5) -> int:
+    """Order of a mesh's rotational symmetry about +z among 4, 2 and 1 (geometry only).
+
+    The mesh is symmetric under a rotation when its surface, rotated, lies as close to
+    itself as a second random sample of the same surface does (mean nearest-neighbour
+    distance within ``ratio`` times that noise floor).
+    """
+    from scipy.spatial import cKDTree
+
+    mesh = merged_mesh(scene)
+    a, _ = trimesh.sample.sample_surface(mesh, points, seed=0)
+    b, _ = trimesh.sample.sample_surface(mesh, points, seed=1)
+    tree = cKDTree(a)
+    floor = float(np.mean(tree.query(b)[0]))
+
+    def close(deg: float) -> bool:
+        t = np.radians(deg)
+        rot = np.array([[np.cos(t), -np.sin(t), 0.0], [np.sin(t), np.cos(t), 0.0], [0, 0, 1]])
+        return float(np.mean(tree.query(b @ rot.T)[0])) < ratio * floor
+
+    return 4 if close(90.0) and close(180.0) else 2 if close(180.0) else 1
+
+
+def instance_error_deg(final: Viewpoint, reference: Viewpoint, orders: Sequence[int]) -> float:
+    """Geodesic error forgiving the two instances' own symmetries about +z.
+
+    A view of an n-fold symmetric object is the same picture every 360°/n of azimuth,
+    so the camera's final view (of one instance) matches the reference (of the other)
+    up to any azimuth offset a − b, a and b multiples of the two instances' periods.
+    """
+    offsets = {
+        round(360.0 * i / n - 360.0 * j / m, 6)
+        for n, m in [tuple(max(1, o) for o in orders)]
+        for i in range(n)
+        for j in range(m)
+    }
+    return min(geodesic_error_deg(final.moved((d, 0.0, 0.0)), reference) for d in sorted(offsets))
+
+
 def _vp(v: Viewpoint) -> list[float]:
     return [round(float(x), 2) for x in (v.azimuth, v.elevation, v.tilt)]
 
@@ -131,16 +173,21 @@ def localize_category(
     *,
     tau: float,
     max_steps: int,
-    warm_start: bool,
+    controllers: Sequence[str] = ("fused",),
+    warm_start: bool = False,
     strips: Path | None = None,
     n_strips: int = 0,
 ) -> list[dict[str, Any]]:
-    """Run ``episodes`` episodes of one category; one record per episode."""
+    """Run ``episodes`` episodes of one category with each controller (same episodes).
+
+    One record per episode and controller; the reference is aligned once per episode.
+    """
     rng = np.random.default_rng(seed)
     meshes = setup.meshes(category, "test", rng)
     if len(meshes) < 2:
         raise ValueError(f"{category}: need two test instances, found {len(meshes)}")
     template = setup.registry.for_category(category)
+    orders = [rotational_symmetry(scene) for _, scene in meshes]
     out: list[dict[str, Any]] = []
     with (
         TemplateRenderer(template, setup.image_size) as tr,
@@ -158,52 +205,55 @@ def localize_category(
             camera = CameraSimulator(cam_r, setup.backgrounds, cam_seed)
             t0 = time.perf_counter()
             loc = CoreLocalizer(
-                setup.aligner,
-                tr,
-                ref_rgb,
-                ref_box,
-                setup.options,
-                template.symmetry,
+                setup.aligner, tr, ref_rgb, ref_box, setup.options, template.symmetry,
                 warm_start=warm_start,
-            )
-            keep = strips is not None and e < n_strips
-            ep = run_episode(
-                camera,
-                loc,
-                start,
-                reference,
-                tau=tau,
-                max_steps=max_steps,
-                symmetry=template.symmetry,
-                keep_frames=keep,
-            )
-            if keep and strips is not None:
-                from PIL import Image
+            )  # fmt: skip
+            ref_s = time.perf_counter() - t0
+            for mode in controllers:
+                t0 = time.perf_counter()
+                loc.alignments = 0
+                keep = strips is not None and e < n_strips
+                ep = run_episode(
+                    camera, loc, start, reference, tau=tau, max_steps=max_steps,
+                    symmetry=template.symmetry, controller=mode, keep_frames=keep,
+                )  # fmt: skip
+                if keep and strips is not None:
+                    from PIL import Image
 
-                strips.mkdir(parents=True, exist_ok=True)
-                Image.fromarray(strip_image(ref_rgb, ep)).save(strips / f"{category}-{e:03d}.png")
-            out.append(
-                {
-                    "category": category,
-                    "camera_mesh": meshes[i][0],
-                    "reference_mesh": meshes[j][0],
-                    "reference": _vp(reference),
-                    "reference_estimate": _vp(loc.reference),
-                    "reference_estimate_error_deg": round(
-                        geodesic_error_deg(loc.reference, reference), 2
-                    ),
-                    "start": _vp(start),
-                    "final": _vp(ep.final),
-                    "start_error_deg": round(geodesic_error_deg(start, reference), 2),
-                    "error_by_step_deg": [round(s.error_deg, 2) for s in ep.steps],
-                    "final_error_deg": round(ep.error_deg, 2),
-                    "symmetric_final_error_deg": round(ep.symmetric_error_deg, 2),
-                    "steps": len(ep.steps),
-                    "converged": ep.converged,
-                    "alignments": loc.alignments,
-                    "seconds": round(time.perf_counter() - t0, 2),
-                }
-            )
+                    strips.mkdir(parents=True, exist_ok=True)
+                    name = f"{category}-{e:03d}-{mode}.png"
+                    Image.fromarray(strip_image(ref_rgb, ep)).save(strips / name)
+                out.append(
+                    {
+                        "category": category,
+                        "controller": mode,
+                        "camera_mesh": meshes[i][0],
+                        "reference_mesh": meshes[j][0],
+                        "reference": _vp(reference),
+                        "reference_estimate": _vp(loc.reference),
+                        "reference_estimate_error_deg": round(
+                            geodesic_error_deg(loc.reference, reference), 2
+                        ),
+                        "start": _vp(start),
+                        "final": _vp(ep.final),
+                        "start_error_deg": round(geodesic_error_deg(start, reference), 2),
+                        "error_by_step_deg": [round(s.error_deg, 2) for s in ep.steps],
+                        "frame_estimate_error_deg": [
+                            round(geodesic_error_deg(s.answer.frame, s.camera), 2) for s in ep.steps
+                        ],
+                        "overruled": [s.move != s.answer.move for s in ep.steps],
+                        "final_error_deg": round(ep.error_deg, 2),
+                        "symmetric_final_error_deg": round(ep.symmetric_error_deg, 2),
+                        "instance_symmetry": [orders[i], orders[j]],
+                        "instance_final_error_deg": round(
+                            instance_error_deg(ep.final, reference, (orders[i], orders[j])), 2
+                        ),
+                        "steps": len(ep.steps),
+                        "converged": ep.converged,
+                        "alignments": loc.alignments + 1,
+                        "seconds": round(time.perf_counter() - t0 + ref_s, 2),
+                    }
+                )
     return out
 
 
@@ -211,6 +261,7 @@ def localization_summary(records: Sequence[dict[str, Any]]) -> dict[str, Any]:
     """Median final error, success rate, steps (and the symmetric figures) of episodes."""
     err = np.array([r["final_error_deg"] for r in records])
     sym = np.array([r["symmetric_final_error_deg"] for r in records])
+    inst = np.array([r["instance_final_error_deg"] for r in records])
     steps = np.array([r["steps"] for r in records])
     ref = np.array([r["reference_estimate_error_deg"] for r in records])
     return {
@@ -219,6 +270,8 @@ def localization_summary(records: Sequence[dict[str, Any]]) -> dict[str, Any]:
         "within_15deg": round(float(np.mean(err <= SUCCESS_DEG)), 3),
         "median_symmetric_final_error_deg": round(float(np.median(sym)), 2),
         "symmetric_within_15deg": round(float(np.mean(sym <= SUCCESS_DEG)), 3),
+        "median_instance_final_error_deg": round(float(np.median(inst)), 2),
+        "instance_within_15deg": round(float(np.mean(inst <= SUCCESS_DEG)), 3),
         "median_steps": float(np.median(steps)),
         "mean_steps": round(float(np.mean(steps)), 2),
         "converged": round(float(np.mean([r["converged"] for r in records])), 3),
@@ -226,6 +279,7 @@ def localization_summary(records: Sequence[dict[str, Any]]) -> dict[str, Any]:
             float(np.median([r["start_error_deg"] for r in records])), 2
         ),
         "median_reference_estimate_error_deg": round(float(np.median(ref)), 2),
+        "reference_estimate_within_15deg": round(float(np.mean(ref <= SUCCESS_DEG)), 3),
         "seconds": round(float(sum(r["seconds"] for r in records)), 1),
     }
 
@@ -350,6 +404,7 @@ TUNING_GRID: dict[str, Sequence[Any]] = {
     "silhouette": ("grabcut", "render"),
     "superpixels": (0, 150, 300),
     "vote": ("mass", "median"),
+    "fit_box": (False, True),
 }
 
 
@@ -371,15 +426,18 @@ def markdown_localization(rep: dict[str, Any]) -> str:
     """Markdown table of a localization report."""
     rows = [
         "| category | episodes | median final error | within 15° | median steps | "
-        "symmetric: median / within 15° | reference alone: median error |",
-        "|---|---|---|---|---|---|---|",
+        "mod template symmetry: median / within 15° | mod instance symmetry: median / within "
+        "15° | reference alone: median error / within 15° |",
+        "|---|---|---|---|---|---|---|---|",
     ]
-    for c, r in rep["categories"].items():
+    for c, r in [*rep["categories"].items(), ("all", rep["all"])]:
         rows.append(
             f"| {c} | {r['episodes']} | {r['median_final_error_deg']:.1f}° | "
             f"{100 * r['within_15deg']:.0f}% | {r['median_steps']:.0f} | "
             f"{r['median_symmetric_final_error_deg']:.1f}° / {100 * r['symmetric_within_15deg']:.0f}% | "
-            f"{r['median_reference_estimate_error_deg']:.1f}° |"
+            f"{r['median_instance_final_error_deg']:.1f}° / {100 * r['instance_within_15deg']:.0f}% | "
+            f"{r['median_reference_estimate_error_deg']:.1f}° / "
+            f"{100 * r['reference_estimate_within_15deg']:.0f}% |"
         )
     return "\n".join(rows)
 
@@ -415,9 +473,10 @@ def build_parser() -> argparse.ArgumentParser:
     sub = ap.add_subparsers(dest="command", required=True)
     p = sub.add_parser("localize", parents=[common], help="active viewpoint localization")
     p.add_argument("--episodes", type=int, default=50, help="per category")
-    p.add_argument("--tau", type=float, default=2.5, help="stop when |Δ| < tau (degrees)")
-    p.add_argument("--max-steps", type=int, default=8)
-    p.add_argument("--cold", action="store_true", help="no warm start: coarse classifier each step")
+    p.add_argument("--tau", type=float, default=DEFAULT_TAU, help="stop when |move| < tau (deg)")
+    p.add_argument("--max-steps", type=int, default=DEFAULT_STEPS)
+    p.add_argument("--controller", action="append", choices=CONTROLLERS, help="default fused")
+    p.add_argument("--warm", action="store_true", help="warm-start frames from the prediction")
     p.add_argument("--strips", type=Path, help="folder for strip pictures of the first episodes")
     p.add_argument("--n-strips", type=int, default=2, help="strips per category")
     p = sub.add_parser("parts", parents=[common], help="part-segmentation transfer")
@@ -448,21 +507,33 @@ def main(argv: list[str] | None = None) -> None:
     }
     rep: dict[str, Any] = {"command": a.command, "config": config, "categories": {}}
     if a.command == "localize":
+        modes = a.controller or ["fused"]
         config.update(
-            episodes=a.episodes, tau_deg=a.tau, max_steps=a.max_steps, warm_start=not a.cold
-        )
+            episodes=a.episodes, tau_deg=a.tau, max_steps=a.max_steps, warm_start=a.warm,
+            controllers=modes, reference_aligned="once per episode (cached)",
+        )  # fmt: skip
         records: list[dict[str, Any]] = []
         for k, c in enumerate(cats):
-            recs = localize_category(
+            records += localize_category(
                 setup, c, a.episodes, a.seed * 100 + k, tau=a.tau, max_steps=a.max_steps,
-                warm_start=not a.cold, strips=a.strips, n_strips=a.n_strips,
+                controllers=modes, warm_start=a.warm, strips=a.strips, n_strips=a.n_strips,
             )  # fmt: skip
-            records += recs
-            rep["categories"][c] = localization_summary(recs)
-            log.info("%s: %s", c, rep["categories"][c])
-        rep["all"] = localization_summary(records)
+        rep["controllers"] = {}
+        for mode in modes:
+            mine = [r for r in records if r["controller"] == mode]
+            rep["controllers"][mode] = {
+                "categories": {
+                    c: localization_summary([r for r in mine if r["category"] == c]) for c in cats
+                },
+                "all": localization_summary(mine),
+            }
+        # The first controller is the headline.
+        rep["categories"] = rep["controllers"][modes[0]]["categories"]
+        rep["all"] = rep["controllers"][modes[0]]["all"]
         rep["episodes"] = records
-        table = markdown_localization(rep)
+        table = "\n\n".join(
+            f"controller {m}:\n" + markdown_localization(rep["controllers"][m]) for m in modes
+        )
     else:
         candidates = tuning_candidates(TUNING_GRID) if a.tune else [DEFAULT_SETTINGS]
         split = "train" if a.tune else "test"

@@ -21,9 +21,14 @@ they would in a room).  Who answers is a :class:`Localizer`:
 Both estimate the reference's viewpoint once per episode and cache it (the reference
 does not change), and compute the move exactly as ``EstimateRelativeViewpoint`` does
 (:func:`ispa_server.servicer.relative_delta`, azimuth modulo 360°/n for templates with
-n-fold symmetry).  From the second step on they start the frame's alignment from where
-the camera should now be (the previous estimate plus the commanded move), which is
-what a tracker would do; ``warm_start=False`` runs the coarse classifier every step.
+n-fold symmetry).  Every frame is aligned from scratch (coarse classifier first), like
+the reference, so that the two are estimated alike; ``warm_start=True`` starts a frame's
+alignment from where the camera should now be instead (not measured with the final
+models; in a small trace on an earlier checkpoint a wrong prediction was refined
+locally instead of being caught by the classifier).
+
+The camera does not have to move by each answer as it is: a :class:`Controller` also
+knows the camera's own motion and fuses the estimates of all frames so far.
 """
 
 from __future__ import annotations
@@ -51,8 +56,17 @@ CAMERA_DISTANCE = 3.0
 """Camera distance of the simulated frames, template diagonals (as ``ispa-eval``)."""
 FRAME_SIZE = 256
 """Side of the simulated frames, pixels."""
-ELEVATION_LIMITS = (-30.0, 85.0)
-"""The simulated camera cannot go below or above these elevations, degrees."""
+ELEVATION_LIMITS = (-10.0, 65.0)
+"""The simulated camera stays within these elevations, degrees: the templates are only
+rendered there (:data:`ispa_server.aligner.RENDER_ELEVATION_RANGE`), so the service
+cannot tell elevations outside, and without a limit an underestimated high elevation
+sends the camera ever higher."""
+DEFAULT_TAU = 5.0
+"""Stop tolerance on every axis, degrees (chosen by measurement, docs/applications.md)."""
+DEFAULT_STEPS = 8
+"""Most moves per episode."""
+INLIER_DEG = 25.0
+"""Two azimuth estimates within this many degrees agree (:func:`fuse_estimates`)."""
 
 Move = tuple[float, float, float]
 
@@ -113,7 +127,7 @@ class CoreLocalizer:
         options: AlignOptions,
         symmetry: int,
         *,
-        warm_start: bool = True,
+        warm_start: bool = False,
     ) -> None:
         self.aligner = aligner
         self.renderer = renderer
@@ -161,7 +175,7 @@ class ServiceLocalizer:
         symmetry: int,
         *,
         cache_reference: bool = True,
-        warm_start: bool = True,
+        warm_start: bool = False,
     ) -> None:
         self.session = session
         self.reference_image = reference
@@ -216,6 +230,9 @@ class Step:
     camera : Viewpoint
         True viewpoint of the camera when it took the frame.
     answer : Answer
+    move : (3,) float
+        The move the controller chose (= ``answer.move`` unless it overruled the frame's
+        estimate).
     error_deg : float
         Geodesic error between ``camera`` and the reference's true viewpoint.
     moved : bool
@@ -224,6 +241,7 @@ class Step:
 
     camera: Viewpoint
     answer: Answer
+    move: Move
     error_deg: float
     moved: bool
 
@@ -294,18 +312,117 @@ def clip_box(b: Box, shape: tuple[int, ...]) -> Box:
     return Box(max(0.0, b.x0), max(0.0, b.y0), min(float(w), b.x1), min(float(h), b.y1))
 
 
+def _wrap_period(deg: np.ndarray | float, period: float) -> np.ndarray:
+    """Angles wrapped to [−period/2, period/2)."""
+    return (np.asarray(deg, dtype=np.float64) + period / 2) % period - period / 2
+
+
+def fuse_estimates(
+    starts: Sequence[Move], period: float = 360.0, inlier_deg: float = INLIER_DEG
+) -> tuple[Move, np.ndarray]:
+    """Robust consensus of several estimates of one viewpoint.
+
+    The estimate whose azimuth has the most others within ``inlier_deg`` (ties: the
+    latest) and those others are the inliers; the result is their mean azimuth (modulo
+    ``period``) and their median elevation and tilt.
+
+    Parameters
+    ----------
+    starts : (n, 3) float
+        (θ, φ, ψ) estimates, degrees, oldest first.
+    period : float
+        Azimuth period, 360°/n for a template with n-fold symmetry.
+
+    Returns
+    -------
+    fused : (3,) float
+    inliers : (n,) bool
+    """
+    a = np.asarray(starts, dtype=np.float64).reshape(-1, 3)
+    d = _wrap_period(a[:, 0][None, :] - a[:, 0][:, None], period)  # d[i, j] = a_j − a_i
+    support = (np.abs(d) < inlier_deg).sum(axis=1)
+    best = int(len(a) - 1 - np.argmax(support[::-1]))  # most support, latest on ties
+    inl = np.abs(d[best]) < inlier_deg
+    az = float(wrap_angle(a[best, 0] + d[best, inl].mean()))
+    return (az, float(np.median(a[inl, 1])), float(np.median(a[inl, 2]))), inl
+
+
+CONTROLLERS = ("latest", "gated", "fused")
+
+
+@dataclass
+class Controller:
+    """Turns the service's per-frame answers into camera moves.
+
+    The camera knows how it has moved since the episode began (its odometry), so every
+    frame's estimate is also an estimate of where the camera started.  Modes:
+
+    ``latest``
+        Move by the latest answer as it is (exactly what ``EstimateRelativeViewpoint``
+        says; no memory).
+    ``gated``
+        As ``latest``, unless the latest estimate disagrees in azimuth with a consensus
+        of the earlier ones (moved by the odometry; see :func:`fuse_estimates`): then
+        the consensus stands in for it.  Rejects the occasional front/back flip of a
+        single image while keeping, near the goal, the frame-vs-reference comparison
+        whose shared biases cancel.
+    ``fused`` (the default: it measured best, ``docs/applications.md``)
+        Always the consensus of every frame (averages noise too, but mixes in frames
+        seen far from the reference's viewpoint).
+
+    Parameters
+    ----------
+    mode : str
+        One of :data:`CONTROLLERS`.
+    symmetry : int
+        Template symmetry order (azimuths compared modulo 360°/n).
+    """
+
+    mode: str = "fused"
+    symmetry: int = 1
+    starts: list[Move] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        if self.mode not in CONTROLLERS:
+            raise ValueError(f"mode must be one of {CONTROLLERS}, got {self.mode!r}")
+
+    def move(self, answer: Answer, odometry: Move) -> Move:
+        """The move to make after ``answer``, the camera having moved ``odometry`` so far."""
+        f = answer.frame
+        self.starts.append(
+            (
+                float(wrap_angle(f.azimuth - odometry[0])),
+                f.elevation - odometry[1],
+                float(wrap_angle(f.tilt - odometry[2])),
+            )
+        )
+        if self.mode == "latest" or len(self.starts) == 1:
+            return answer.move
+        period = 360.0 / self.symmetry if self.symmetry > 1 else 360.0
+        fused, inliers = fuse_estimates(self.starts, period)
+        if self.mode == "gated" and inliers[-1]:
+            return answer.move
+        here = Viewpoint(
+            float(wrap_angle(fused[0] + odometry[0])),
+            fused[1] + odometry[1],
+            float(wrap_angle(fused[2] + odometry[2])),
+        )
+        return relative_delta(here, answer.reference, self.symmetry)
+
+
 def run_episode(
     camera: CameraSimulator,
     localizer: Localizer,
     start: Viewpoint,
     reference: Viewpoint | None,
     *,
-    tau: float | Move = 2.5,
-    max_steps: int = 8,
+    tau: float | Move = DEFAULT_TAU,
+    max_steps: int = DEFAULT_STEPS,
     symmetry: int = 1,
+    controller: str = "fused",
     keep_frames: bool = False,
 ) -> Episode:
-    """Move the camera by the localizer's answers until within ``tau`` or ``max_steps``.
+    """Move the camera by the controller's moves until within ``tau`` or ``max_steps``.
 
     Parameters
     ----------
@@ -318,15 +435,19 @@ def run_episode(
         when it is unknown: the episode is then scored against the service's estimate
         of it (the distance still left to go by the service's account).
     tau : float or (3,) float
-        Stop when |Δ| < tau degrees on every axis (one value, or one per axis).
+        Stop when |move| < tau degrees on every axis (one value, or one per axis).
     max_steps : int
         At most this many answers (and moves).
     symmetry : int
-        Template symmetry order, for :attr:`Episode.symmetric_error_deg`.
+        Template symmetry order (for the controller and
+        :attr:`Episode.symmetric_error_deg`).
+    controller : str
+        :class:`Controller` mode.
     keep_frames : bool
         Keep every frame (and the final view) for a strip picture.
     """
     taus = (tau, tau, tau) if isinstance(tau, int | float) else tuple(tau)
+    ctl = Controller(controller, symmetry)
     pos = start
     predicted: Viewpoint | None = None
     steps: list[Step] = []
@@ -337,15 +458,23 @@ def run_episode(
         if keep_frames:
             frames.append(rgb)
         ans = localizer(rgb, box, predicted)
+        odometry = (
+            float(wrap_angle(pos.azimuth - start.azimuth)),
+            pos.elevation - start.elevation,
+            float(wrap_angle(pos.tilt - start.tilt)),
+        )
+        move = ctl.move(ans, odometry)
         goal = reference or ans.reference
         err = geodesic_error_deg(pos, goal)
-        if all(abs(d) < t for d, t in zip(ans.move, taus, strict=True)):
-            steps.append(Step(pos, ans, err, moved=False))
+        if all(abs(d) < t for d, t in zip(move, taus, strict=True)):
+            steps.append(Step(pos, ans, move, err, moved=False))
             converged = True
             break
-        steps.append(Step(pos, ans, err, moved=True))
-        pos = move_camera(pos, ans.move)
-        predicted = move_camera(ans.frame, ans.move)
+        steps.append(Step(pos, ans, move, err, moved=True))
+        new = move_camera(pos, move)
+        # Where the camera should now be by its own account (used to warm-start).
+        predicted = move_camera(ans.frame, _displacement(pos, new))
+        pos = new
     if keep_frames and (not steps or steps[-1].moved):
         frames.append(camera.frame(pos)[0])
     goal = reference or (steps[-1].answer.reference if steps else start)
@@ -361,6 +490,14 @@ def run_episode(
     )
 
 
+def _displacement(a: Viewpoint, b: Viewpoint) -> Move:
+    return (
+        float(wrap_angle(b.azimuth - a.azimuth)),
+        b.elevation - a.elevation,
+        float(wrap_angle(b.tilt - a.tilt)),
+    )
+
+
 def strip_image(
     reference: np.ndarray, episode: Episode, tile: int = 160, captions: bool = True
 ) -> np.ndarray:
@@ -373,7 +510,7 @@ def strip_image(
     tiles = [reference] + list(episode.frames)
     labels = ["reference"]
     for i, s in enumerate(episode.steps):
-        c, m = s.camera, s.answer.move
+        c, m = s.camera, s.move
         text = f"{i}: {c.azimuth:.0f}/{c.elevation:.0f}/{c.tilt:.0f}"
         if s.moved:
             text += f" -> {m[0]:+.0f},{m[1]:+.0f},{m[2]:+.0f}"
@@ -426,8 +563,9 @@ def simulate_with_service(
     *,
     reference_box: tuple[float, float, float, float] | None = None,
     start: Viewpoint | None = None,
-    tau: float | Move = 2.5,
-    max_steps: int = 8,
+    tau: float | Move = DEFAULT_TAU,
+    max_steps: int = DEFAULT_STEPS,
+    controller: str = "fused",
     backgrounds: Sequence[str | Path] = (),
     seed: int = 0,
     up: str = "z",
@@ -466,6 +604,6 @@ def simulate_with_service(
         camera = CameraSimulator(r, bgs, int(rng.integers(0, 2**31)))
         ep = run_episode(
             camera, loc, start, None, tau=tau, max_steps=max_steps, symmetry=symmetry,
-            keep_frames=True,
+            controller=controller, keep_frames=True,
         )  # fmt: skip
     return Simulation(ep, ref_rgb, strip_image(ref_rgb, ep), loc.calls)

@@ -5,12 +5,13 @@ correspondence descriptors F_b are computed.  Every photo location gets a distri
 over the template's parts: a softmax, over the template's on-object cells, of the
 descriptor correlation with the photo's descriptor there plus a spatial prior (the
 two images are aligned, so a part can only have moved a little).  Labels are kept
-inside the object's silhouette (GrabCut seeded by the aligned render and the box) and
-made to follow image edges with superpixels: each SLIC region inside the silhouette
-takes the part with the most probability mass in it (the paper takes the median
-label; for categorical labels a vote is what is meant, and it measures better, see
-``docs/applications.md``).  The trivial baseline — pasting the aligned render's labels
-— is returned alongside, so the value of the transfer can be measured.
+inside the object's silhouette (GrabCut seeded by the aligned render and the box); each
+pixel takes its most probable part.  The paper also smooths with superpixels (median
+label per region); both that and a probability-mass vote per SLIC region are kept as
+settings, but neither measured better than per-pixel labels on top of the GrabCut
+silhouette (``docs/applications.md``), so the default has no superpixels.  The trivial
+baseline — pasting the aligned render's labels — is returned alongside, so the value of
+the transfer can be measured.
 
 Everything happens in the 160² crop frame of the photo and is mapped back to the
 photo's pixels at the end.  ``TransferSettings`` holds the knobs; its defaults are the
@@ -55,13 +56,18 @@ class TransferSettings:
     vote : str
         ``"mass"`` (part with the most probability in a region) or ``"median"`` (the
         paper's median of per-pixel labels).
+    fit_box : bool
+        Before matching, stretch the render's label positions so that its object box
+        covers the photo silhouette's box (an instance taller or wider than the
+        template then gets its parts where they are, not where the template has them).
     """
 
-    window_px: float = 14.0
+    window_px: float = 8.0
     temperature: float = 0.05
     silhouette: str = "grabcut"
-    superpixels: int = 150
+    superpixels: int = 0
     vote: str = "mass"
+    fit_box: bool = False
 
 
 DEFAULT_SETTINGS = TransferSettings()
@@ -184,6 +190,7 @@ def label_probabilities(
     parts_b: np.ndarray,
     n_labels: int,
     settings: TransferSettings,
+    fit: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> np.ndarray:
     """Per crop pixel, the distribution over part labels of its matches in the render.
 
@@ -196,6 +203,8 @@ def label_probabilities(
     n_labels : int
         Number of labels including background (probabilities have this many columns).
     settings : TransferSettings
+    fit : ((2,) float, (2,) float), optional
+        Scale and shift applied to render positions (x, y) before the spatial prior.
 
     Returns
     -------
@@ -211,7 +220,7 @@ def label_probabilities(
     cell = INPUT_SIZE / g
     yy, xx = np.mgrid[0:g, 0:g]
     pos = (np.stack([xx.reshape(-1), yy.reshape(-1)], 1) + 0.5) * cell
-    pos_b = pos[on_b]
+    pos_b = pos[on_b] if fit is None else pos[on_b] * fit[0] + fit[1]
     d2 = ((pos[:, None, :] - pos_b[None, :, :]) ** 2).sum(-1)
     logit = -d2 / (2.0 * settings.window_px**2)
     if math.isfinite(settings.temperature):
@@ -225,6 +234,25 @@ def label_probabilities(
     return cv2.resize(
         probs.reshape(g, g, n_labels), (INPUT_SIZE, INPUT_SIZE), interpolation=cv2.INTER_LINEAR
     ).reshape(INPUT_SIZE, INPUT_SIZE, n_labels)
+
+
+def box_fit(source: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """Per-axis scale and shift taking ``source``'s object box onto ``target``'s.
+
+    Boxes span the 2nd to 98th percentile of each mask's pixel coordinates (so a stray
+    blob does not stretch them); None when either mask is (nearly) empty.
+    """
+    boxes = []
+    for m in (source, target):
+        ys, xs = np.nonzero(m)
+        if len(xs) < 50:
+            return None
+        lo = np.array([np.percentile(xs, 2), np.percentile(ys, 2)])
+        hi = np.array([np.percentile(xs, 98), np.percentile(ys, 98)]) + 1
+        boxes.append((lo, hi))
+    (s_lo, s_hi), (t_lo, t_hi) = boxes
+    scale = (t_hi - t_lo) / np.maximum(s_hi - s_lo, 1.0)
+    return scale, t_lo - s_lo * scale
 
 
 def transfer_parts(
@@ -276,10 +304,6 @@ def transfer_parts(
         image = normalize(warp(r.rgb, m_t))
         fb = aligner.runner.run("correspondence", {"image": image[None]})["descriptors"][0]
     t3 = time.perf_counter()
-    probs = label_probabilities(
-        pf.descriptors[0], fb if need_desc else pf.descriptors[0], paste, n_labels, settings
-    )
-
     crop_rgb = warp(rgb, pf.matrix)
     if settings.silhouette == "grabcut":
         h, w = pf.shape
@@ -287,6 +311,10 @@ def transfer_parts(
         sil = grabcut_silhouette(crop_rgb, paste_alpha, inside)
     else:
         sil = paste_alpha.copy()
+    fit = box_fit(paste_alpha, sil) if settings.fit_box else None
+    probs = label_probabilities(
+        pf.descriptors[0], fb if need_desc else pf.descriptors[0], paste, n_labels, settings, fit
+    )
     if settings.superpixels > 0:
         seg = _slic(crop_rgb, sil, settings.superpixels)
     else:

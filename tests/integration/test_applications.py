@@ -162,7 +162,10 @@ def test_simulated_camera_moves_by_the_service_answers(server: RunningServer) ->
         symmetry = next(t for t in client.templates("chair") if t.is_default).symmetry_order
         loc = ServiceLocalizer(s, png(ref.rgb), ref.box, symmetry)
         camera = CameraSimulator(r, _backgrounds(), seed=1)
-        ep = run_episode(camera, loc, start, ref.truth, tau=0.0, max_steps=2, keep_frames=True)
+        ep = run_episode(
+            camera, loc, start, ref.truth, tau=0.0, max_steps=2, controller="latest",
+            keep_frames=True,
+        )  # fmt: skip
         # Step 0 went through EstimateRelativeViewpoint: the same request gives the same answer.
         frame0, box0 = camera.frame(start)
         rel = s.relative_viewpoint(
@@ -175,7 +178,7 @@ def test_simulated_camera_moves_by_the_service_answers(server: RunningServer) ->
     pos = start
     for st in ep.steps:
         a = st.answer
-        assert st.camera == pos and st.moved
+        assert st.camera == pos and st.moved and st.move == a.move
         assert a.reference == first.reference  # estimated once, cached
         assert a.move == pytest.approx(relative_delta(a.frame, a.reference, symmetry), abs=1e-6)
         pos = move_camera(pos, a.move)

@@ -10,7 +10,14 @@ import pytest
 
 from ispa_server.applications_eval import PartsScore, iou_counts, tuning_candidates
 from ispa_server.geometry import Viewpoint, geodesic_error_deg
-from ispa_server.localization import Answer, ServiceLocalizer, move_camera, run_episode
+from ispa_server.localization import (
+    Answer,
+    Controller,
+    ServiceLocalizer,
+    fuse_estimates,
+    move_camera,
+    run_episode,
+)
 from ispa_server.part_transfer import (
     DEFAULT_SETTINGS,
     TransferSettings,
@@ -63,7 +70,10 @@ def test_episode_stops_after_max_steps_and_reports_the_final_error() -> None:
     def stubborn(frame: np.ndarray, box: Box, predicted: Viewpoint | None) -> Answer:
         return Answer((10.0, 0.0, 0.0), Viewpoint(0, 0, 0), ref)  # always "10° more"
 
-    ep = run_episode(cam, stubborn, Viewpoint(90.0, 20.0, 0.0, 3.0), ref, tau=1.0, max_steps=3)  # type: ignore[arg-type]
+    ep = run_episode(
+        cam, stubborn, Viewpoint(90.0, 20.0, 0.0, 3.0), ref, tau=1.0, max_steps=3,  # type: ignore[arg-type]
+        controller="latest",
+    )  # fmt: skip
     assert len(ep.steps) == 3 and not ep.converged and all(s.moved for s in ep.steps)
     assert ep.final.azimuth == pytest.approx(120.0)
     assert ep.error_deg == pytest.approx(geodesic_error_deg(ep.final, ref))
@@ -91,8 +101,48 @@ def test_per_axis_tau() -> None:
 
 def test_move_camera_wraps_and_limits_elevation() -> None:
     v = move_camera(Viewpoint(170.0, 80.0, 175.0, 3.0), (20.0, 30.0, 10.0))
-    assert v.azimuth == pytest.approx(-170.0) and v.elevation == 85.0
+    assert v.azimuth == pytest.approx(-170.0) and v.elevation == 65.0
     assert v.tilt == pytest.approx(-175.0) and v.distance == 3.0
+
+
+def test_fuse_estimates_takes_the_largest_agreeing_group() -> None:
+    fused, inl = fuse_estimates([(170.0, 10, 0), (-175.0, 14, 2), (10.0, 30, 5), (178.0, 12, -2)])
+    assert inl.tolist() == [True, True, False, True]
+    assert fused[0] == pytest.approx(wrap(np.mean([170.0, 185.0, 178.0])))
+    assert fused[1:] == (12.0, 0.0)
+    # Two that disagree: the latest wins; with a 180° period, a flip is no disagreement.
+    assert fuse_estimates([(0.0, 0, 0), (90.0, 0, 0)])[0][0] == 90.0
+    assert fuse_estimates([(0.0, 0, 0), (179.0, 0, 0)], period=180.0)[1].all()
+
+
+def wrap(x: float) -> float:
+    return (x + 180.0) % 360.0 - 180.0
+
+
+def test_gated_controller_overrules_a_flipped_frame_only() -> None:
+    ref = Viewpoint(0.0, 20.0, 0.0)
+
+    def answer(est: Viewpoint) -> Answer:
+        return Answer(relative_delta(est, ref, 1), est, ref)
+
+    for mode in ("gated", "latest", "fused"):
+        c = Controller(mode)
+        # The camera has not moved; three frames say 40°, the fourth says -140° (a flip).
+        for _ in range(3):
+            m = c.move(answer(Viewpoint(40.0, 20.0, 0.0)), (0.0, 0.0, 0.0))
+            assert m == pytest.approx((-40.0, 0.0, 0.0))
+        m = c.move(answer(Viewpoint(-140.0, 20.0, 0.0)), (0.0, 0.0, 0.0))
+        expected = (140.0, 0.0, 0.0) if mode == "latest" else (-40.0, 0.0, 0.0)
+        assert m == pytest.approx(expected), mode
+    # Odometry: after moving +30° the consensus predicts 70°; an agreeing frame is taken as is.
+    c = Controller("gated")
+    c.move(answer(Viewpoint(40.0, 20.0, 0.0)), (0.0, 0.0, 0.0))
+    c.move(answer(Viewpoint(40.0, 20.0, 0.0)), (0.0, 0.0, 0.0))
+    assert c.move(answer(Viewpoint(75.0, 20.0, 0.0)), (30.0, 0.0, 0.0)) == pytest.approx(
+        (-75.0, 0.0, 0.0)
+    )
+    with pytest.raises(ValueError):
+        Controller("nope")
 
 
 def _client_vp(az: float, el: float, tilt: float) -> SimpleNamespace:
@@ -120,7 +170,7 @@ class FakeSession:
 
 def test_service_localizer_caches_the_reference_and_warm_starts() -> None:
     s = FakeSession()
-    loc = ServiceLocalizer(s, b"png", (1, 2, 3, 4), symmetry=1)  # type: ignore[arg-type]
+    loc = ServiceLocalizer(s, b"png", (1, 2, 3, 4), symmetry=1, warm_start=True)  # type: ignore[arg-type]
     a = loc(np.zeros((4, 4, 3), np.uint8), Box(0, 0, 4, 4), None)
     assert a.move == (-50.0, 5.0, 1.0) and a.reference == Viewpoint(10.0, 20.0, 0.0, 2.2)
     b = loc(np.zeros((4, 4, 3), np.uint8), Box(0, 0, 4, 4), Viewpoint(10.0, 20.0, 0.0))
@@ -177,5 +227,5 @@ def test_label_probabilities_without_descriptors_follow_the_nearest_render_label
 
 
 def test_tuning_candidates_start_with_the_defaults_and_are_unique() -> None:
-    c = tuning_candidates({"window_px": (8.0, DEFAULT_SETTINGS.window_px), "vote": ("median",)})
+    c = tuning_candidates({"window_px": (4.0, DEFAULT_SETTINGS.window_px), "vote": ("median",)})
     assert c[0] == DEFAULT_SETTINGS and len(c) == len(set(c)) == 3
