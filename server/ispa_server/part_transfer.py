@@ -129,6 +129,10 @@ def grabcut_silhouette(
     if not fg.any() or not bg.any():
         return prior.astype(bool)
     bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
+    # GrabCut seeds its colour models with k-means on OpenCV's (thread-local) RNG: seed
+    # it, so that the same photo always gets the same silhouette (TransferParts is
+    # idempotent, and measurements repeat).
+    cv2.setRNGSeed(0)
     try:
         cv2.grabCut(crop_rgb, mask, (0, 0, 1, 1), bgd, fgd, iterations, cv2.GC_INIT_WITH_MASK)
     except cv2.error:

@@ -207,6 +207,10 @@ def test_cli_localize_simulate_writes_a_strip_and_parts_an_overlay(
         n = 1 + len(out["steps"]) + (0 if out["converged"] else 1)
         assert im.size == (160 * n, 180) and im.mode == "RGB"
 
+    assert cli_main(argv[:-1]) == 0  # the same run, human-readable
+    text = capsys.readouterr().out
+    assert "STEP" in text and "after 1 steps" in text and f"wrote {strip}" in text
+
     assert (
         cli_main(["localize", "--simulate", "--category", "chair", "--server", server.target]) == 2
     )

@@ -21,6 +21,7 @@ from ispa_server.localization import (
 from ispa_server.part_transfer import (
     DEFAULT_SETTINGS,
     TransferSettings,
+    grabcut_silhouette,
     label_probabilities,
     region_median,
     region_vote,
@@ -229,3 +230,18 @@ def test_label_probabilities_without_descriptors_follow_the_nearest_render_label
 def test_tuning_candidates_start_with_the_defaults_and_are_unique() -> None:
     c = tuning_candidates({"window_px": (4.0, DEFAULT_SETTINGS.window_px), "vote": ("median",)})
     assert c[0] == DEFAULT_SETTINGS and len(c) == len(set(c)) == 3
+
+
+def test_grabcut_silhouette_is_deterministic_and_stays_in_the_box() -> None:
+    rng = np.random.default_rng(0)
+    img = rng.integers(0, 255, (INPUT_SIZE, INPUT_SIZE, 3), dtype=np.uint8)
+    img[40:120, 50:110] = (200, 30, 30)
+    prior = np.zeros((INPUT_SIZE, INPUT_SIZE), bool)
+    prior[45:115, 55:105] = True
+    box = np.zeros_like(prior)
+    box[30:130, 40:120] = True
+    a, b = grabcut_silhouette(img, prior, box), grabcut_silhouette(img, prior, box)
+    assert (a == b).all() and a[45:115, 55:105].mean() > 0.9 and not a[~box].any()
+    # Nothing to seed: the prior comes back as it is.
+    empty = np.zeros_like(prior)
+    assert not grabcut_silhouette(img, empty).any()
