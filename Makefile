@@ -7,7 +7,7 @@ APT_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6 mate-backgrounds
 PROTO := proto/ispa/pose/v1/pose.proto
 
 .PHONY: help setup apt venv serve test test-full grpcurl lint typecheck proto proto-check data templates \
-        cache train export eval bench bench-render test-container clean
+        cache train export eval eval-apps bench bench-render test-container clean
 
 help: ## List the targets
 	@grep -hE '^[a-zA-Z_-]+:.*## ' $(MAKEFILE_LIST) | awk 'BEGIN {FS = ":.*## "} {printf "  \033[36m%-16s\033[0m %s\n", $$1, $$2}'
@@ -73,6 +73,10 @@ export: venv ## Export the trained networks to models/ (ONNX + manifest, parity-
 eval: data ## Evaluate the committed models on the held-out instances; writes models/evaluation.json and the model card table
 	$(VENV)/bin/ispa-eval --index data/sweethome3d/index.json --split test --backgrounds /usr/share/backgrounds/mate/nature \
 	  --count 50 --seed 7 --json models/evaluation.json --plot docs/evaluation.png --model-card models/README.md
+
+eval-apps: data ## Measure the applications (localization, part transfer) on held-out meshes; writes build/localize.json, build/parts.json
+	$(PY) -m ispa_server.applications_eval localize --episodes 50 --json build/localize.json & \
+	$(PY) -m ispa_server.applications_eval parts --images 50 --with-truth --json build/parts.json & wait
 
 bench-render: venv ## Render benchmark: per-frame time at 128² and 224², creation and warm-up
 	$(VENV)/bin/ispa-bench-render
