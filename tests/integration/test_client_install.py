@@ -15,7 +15,6 @@ import venv
 from pathlib import Path
 
 import pytest
-
 from conftest import running_server, test_settings
 
 ROOT = Path(__file__).resolve().parents[2]
