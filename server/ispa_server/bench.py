@@ -107,7 +107,7 @@ QUICK = Sizes(
 )
 FULL = Sizes(
     latency_trials=20,
-    throughput_s=6.0,
+    throughput_s=8.0,
     throughput_trials=3,
     reference_photos=40,
     sessions=100,
@@ -185,7 +185,13 @@ def _bins(models: Path) -> Any:
 # --- latency, overhead and the stage breakdown ------------------------------------------
 
 
+SETTLE_S = 0.05
+"""Pause before every timed call so that the other path's onnxruntime threads, which
+spin for a while after a run, are idle again (both paths share the two cores)."""
+
+
 def _grpc_align_ms(stub: Any, req: Any, md: tuple) -> float:
+    time.sleep(SETTLE_S)
     t0 = time.perf_counter()
     stub.Align(req, metadata=md, timeout=300)
     return (time.perf_counter() - t0) * 1000
@@ -205,6 +211,7 @@ def bench_latency(cfg: BenchConfig, photos: list[HeldOutPhoto]) -> dict[str, Any
 
     def inproc(photo: HeldOutPhoto, n: int) -> tuple[float, Any, list]:
         timed.log.clear()
+        time.sleep(SETTLE_S)
         t0 = time.perf_counter()
         rgb = decode_encoded(photo.png, MAX_PIXELS)
         t1 = time.perf_counter()
@@ -459,12 +466,23 @@ def bench_memory(cfg: BenchConfig) -> dict[str, Any]:
                 close(sid)
             time.sleep(0.5)
             after = srv.rss_mb()
+            # A second cycle tells retention (freed memory reused) from a leak (growth).
+            sids = [stub.CreateSession(create, timeout=120).session_id for _ in range(n)]
+            time.sleep(0.5)
+            full2 = srv.rss_mb()
+            for sid in sids:
+                close(sid)
+            time.sleep(0.5)
+            after2 = srv.rss_mb()
             ch.close()
         out[str(size)] = {
             "rss_before_mb": round(base, 1),
             "rss_with_sessions_mb": round(full, 1),
             "rss_after_close_mb": round(after, 1),
+            "rss_with_sessions_again_mb": round(full2, 1),
+            "rss_after_close_again_mb": round(after2, 1),
             "mb_per_session": round((full - base) / n, 3),
+            "mb_per_session_second_cycle": round((full2 - after) / n, 3),
         }
         log.info("memory size=%d: %s", size, out[str(size)])
     return out

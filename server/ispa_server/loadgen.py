@@ -290,7 +290,21 @@ class LoadResult:
 
     @property
     def throughput(self) -> float:
-        """Successful calls per second of wall time."""
+        """Successful calls per second, summed over the clients (closed-loop estimate).
+
+        Every client calls back to back, so client ``i`` completes calls at the rate
+        ``n_i / Σ latency_i``; the server's throughput is the sum of those rates. Unlike
+        completions ÷ wall time, this does not depend on where the measurement window
+        cuts the last calls, which matters when a call takes seconds under load.
+        """
+        per_client: dict[int, list[float]] = {}
+        for c in self.ok:
+            per_client.setdefault(c.client, []).append(c.latency_s)
+        return sum(len(v) / sum(v) for v in per_client.values() if sum(v) > 0)
+
+    @property
+    def wall_throughput(self) -> float:
+        """Successful calls per second of wall time (first start to last end)."""
         return len(self.ok) / self.wall_s if self.wall_s > 0 else 0.0
 
     def percentile(self, q: float) -> float:
@@ -306,6 +320,7 @@ class LoadResult:
             "errors": self.errors,
             "wall_s": round(self.wall_s, 3),
             "throughput_per_s": round(self.throughput, 3),
+            "wall_throughput_per_s": round(self.wall_throughput, 3),
             "p50_ms": round(self.percentile(50), 1),
             "p95_ms": round(self.percentile(95), 1),
             "p99_ms": round(self.percentile(99), 1),

@@ -25,14 +25,14 @@ from typing import Any, TypeAlias
 import grpc
 import numpy as np
 import pytest
-from conftest import RunningServer, running_server, test_settings
+from conftest import MODELS, TEMPLATES
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from hypothesis import HealthCheck, Phase, given, seed, settings
 from hypothesis import strategies as st
 from PIL import Image
 
 from ispa.pose.v1 import pose_pb2, pose_pb2_grpc
-from ispa_server.loadgen import open_channel, rss_mb
+from ispa_server.loadgen import ServerProcess, open_channel
 from ispa_server.sessions import SessionOptions, SessionSpec, encode_session_id
 
 C: TypeAlias = grpc.StatusCode
@@ -353,11 +353,22 @@ def wire_payloads(draw: st.DrawFn, msg: Any) -> bytes:
 
 
 @pytest.fixture(scope="module")
-def hostile_server() -> Iterator[RunningServer]:
-    settings = test_settings(
-        metrics_port=None, max_image_pixels=MAX_PIXELS, max_sessions=8, log_level="ERROR"
-    )
-    with running_server(settings) as s:
+def hostile_server() -> Iterator[ServerProcess]:
+    """An ``ispa-server`` process, so that its memory is measured apart from the fuzzer's."""
+    args = [
+        "--models-dir",
+        str(MODELS),
+        "--templates-dir",
+        str(TEMPLATES),
+        "--max-image-pixels",
+        str(MAX_PIXELS),
+        "--max-sessions",
+        "8",
+        "--inference-threads",
+        "1",
+        "--no-metrics",
+    ]
+    with ServerProcess(args, log_level="ERROR") as s:
         yield s
 
 
@@ -375,7 +386,7 @@ def call(ch: grpc.Channel, method: str, payload: bytes, md: tuple) -> C:
     return C.OK
 
 
-def fuzz(server: RunningServer, examples: int, seed_value: int) -> dict[str, int]:
+def fuzz(server: ServerProcess, examples: int, seed_value: int) -> dict[str, int]:
     """Send ``examples`` generated requests; returns the count of each status."""
     codes: dict[str, int] = {}
     bad: list[str] = []
@@ -413,7 +424,7 @@ def fuzz(server: RunningServer, examples: int, seed_value: int) -> dict[str, int
     return codes
 
 
-def assert_still_serving(server: RunningServer) -> None:
+def assert_still_serving(server: ServerProcess) -> None:
     with open_channel(server.target) as ch:
         h = health_pb2_grpc.HealthStub(ch).Check(health_pb2.HealthCheckRequest(), timeout=10)
         assert h.status == health_pb2.HealthCheckResponse.SERVING
@@ -434,20 +445,22 @@ def assert_still_serving(server: RunningServer) -> None:
     [pytest.param(1000, id="quick"), pytest.param(10_000, id="full", marks=pytest.mark.slow)],
 )
 def test_generated_hostile_requests_never_crash_or_leak(
-    hostile_server: RunningServer, examples: int
+    hostile_server: ServerProcess, examples: int
 ) -> None:
     fuzz(hostile_server, 500, seed_value=1)  # reach the allocator's plateau before measuring
-    before = rss_mb()
+    before = hostile_server.rss_mb()
     codes = fuzz(hostile_server, examples, seed_value=2)
-    after = rss_mb()
-    print(f"{examples} hostile requests: {codes}; RSS {before:.0f} -> {after:.0f} MiB")
+    after = hostile_server.rss_mb()
+    print(f"{examples} hostile requests: {codes}; server RSS {before:.0f} -> {after:.0f} MiB")
     assert sum(codes.values()) >= examples
     assert codes.get("OK", 0) > 0 and codes.get("INVALID_ARGUMENT", 0) > examples // 3
     assert_still_serving(hostile_server)
-    assert after - before < 150, f"RSS grew {after - before:.0f} MiB"
+    assert hostile_server.proc is not None and hostile_server.proc.poll() is None
+    # The allocator plateaus (observed 430–560 MiB); a leak would grow with the count.
+    assert after - before < 150, f"server RSS grew {after - before:.0f} MiB"
 
 
-def test_decompression_bombs_are_rejected_from_the_header(hostile_server: RunningServer) -> None:
+def test_decompression_bombs_are_rejected_from_the_header(hostile_server: ServerProcess) -> None:
     """Huge declared sizes are refused before decoding: fast and without allocation."""
     import time
 
@@ -466,7 +479,7 @@ def test_decompression_bombs_are_rejected_from_the_header(hostile_server: Runnin
             jpeg_with_size(65535, 65535),
             webp_with_canvas(16384, 16384),
         ):
-            before = rss_mb()
+            before = hostile_server.rss_mb()
             t0 = time.perf_counter()
             with pytest.raises(grpc.RpcError) as err:
                 stub.Align(
@@ -476,10 +489,10 @@ def test_decompression_bombs_are_rejected_from_the_header(hostile_server: Runnin
                 )
             assert err.value.code() is C.INVALID_ARGUMENT, err.value.details()
             assert time.perf_counter() - t0 < 2.0
-            assert rss_mb() - before < 64
+            assert hostile_server.rss_mb() - before < 64
 
 
-def test_undecodable_request_bytes_are_invalid_argument(hostile_server: RunningServer) -> None:
+def test_undecodable_request_bytes_are_invalid_argument(hostile_server: ServerProcess) -> None:
     with open_channel(hostile_server.target) as ch:
         for payload in (b"\xff\xff\xff\xff", b"\x0a\x05ab", b"\x12\xff\xff\xff\xff\x0f"):
             for method in ("Align", "CreateSession", "AlignStream"):
