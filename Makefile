@@ -84,5 +84,8 @@ bench-render: venv ## Render benchmark: per-frame time at 128² and 224², creat
 bench: venv ## Service benchmark (latency breakdown, overhead, throughput, memory)
 	$(VENV)/bin/ispa-bench --json build/bench.json
 
+test-container: ## Build the image with buildah from a debootstrapped bookworm, run it, check health + Align (~6 min first run)
+	bash docker/build_and_test.sh
+
 clean: ## Remove build outputs (keeps data/ and the venv)
 	rm -rf build .pytest_cache .mypy_cache .ruff_cache
