@@ -44,16 +44,34 @@ RUN --mount=type=cache,target=/root/.cache/pip \
 print("\n".join(d["build-system"]["requires"] + p["dependencies"] + p["optional-dependencies"]["server"]))' \
       > /tmp/requirements.txt \
  && /opt/ispa/bin/pip install -r /tmp/requirements.txt
+# Keeps that RUN from being the stage's last instruction: as the last one it was rebuilt
+# on every build here (buildah 1.28, with build_and_test.sh's layer pruning), and it
+# installs ~900 MB; with this line after it, it comes from the layer cache.
+LABEL org.opencontainers.image.title="ispa dependencies"
 
-# --- build: the ispa packages, installed into that venv, then set aside on their own ----
-# export/ (training, torch) is not in the build context, so only ispa_client and
-# ispa_server are installed; every dependency is already there (--no-deps).
-FROM deps AS build
+# --- build: the ispa packages alone, in an otherwise empty venv at the same path ------
+# (so the console scripts' shebang is /opt/ispa/bin/python3); small, so a code change
+# rebuilds small layers. export/ (training, torch) is not in the build context: only
+# ispa_client and ispa_server are installed, without dependencies (deps has them).
+FROM ${BASE} AS build
+ENV DEBIAN_FRONTEND=noninteractive \
+    PIP_DISABLE_PIP_VERSION_CHECK=1 \
+    PIP_ROOT_USER_ACTION=ignore
+WORKDIR /src
+RUN apt-get update \
+ && apt-get install -y --no-install-recommends python3 python3-venv ca-certificates \
+ && rm -rf /var/lib/apt/lists/* \
+ && python3 -m venv /opt/ispa
+COPY pyproject.toml README.md ./
+RUN --mount=type=cache,target=/root/.cache/pip \
+    --mount=type=secret,id=ca \
+    if [ -s /run/secrets/ca ]; then export PIP_CERT=/run/secrets/ca; fi; \
+    python3 -c 'import tomllib; print("\n".join(tomllib.load(open("pyproject.toml", "rb"))["build-system"]["requires"]))' \
+      > /tmp/build-requirements.txt \
+ && /opt/ispa/bin/pip install -r /tmp/build-requirements.txt
 COPY client ./client
 COPY server ./server
 RUN /opt/ispa/bin/pip install --no-deps --no-build-isolation --no-index '.[server]' \
- && /opt/ispa/bin/python -c 'import ispa_server.app, ispa_client' \
- && ! /opt/ispa/bin/python -c 'import torch' 2>/dev/null \
  && site=$(/opt/ispa/bin/python -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])') \
  && mkdir /stage \
  && tar -cf - "$site"/ispa "$site"/ispa_client "$site"/ispa_server "$site"/ispa-*.dist-info \
@@ -104,3 +122,4 @@ COPY --from=deps /opt/ispa /opt/ispa
 COPY templates /opt/ispa-data/templates
 COPY models /opt/ispa-data/models
 COPY --from=build /stage/ /
+# (docker/build_and_test.sh checks that it imports, that torch is absent, and serves.)

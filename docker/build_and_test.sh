@@ -145,6 +145,20 @@ if [[ -z ${ISPA_SKIP_BUILD:-} ]]; then
     }
     timed "buildah build (docker/Dockerfile)" build_image \
         || die "image build failed (log: $WORK/build.log)"
+    # vfs stores every layer as a full copy (~1.2 GB each here): keep this build's layer
+    # cache, drop what failed or superseded builds left (working containers, untagged
+    # images this build did not use), or the store grows by ~10 GB per changed build.
+    gc_store() {
+        local keep id name
+        keep=$(grep -oE '^--> (Using cache )?[0-9a-f]{11,64}' "$WORK/build.log" \
+               | awk '{print substr($NF, 1, 11)}' | sort -u)
+        "${BUILDAH[@]}" rm --all >/dev/null 2>&1 || true
+        "${BUILDAH[@]}" images --all --format '{{.ID}} {{.Name}}' | while read -r id name; do
+            [[ $name == "<none>" ]] || continue
+            grep -qx "${id:0:11}" <<<"$keep" || "${BUILDAH[@]}" rmi -f "$id" >/dev/null 2>&1 || true
+        done
+    }
+    timed "prune superseded layers" gc_store
 fi
 "${BUILDAH[@]}" inspect --type image "$IMAGE" >/dev/null || die "no image $IMAGE"
 IMAGE_SIZE=$("${BUILDAH[@]}" images --format '{{.Size}}' "$IMAGE" | head -1)
