@@ -41,19 +41,20 @@ export PYOPENGL_PLATFORM=${PYOPENGL_PLATFORM:-egl}
 
 TIMES=()
 now() { date +%s.%N; }
+since() { awk -v a="$(now)" -v b="$1" 'BEGIN { printf "%.1f", a - b }'; }
 timed() {  # timed NAME command...: run it and record its wall time
     local name=$1 t0 rc=0
     shift
     t0=$(now)
     "$@" || rc=$?
-    TIMES+=("$(printf '%-34s %8.1f s' "$name" "$(echo "$(now) - $t0" | bc)")")
+    TIMES+=("$(printf '%-34s %8s s' "$name" "$(since "$t0")")")
     return $rc
 }
 say() { printf '\n== %s\n' "$*"; }
 die() { printf 'build_and_test: %s\n' "$*" >&2; exit 1; }
 
-for tool in buildah debootstrap bc; do
-    command -v "$tool" >/dev/null || die "$tool is missing: apt-get install -y buildah debootstrap bc"
+for tool in buildah debootstrap; do
+    command -v "$tool" >/dev/null || die "$tool is missing: apt-get install -y buildah debootstrap"
 done
 [[ $(id -u) = 0 ]] || die "needs root (buildah with chroot isolation, debootstrap)"
 mkdir -p "$WORK"
@@ -219,9 +220,9 @@ for _ in $(seq 600); do
     kill -0 "$RUN_PID" 2>/dev/null || break
     sleep 0.3
 done
-T_READY=$(echo "$(now) - $T_START" | bc)
+T_READY=$(since "$T_START")
 [[ -n $ready ]] || { tail -30 "$WORK/server.log"; die "the server in the image never became SERVING"; }
-TIMES+=("$(printf '%-34s %8.1f s' "container start to SERVING" "$T_READY")")
+TIMES+=("$(printf '%-34s %8s s' "container start to SERVING" "$T_READY")")
 SPID=$(server_pid)
 grep -h '"msg": "ready"' "$WORK/server.log" | head -1
 
@@ -302,7 +303,7 @@ fi
 rc=0
 wait "$RUN_PID" || rc=$?
 RUN_PID=
-TIMES+=("$(printf '%-34s %8.1f s' "SIGTERM to exit" "$(echo "$(now) - $t0" | bc)")")
+TIMES+=("$(printf '%-34s %8s s' "SIGTERM to exit" "$(since "$t0")")")
 [[ $rc = 0 ]] || { tail -20 "$WORK/server.log"; die "server exited $rc after SIGTERM"; }
 grep -c '"msg": "stopped"' "$WORK/server.log" >/dev/null || die "no 'stopped' log line"
 echo "exit status 0, log says stopped"
