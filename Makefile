@@ -3,7 +3,7 @@ SHELL := /bin/bash
 VENV ?= .venv
 PY := $(VENV)/bin/python
 export PYOPENGL_PLATFORM ?= egl
-APT_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6 mate-backgrounds nginx
+APT_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6 libopengl0 libgl1 mate-backgrounds nginx
 PROTO := proto/ispa/pose/v1/pose.proto
 
 .PHONY: help setup apt venv serve test test-full grpcurl lint typecheck proto proto-check data templates \
@@ -84,8 +84,9 @@ bench-render: venv ## Render benchmark: per-frame time at 128² and 224², creat
 bench: venv ## Service benchmark (latency breakdown, overhead, throughput, memory)
 	$(VENV)/bin/ispa-bench --json build/bench.json
 
-test-container: ## Build the image with buildah from a debootstrapped bookworm, run it, check health + Align (~6 min first run)
-	bash docker/build_and_test.sh
+test-container: venv ## Build the image with buildah from a debootstrapped bookworm, run it, check health + Align (root; ~6 min first run)
+	@command -v buildah >/dev/null && command -v debootstrap >/dev/null || $(MAKE) apt APT_PACKAGES="buildah debootstrap"
+	PYTHON=$(PY) bash docker/build_and_test.sh
 
 clean: ## Remove build outputs (keeps data/ and the venv)
 	rm -rf build .pytest_cache .mypy_cache .ruff_cache

@@ -110,7 +110,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         log.exception("cannot load models or templates; stopping")
         server.stop(grace=0)
         return 1
-    server.wait()
+    # Poll: a signal the kernel delivers to a worker thread only sets Python's flag, and
+    # an untimed wait in the main thread would never run the handler.
+    while not server.wait(timeout=0.5):
+        pass
     return 0
 
 

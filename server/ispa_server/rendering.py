@@ -217,6 +217,8 @@ class TemplateRenderer:
         warmup: bool = True,
     ) -> None:
         select_platform()
+        # pyrender imports pyglet, which otherwise looks for X11 libraries.
+        os.environ.setdefault("PYGLET_HEADLESS", "true")
         import pyrender  # after select_platform: PyOpenGL binds its platform on import
 
         self._pyrender = pyrender
