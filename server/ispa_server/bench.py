@@ -16,7 +16,9 @@ of medians taken in the same run:
 ``throughput``
     Alignments/s (5 iterations, τ = 0) with 1, 2, 4, 8 and 16 concurrent clients, one
     channel and session each, batching on and off; ``concurrency_gain`` = 8 ÷ 1
-    clients with batching on. Medians over trials.
+    clients with batching on. Medians over trials. The throughput is the closed-loop
+    estimate of :attr:`LoadResult.throughput`; the CPU seconds the server and the
+    clients spend per alignment give ``concurrency_gain_bound``, what two cores allow.
 ``reference``
     :class:`~ispa_server.reference_loop.ReferenceLoop` (the released pipeline's shape)
     against ours with default settings on the same held-out photos:
@@ -56,7 +58,14 @@ from ispa_server.aligner import Aligner, AlignOptions
 from ispa_server.geometry import geodesic_error_deg, med_err
 from ispa_server.heldout import HeldOutPhoto, heldout_photos
 from ispa_server.images import decode_encoded
-from ispa_server.loadgen import ServerProcess, align_request, open_channel, run_clients, soak
+from ispa_server.loadgen import (
+    ServerProcess,
+    align_request,
+    cpu_seconds,
+    open_channel,
+    run_clients,
+    soak,
+)
 from ispa_server.networks import NetworkSet, Runner
 from ispa_server.preprocess import (
     Box,
@@ -190,11 +199,14 @@ SETTLE_S = 0.05
 spin for a while after a run, are idle again (both paths share the two cores)."""
 
 
-def _grpc_align_ms(stub: Any, req: Any, md: tuple) -> float:
+def _grpc_align_ms(stub: Any, req: Any, md: tuple, cpu: list[float], pid: int) -> float:
     time.sleep(SETTLE_S)
+    c0 = cpu_seconds(pid) + cpu_seconds()
     t0 = time.perf_counter()
     stub.Align(req, metadata=md, timeout=300)
-    return (time.perf_counter() - t0) * 1000
+    ms = (time.perf_counter() - t0) * 1000
+    cpu.append(cpu_seconds(pid) + cpu_seconds() - c0)
+    return ms
 
 
 def bench_latency(cfg: BenchConfig, photos: list[HeldOutPhoto]) -> dict[str, Any]:
@@ -209,9 +221,12 @@ def bench_latency(cfg: BenchConfig, photos: list[HeldOutPhoto]) -> dict[str, Any
     renderer = TemplateRenderer(template, DEFAULT_SIZE)
     chairs = [p for p in photos if p.category == cfg.category] or photos
 
+    inproc_cpu: list[float] = []
+
     def inproc(photo: HeldOutPhoto, n: int) -> tuple[float, Any, list]:
         timed.log.clear()
         time.sleep(SETTLE_S)
+        c0 = cpu_seconds()
         t0 = time.perf_counter()
         rgb = decode_encoded(photo.png, MAX_PIXELS)
         t1 = time.perf_counter()
@@ -219,6 +234,7 @@ def bench_latency(cfg: BenchConfig, photos: list[HeldOutPhoto]) -> dict[str, Any
             renderer, rgb, photo.box, AlignOptions(tau=(0.0, 0.0, 0.0), max_iterations=n)
         )
         t2 = time.perf_counter()
+        inproc_cpu.append(cpu_seconds() - c0)
         return (t2 - t0) * 1000, (res, (t1 - t0) * 1000), list(timed.log)
 
     out: dict[str, Any] = {"iterations": {}, "trials": trials, "image_size": DEFAULT_SIZE}
@@ -244,26 +260,36 @@ def bench_latency(cfg: BenchConfig, photos: list[HeldOutPhoto]) -> dict[str, Any
                         r = align_request(p.png, p.box_tuple, max_iterations=n, tau=0.0)
                         r.session_id = sid
                         reqs.append(r)
-                    _grpc_align_ms(stub, reqs[0], md)  # warm both paths
+                    g_cpu: list[float] = []
+                    _grpc_align_ms(stub, reqs[0], md, g_cpu, srv.pid)  # warm both paths
                     inproc(chairs[0], n)
+                    g_cpu.clear()
+                    inproc_cpu.clear()
                     g_ms: list[float] = []
                     i_ms: list[float] = []
                     for t in range(trials):
                         k = t % len(chairs)
                         if t % 2 == 0:
-                            g_ms.append(_grpc_align_ms(stub, reqs[k], md))
+                            g_ms.append(_grpc_align_ms(stub, reqs[k], md, g_cpu, srv.pid))
                             ms, res, nets = inproc(chairs[k], n)
                         else:
                             ms, res, nets = inproc(chairs[k], n)
-                            g_ms.append(_grpc_align_ms(stub, reqs[k], md))
+                            g_ms.append(_grpc_align_ms(stub, reqs[k], md, g_cpu, srv.pid))
                         i_ms.append(ms)
                         if batching and n == 5:
                             breakdown_runs.append((res[0], res[1], nets))
                     key = f"{n}" if batching else f"{n}_no_batching"
+                    # Neighbouring calls see the same background load, so the median of
+                    # the per-pair ratios is steadier than the ratio of the medians.
+                    paired = [g / i for g, i in zip(g_ms, i_ms, strict=True)]
                     out["iterations"][key] = {
                         "grpc": _stats(g_ms),
                         "in_process": _stats(i_ms),
                         "ratio_of_medians": round(_median(g_ms) / _median(i_ms), 4),
+                        "median_paired_ratio": round(_median(paired), 4),
+                        # CPU seconds (server + client vs in-process): the work serving
+                        # adds, whatever else the machine is running.
+                        "cpu_ratio": round(sum(g_cpu) / max(sum(inproc_cpu), 1e-9), 4),
                     }
                     log.info("latency n=%s: %s", key, out["iterations"][key])
                 ch.close()
@@ -360,15 +386,29 @@ def bench_throughput(cfg: BenchConfig, photos: list[HeldOutPhoto]) -> dict[str, 
             run_clients(srv.target, req, clients=2, calls_per_client=2)  # warm the server
             for _ in range(s.throughput_trials):
                 for c in CLIENT_COUNTS:
+                    cpu0, mine0 = cpu_seconds(srv.pid), cpu_seconds()
                     r = run_clients(srv.target, req, clients=c, duration_s=s.throughput_s)
-                    runs[c].append(r.summary())
-                    log.info("throughput %s clients=%d: %s", key, c, r.summary())
+                    cpu, mine = cpu_seconds(srv.pid) - cpu0, cpu_seconds() - mine0
+                    summary = r.summary()
+                    # CPU time per alignment barely depends on what else runs on the
+                    # machine, unlike wall time; it bounds the throughput two cores allow.
+                    n = max(len(r.ok), 1)
+                    summary["server_cpu_s_per_alignment"] = round(cpu / n, 4)
+                    summary["client_cpu_s_per_alignment"] = round(mine / n, 4)
+                    runs[c].append(summary)
+                    log.info("throughput %s clients=%d: %s", key, c, summary)
         out[key] = {
             str(c): {
                 "throughput_per_s": round(_median([r["throughput_per_s"] for r in rs]), 3),
                 "p50_ms": round(_median([r["p50_ms"] for r in rs]), 1),
                 "p99_ms": round(_median([r["p99_ms"] for r in rs]), 1),
                 "errors": sum(sum(r["errors"].values()) for r in rs),
+                "server_cpu_s_per_alignment": round(
+                    _median([r["server_cpu_s_per_alignment"] for r in rs]), 4
+                ),
+                "client_cpu_s_per_alignment": round(
+                    _median([r["client_cpu_s_per_alignment"] for r in rs]), 4
+                ),
             }
             for c, rs in runs.items()
         }
@@ -540,9 +580,11 @@ def run(cfg: BenchConfig, sections: Sequence[str]) -> dict[str, Any]:
         report["align_ms_p50"] = five["grpc"]["p50_ms"]
         report["align_ms_p95"] = five["grpc"]["p95_ms"]
         report["serving_overhead_ratio"] = five["ratio_of_medians"]
-        report["serving_overhead_ratio_no_batching"] = lat["iterations"]["5_no_batching"][
-            "ratio_of_medians"
-        ]
+        report["serving_overhead_ratio_paired"] = five["median_paired_ratio"]
+        report["serving_cpu_ratio"] = five["cpu_ratio"]
+        nb5 = lat["iterations"]["5_no_batching"]
+        report["serving_overhead_ratio_no_batching"] = nb5["ratio_of_medians"]
+        report["serving_overhead_ratio_no_batching_paired"] = nb5["median_paired_ratio"]
     if "throughput" in sections:
         tp = bench_throughput(cfg, photos)
         report["throughput"] = tp
@@ -552,6 +594,15 @@ def run(cfg: BenchConfig, sections: Sequence[str]) -> dict[str, Any]:
         nb = tp["no_batching"]
         report["concurrency_gain_no_batching"] = round(
             nb["8"]["throughput_per_s"] / nb["1"]["throughput_per_s"], 3
+        )
+        # Two cores can at most run 2 / (CPU seconds per alignment) alignments a second.
+        b = tp["batching"]
+        cpu1 = b["1"]["server_cpu_s_per_alignment"] + b["1"]["client_cpu_s_per_alignment"]
+        cpu8 = b["8"]["server_cpu_s_per_alignment"] + b["8"]["client_cpu_s_per_alignment"]
+        cores = os.cpu_count() or 1
+        report["cores_busy_with_1_client"] = round(cpu1 * report["throughput_1"], 3)
+        report["concurrency_gain_bound"] = round(
+            (cores / cpu8) / report["throughput_1"] if cpu8 > 0 else float("nan"), 3
         )
     if "reference" in sections:
         ref = bench_reference(cfg, photos[: cfg.sizes.reference_photos])
@@ -576,11 +627,16 @@ HEADLINE = (
     "align_ms_p50",
     "align_ms_p95",
     "serving_overhead_ratio",
+    "serving_overhead_ratio_paired",
+    "serving_cpu_ratio",
     "serving_overhead_ratio_no_batching",
+    "serving_overhead_ratio_no_batching_paired",
     "throughput_1",
     "throughput_8",
     "concurrency_gain",
     "concurrency_gain_no_batching",
+    "cores_busy_with_1_client",
+    "concurrency_gain_bound",
     "reference_speedup",
     "reference_med_err_deg",
     "ours_med_err_deg",

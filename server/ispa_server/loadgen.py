@@ -54,6 +54,14 @@ def rss_mb(pid: int | None = None) -> float:
     raise OSError(f"no VmRSS in {path}")
 
 
+def cpu_seconds(pid: int | None = None) -> float:
+    """User + system CPU time a process (this one when None) has used, seconds."""
+    with open(f"/proc/{pid if pid is not None else 'self'}/stat") as f:
+        # Fields after the parenthesised command name; utime and stime are 14 and 15.
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def free_port() -> int:
     """A TCP port on 127.0.0.1 that was free a moment ago."""
     with socket.socket() as s:
