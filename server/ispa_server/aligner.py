@@ -33,7 +33,7 @@ from ispa_server.geometry import (
 )
 from ispa_server.networks import Runner
 from ispa_server.preprocess import Box, mask_box, prepare_photo, prepare_render, square_crop_matrix
-from ispa_server.rendering import TemplateRenderer
+from ispa_server.rendering import TemplateRenderer, render_or_fail
 
 COARSE_AZIMUTH_BINS = 16
 COARSE_ELEVATION_CENTERS = np.array([-5.0, 5.0, 15.0, 25.0, 35.0, 45.0, 60.0])
@@ -265,7 +265,7 @@ class Aligner:
         lo, hi = RENDER_ELEVATION_RANGE
         at = Viewpoint(vp.azimuth, float(np.clip(vp.elevation, lo, hi)), 0.0, DEFAULT_DISTANCE)
         t0 = time.perf_counter()
-        r = renderer.render(at)
+        r = render_or_fail(renderer, at)
         t1 = time.perf_counter()
         prep = prepare_render(r.rgb, r.alpha, r.depth, at)
         fb = self.runner.run("correspondence", {"image": prep.image[None]})
@@ -411,7 +411,7 @@ class Aligner:
         The render is cropped to its own box as in the loop, and that crop is mapped
         back through the inverse of the photo's crop.
         """
-        r = renderer.render(Viewpoint(vp.azimuth, vp.elevation, vp.tilt, DEFAULT_DISTANCE))
+        r = render_or_fail(renderer, Viewpoint(vp.azimuth, vp.elevation, vp.tilt, DEFAULT_DISTANCE))
         b = mask_box(r.alpha) or Box(0, 0, r.alpha.shape[1], r.alpha.shape[0])
         m_b = np.vstack([square_crop_matrix(b), [0, 0, 1]])
         m_a = np.vstack([pf.matrix, [0, 0, 1]])

@@ -11,6 +11,15 @@ exception and the others their outputs.
 
 Calls whose feeds differ in names, trailing shapes or dtypes are never mixed: they go
 into separate runs.
+
+Waiting only pays when another call can still arrive.  Request threads that are about
+to call the networks several times (one alignment) say so with :meth:`BatchingRunner.caller`;
+when every such caller is already blocked on some network's queue, no further call can
+come before one of them is answered, so the worker runs its batch at once instead of
+sleeping out ``max_delay_ms``.  A lone client then pays no batching delay at all
+(measured: the 2 ms wait × ~17 network calls of an alignment was most of the gRPC
+serving overhead), while concurrent clients still share runs.  Callers that never
+register (tools, tests) keep the plain timed wait.
 """
 
 from __future__ import annotations
@@ -18,8 +27,9 @@ from __future__ import annotations
 import queue
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from concurrent.futures import Future
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -39,6 +49,10 @@ class _Call:
     rows: int
     signature: tuple
     future: Future[Outputs] = field(default_factory=Future)
+
+
+_WAKE = object()
+"""Queue item that only makes a gathering worker re-check whether to stop waiting."""
 
 
 def _signature(feeds: dict[str, np.ndarray]) -> tuple:
@@ -78,9 +92,46 @@ class BatchingRunner:
         self.max_delay_s = max_delay_ms / 1000.0
         self._on_batch = on_batch
         self._lock = threading.Lock()
-        self._queues: dict[str, queue.SimpleQueue[_Call | None]] = {}
+        self._queues: dict[str, queue.SimpleQueue[_Call | object | None]] = {}
         self._workers: list[threading.Thread] = []
         self._closed = False
+        # Registered callers (threads inside caller()) and how many of them wait on a run.
+        self._callers = 0
+        self._blocked = 0
+        self._local = threading.local()
+
+    @contextmanager
+    def caller(self) -> Iterator[None]:
+        """Mark the current thread as one that will call the networks soon (re-entrant).
+
+        Use it around a whole request (photo features, coarse classifier, the loop):
+        between two network calls the thread is rendering, and a worker holding a
+        batch waits for it; once every registered caller waits on a network, workers
+        stop waiting.
+        """
+        depth = getattr(self._local, "depth", 0)
+        self._local.depth = depth + 1
+        if depth == 0:
+            with self._lock:
+                self._callers += 1
+        try:
+            yield
+        finally:
+            self._local.depth = depth
+            if depth == 0:
+                with self._lock:
+                    self._callers -= 1
+                self._wake_all()
+
+    def _all_blocked(self) -> bool:
+        return 0 < self._callers <= self._blocked
+
+    def _wake_all(self) -> None:
+        with self._lock:
+            if not self._all_blocked():
+                return
+            for q in self._queues.values():
+                q.put(_WAKE)
 
     def run(self, name: str, feeds: dict[str, np.ndarray]) -> Outputs:
         """Run network ``name`` on ``feeds`` (batch on axis 0), batched with other callers."""
@@ -89,8 +140,14 @@ class BatchingRunner:
         if len(rows) != 1 or any(v.ndim == 0 for v in arrays.values()):
             raise ValueError(f"feeds of {name!r} must share one batch axis 0")
         call = _Call(arrays, rows.pop(), _signature(arrays))
-        self._submit(name, call)
-        return call.future.result()
+        registered = getattr(self._local, "depth", 0) > 0
+        self._submit(name, call, registered)
+        try:
+            return call.future.result()
+        finally:
+            if registered:
+                with self._lock:
+                    self._blocked -= 1
 
     def close(self) -> None:
         """Stop the workers; calls still queued fail with :class:`RunnerClosed`."""
@@ -104,9 +161,11 @@ class BatchingRunner:
         for w in workers:
             w.join(timeout=5.0)
 
-    def _submit(self, name: str, call: _Call) -> None:
+    def _submit(self, name: str, call: _Call, registered: bool) -> None:
         # Under the lock, so that no call can land behind the stop marker unseen.
         with self._lock:
+            if registered and not self._closed:
+                self._blocked += 1
             if self._closed:
                 raise RunnerClosed("the inference batcher is closed")
             q = self._queues.get(name)
@@ -119,10 +178,15 @@ class BatchingRunner:
                 self._workers.append(worker)
                 worker.start()
             q.put(call)
+            if registered and self._all_blocked():
+                # This was the last caller still free: workers waiting for it, stop.
+                for other in self._queues.values():
+                    if other is not q:
+                        other.put(_WAKE)
 
     # --- worker ----------------------------------------------------------------------
 
-    def _work(self, name: str, q: queue.SimpleQueue[_Call | None]) -> None:
+    def _work(self, name: str, q: queue.SimpleQueue[_Call | object | None]) -> None:
         pending: list[_Call] = []
         stop = False
         while not stop or pending:
@@ -130,6 +194,8 @@ class BatchingRunner:
                 item = q.get()
                 if item is None:
                     break
+                if not isinstance(item, _Call):
+                    continue  # a wake-up with nothing to run
                 pending.append(item)
             stop = self._gather(q, pending) or stop
             batch = self._take(pending)
@@ -140,25 +206,35 @@ class BatchingRunner:
                 item = q.get_nowait()
             except queue.Empty:
                 break
-            if item is not None:
+            if isinstance(item, _Call):
                 item.future.set_exception(RunnerClosed("the inference batcher is closed"))
 
-    def _gather(self, q: queue.SimpleQueue[_Call | None], pending: list[_Call]) -> bool:
-        """Add calls to ``pending`` until the first call's batch is full or the delay ends.
+    def _gather(self, q: queue.SimpleQueue[_Call | object | None], pending: list[_Call]) -> bool:
+        """Add calls to ``pending`` until the first call's batch is full, the delay ends
+        or no registered caller is left that could still send one.
 
         Returns True when the stop marker was seen.
         """
         first = pending[0]
         deadline = time.monotonic() + self.max_delay_s
         while self._rows_like(pending, first) < self.max_batch:
-            timeout = deadline - time.monotonic()
             try:
-                item = q.get_nowait() if timeout <= 0 else q.get(timeout=timeout)
+                # Take whatever is already queued before deciding that nobody is coming.
+                item = q.get_nowait()
             except queue.Empty:
-                return False
+                timeout = deadline - time.monotonic()
+                with self._lock:
+                    nobody_left = self._all_blocked()
+                if timeout <= 0 or nobody_left:
+                    return False
+                try:
+                    item = q.get(timeout=timeout)
+                except queue.Empty:
+                    return False
             if item is None:
                 return True
-            pending.append(item)
+            if isinstance(item, _Call):
+                pending.append(item)
         return False
 
     @staticmethod

@@ -17,7 +17,7 @@ name                                   type       labels / meaning
 ``inference_seconds``                  histogram  network: one onnxruntime run
 ``inference_batch_size``               histogram  network: rows in one onnxruntime run
 ``active_sessions``                    gauge      sessions held by this replica
-``session_evictions_total``            counter    reason: ``lru`` or ``ttl``
+``session_evictions_total``            counter    reason: ``lru``, ``ttl``, ``failed``
 ``session_rebuilds_total``             counter    sessions rebuilt from their id
 =====================================  =========  ==========================================
 """
@@ -100,7 +100,7 @@ class ServerMetrics:
         )
         self.evictions = Counter(
             "ispa_session_evictions",
-            "Sessions closed by the server, by reason (lru, ttl).",
+            "Sessions closed by the server, by reason (lru, ttl, failed renderer).",
             ["reason"],
             registry=registry,
         )

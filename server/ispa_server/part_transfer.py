@@ -30,7 +30,7 @@ import numpy as np
 from ispa_server.aligner import Aligner, PhotoFeatures
 from ispa_server.geometry import DEFAULT_DISTANCE, Viewpoint
 from ispa_server.preprocess import INPUT_SIZE, Box, mask_box, normalize, square_crop_matrix, warp
-from ispa_server.rendering import TemplateRenderer
+from ispa_server.rendering import TemplateRenderer, render_or_fail
 
 MATCH_GRID = 40
 """Descriptors are upsampled to this grid for matching (4 px cells in the crop)."""
@@ -291,7 +291,7 @@ def transfer_parts(
         raise ValueError(f"unknown transfer settings {settings}")
     t0 = time.perf_counter()
     vp = Viewpoint(viewpoint.azimuth, viewpoint.elevation, viewpoint.tilt, DEFAULT_DISTANCE)
-    r = renderer.render(vp, parts=True)
+    r = render_or_fail(renderer, vp, parts=True)
     assert r.parts is not None
     t1 = time.perf_counter()
     # The render, cropped to its own box exactly as the loop crops it, is both the source

@@ -53,6 +53,23 @@ class RendererUnavailable(RuntimeError):
     """Neither EGL nor OSMesa could create an OpenGL context."""
 
 
+class RenderFailed(RuntimeError):
+    """A session's renderer raised while drawing a frame (context lost, driver error).
+
+    Raised by :func:`render_or_fail` from whatever the renderer raised; the server drops
+    the session so that its next call builds a fresh renderer.
+    """
+
+
+def render_or_fail(renderer: Any, vp: Viewpoint, **kw: Any) -> RenderResult:
+    """``renderer.render(vp, **kw)``, with any failure turned into :class:`RenderFailed`."""
+    try:
+        result: RenderResult = renderer.render(vp, **kw)
+    except Exception as exc:
+        raise RenderFailed(f"rendering failed: {type(exc).__name__}") from exc
+    return result
+
+
 def select_platform() -> str:
     """Choose the OpenGL platform for this process ("egl" or "osmesa") and set it.
 

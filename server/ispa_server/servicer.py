@@ -26,6 +26,7 @@ import queue
 import threading
 import time
 from collections.abc import Callable, Iterator
+from contextlib import contextmanager, nullcontext
 from dataclasses import replace
 from typing import Any, TypeVar
 
@@ -45,7 +46,9 @@ from ispa_server.errors import (
 from ispa_server.geometry import Viewpoint, wrap_angle
 from ispa_server.metrics import ServerMetrics
 from ispa_server.part_transfer import transfer_parts
+from ispa_server.rendering import RenderFailed
 from ispa_server.sessions import (
+    Session,
     SessionOptions,
     SessionSpec,
     SessionStore,
@@ -89,6 +92,28 @@ class PoseCore:
         self.store = store
         self.defaults = defaults
         self.metrics = metrics
+
+    @contextmanager
+    def _session(self, session_id: str, *, count_rebuild: bool = True) -> Iterator[Session]:
+        """Hold a session for one call.
+
+        The thread also registers with the inference batcher, when there is one (see
+        :meth:`ispa_server.batching.BatchingRunner.caller`), and a renderer that fails
+        takes its session with it: the session is dropped from the store (its renderer
+        closed once no call uses it), so the next call with the id rebuilds a fresh one
+        instead of reusing a broken OpenGL context.
+        """
+        caller = getattr(self.aligner.runner, "caller", None)
+        with (
+            self.store.acquire(session_id, count_rebuild=count_rebuild) as session,
+            caller() if caller is not None else nullcontext(),
+        ):
+            try:
+                yield session
+            except RenderFailed:
+                log.warning("renderer of session %s failed; dropping the session", session_id)
+                self.store.discard(session)
+                raise
 
     # --- templates and sessions --------------------------------------------------------
 
@@ -141,7 +166,7 @@ class PoseCore:
         """Align one photo in a session (rebuilding the session if this replica lacks it)."""
         t0 = time.perf_counter()
         spec, template = self._session_template(session_id)
-        with self.store.acquire(session_id) as session:
+        with self._session(session_id) as session:
             opts = self._options(spec.options, overrides.tau, overrides.max_iterations)
             opts = replace(opts, start=overrides.start)
             pf = self.aligner.photo_features(photo.rgb, photo.box)
@@ -177,7 +202,7 @@ class PoseCore:
             raise InvalidRequest("set exactly one of session_id and category")
         opts = self._options(spec.options, tau, max_iterations)
         results: list[AlignResult] = []
-        with self.store.acquire(session_id, count_rebuild=not shared) as session:
+        with self._session(session_id, count_rebuild=not shared) as session:
             for photo in (frame, reference):
                 pf = self.aligner.photo_features(photo.rgb, photo.box)
                 r = self._run(session.renderer, pf, opts, cancelled, None)
@@ -201,7 +226,7 @@ class PoseCore:
         """Align (session defaults) unless ``viewpoint`` is given, then transfer part labels."""
         t0 = time.perf_counter()
         spec, template = self._session_template(session_id)
-        with self.store.acquire(session_id) as session:
+        with self._session(session_id) as session:
             pf = self.aligner.photo_features(photo.rgb, photo.box)
             t = AlignTimings()
             if viewpoint is None:

@@ -229,7 +229,8 @@ class StoreEvents:
     """Callbacks the store reports to (metrics); each is optional."""
 
     on_evict: Callable[[str], None] | None = None
-    """Called with the reason, ``"lru"`` or ``"ttl"``, for every session evicted."""
+    """Called with the reason, ``"lru"``, ``"ttl"`` or ``"failed"``, for every session
+    evicted."""
     on_rebuild: Callable[[], None] | None = None
     """Called when a valid id missing from the store is rebuilt."""
     on_size: Callable[[int], None] | None = None
@@ -378,6 +379,24 @@ class SessionStore:
             if session is None:
                 return False
             self._drop_locked(session, None)
+            idle = session.in_flight == 0
+        if idle:
+            _close_all([session])
+        return True
+
+    def discard(self, session: Session) -> bool:
+        """Drop this session object (one whose resource failed) from the store.
+
+        Unlike :meth:`close` it names the object, not the id, so a call that saw an
+        old session fail cannot drop the fresh one another call has rebuilt under the
+        same id.  The resource is closed once no call uses it; the next call with the
+        id rebuilds the session.  Reported to ``events.on_evict`` as ``"failed"``.
+        Returns False when the session was no longer in the store.
+        """
+        with self._lock:
+            if self._sessions.get(session.session_id) is not session:
+                return False
+            self._drop_locked(session, "failed")
             idle = session.in_flight == 0
         if idle:
             _close_all([session])

@@ -208,28 +208,21 @@ def test_failing_renderer_is_internal_and_spares_other_sessions(
     t, codes = busy_neighbour(stub, healthy, stop)
     try:
         injector.latest().broken = True
-        for _ in range(3):
-            with pytest.raises(grpc.RpcError) as err:
-                align(stub, victim)
-            assert err.value.code() is C.INTERNAL
-            assert "secret" not in err.value.details()
-            assert "request id" in err.value.details()
+        with pytest.raises(grpc.RpcError) as err:
+            align(stub, victim)
+        assert err.value.code() is C.INTERNAL
+        assert "secret" not in err.value.details()
+        assert "request id" in err.value.details()
         time.sleep(0.3)
     finally:
         stop.set()
         t.join(30)
     assert codes and set(codes) == {C.OK}, codes
-    # The failed calls left no session busy: it can still be closed and recreated.
-    assert victim in fault_server.store
-    stub.CloseSession(pose_pb2.CloseSessionRequest(session_id=victim), timeout=30)
+    # The failed call took its session out of the store (and left nothing busy).
     assert victim not in fault_server.store
+    assert healthy in fault_server.store
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="the server keeps a session whose renderer raised; it should drop it so that "
-    "the next call rebuilds a fresh renderer (hook requested from the server owner)",
-)
 def test_session_whose_renderer_failed_is_rebuilt(
     fault_server: RunningServer, injector: Injector, stub: pose_pb2_grpc.PoseServiceStub
 ) -> None:
@@ -237,9 +230,10 @@ def test_session_whose_renderer_failed_is_rebuilt(
     broken = injector.latest()
     broken.broken = True
     assert code_of(lambda: align(stub, victim)) is C.INTERNAL
-    # The next call must not reuse the broken renderer.
+    # The next call must not reuse the broken renderer: it rebuilds the session.
     assert align(stub, victim).iterations == 2
     assert injector.latest() is not broken and broken.inner.closed
+    assert victim in fault_server.store
 
 
 def test_failing_renderer_factory_leaves_no_session_behind(

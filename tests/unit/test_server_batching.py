@@ -185,3 +185,75 @@ def test_a_failing_call_does_not_fail_its_batch_mates() -> None:
     assert results == [2.0, 4.0, "bad input", 6.0]
     assert any(b > 1 for _, b in inner.batches)  # the merged run happened and failed
     runner.close()
+
+
+def _timed_call(runner: BatchingRunner, name: str = "net") -> float:
+    t0 = time.perf_counter()
+    runner.run(name, {"x": np.zeros((1, 2), dtype=np.float32)})
+    return time.perf_counter() - t0
+
+
+def test_a_lone_registered_caller_does_not_wait_for_batch_mates() -> None:
+    runner = BatchingRunner(FakeInner(), max_batch=8, max_delay_ms=300)
+    try:
+        assert _timed_call(runner) >= 0.25  # unregistered: the plain timed wait
+        with runner.caller(), runner.caller():  # re-entrant: still one caller
+            times = [_timed_call(runner, name) for name in ("a", "b", "a")]
+        assert max(times) < 0.15, times
+    finally:
+        runner.close()
+
+
+def test_a_registered_caller_that_is_busy_elsewhere_is_waited_for() -> None:
+    inner = FakeInner()
+    runner = BatchingRunner(inner, max_batch=8, max_delay_ms=2000)
+    ready, go = threading.Event(), threading.Event()
+    late: list[float] = []
+
+    def renderer_thread() -> None:
+        with runner.caller():
+            ready.set()
+            go.wait(5)  # "rendering" while the other caller's call waits in the queue
+            late.append(_timed_call(runner))
+
+    t = threading.Thread(target=renderer_thread)
+    t.start()
+    try:
+        ready.wait(5)
+        with runner.caller():
+            threading.Timer(0.2, go.set).start()
+            first = _timed_call(runner)
+        t.join(5)
+        # The first call waited for the second (not for the whole 2 s delay) and the two
+        # ran as one batch of 2.
+        assert 0.15 < first < 1.5, first
+        assert inner.batches == [("net", 2)]
+        assert late and late[0] < 1.0
+    finally:
+        go.set()
+        runner.close()
+
+
+def test_the_last_free_caller_blocking_on_another_network_wakes_the_worker() -> None:
+    inner = FakeInner(delay=0.05)
+    runner = BatchingRunner(inner, max_batch=8, max_delay_ms=2000)
+    entered = threading.Barrier(2)
+    times: dict[str, float] = {}
+
+    def worker(name: str, pause: float) -> None:
+        with runner.caller():
+            entered.wait(5)
+            time.sleep(pause)
+            times[name] = _timed_call(runner, name)
+
+    threads = [
+        threading.Thread(target=worker, args=("a", 0.0)),
+        threading.Thread(target=worker, args=("b", 0.2)),
+    ]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(10)
+    runner.close()
+    # "a" waited until "b" blocked on network b, then ran without the 2 s delay.
+    assert times["a"] < 1.0 and times["b"] < 1.0, times

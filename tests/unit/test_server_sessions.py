@@ -233,6 +233,23 @@ def test_close_is_idempotent_and_deferred_while_busy() -> None:
     assert len(built) == 2
 
 
+def test_discard_drops_that_session_only_and_closes_it_when_idle() -> None:
+    store, _, rec, built = make_store()
+    sid = store.create(SPEC)
+    with store.acquire(sid) as old:
+        with store.acquire(sid) as same:
+            assert same is old
+            assert store.discard(old) is True
+        assert not built[0].closed  # another call still holds it
+    assert built[0].closed and sid not in store and rec.evictions == ["failed"]
+    with store.acquire(sid) as fresh:  # the id rebuilds a new session
+        assert fresh is not old
+    assert len(built) == 2
+    # A stale object cannot drop the fresh session rebuilt under the same id.
+    assert store.discard(old) is False
+    assert sid in store and not built[1].closed
+
+
 def test_factory_failure_frees_the_slot() -> None:
     def factory(spec: SessionSpec) -> FakeRenderer:
         raise LookupError("no such template")
