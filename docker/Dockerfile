@@ -84,9 +84,13 @@ FROM ${BASE} AS runtime
 # which otherwise loads X11 libraries the image does not have ("'NoneType' object has
 # no attribute 'XRenderFindVisualFormat'" on EGL and OSMesa alike). PYOPENGL_PLATFORM
 # is left unset: the server probes EGL, then OSMesa; set egl or osmesa to skip the probe.
+# MALLOC_ARENA_MAX=2: sessions are created on many RPC threads and glibc keeps what a
+# closed session frees in per-thread arenas (measured: a second cycle of 60 sessions
+# grew RSS by 195 MB without it, 31 MB with it; docs/performance.md).
 ENV PATH=/opt/ispa/bin:/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin \
     PYTHONUNBUFFERED=1 \
     PYGLET_HEADLESS=true \
+    MALLOC_ARENA_MAX=2 \
     XDG_CACHE_HOME=/tmp/.cache \
     ISPA_MODELS_DIR=/opt/ispa-data/models \
     ISPA_TEMPLATES_DIR=/opt/ispa-data/templates \

@@ -16,6 +16,7 @@ the PoseService, health and reflection services.
 
 from __future__ import annotations
 
+import ctypes
 import logging
 import signal
 import threading
@@ -36,7 +37,7 @@ from ispa_server.geometry import AZIMUTH_BINS, ELEVATION_BINS, TILT_BINS, MuLawB
 from ispa_server.images import configure_pillow
 from ispa_server.metrics import InstrumentedRunner, ServerMetrics
 from ispa_server.networks import NetworkSet, Runner
-from ispa_server.rendering import TemplateRenderer
+from ispa_server.rendering import TemplateRenderer, WatchedRenderer
 from ispa_server.servicer import PoseCore, PoseServicer
 from ispa_server.sessions import SessionOptions, SessionSpec, SessionStore, StoreEvents
 from ispa_server.settings import ServerSettings
@@ -180,8 +181,9 @@ class IspaServer:
         warmup_s = probe.warmup_seconds
         probe.close()
 
-        def build(spec: SessionSpec) -> TemplateRenderer:
-            return TemplateRenderer(registry.get(spec.template_id), spec.options.image_size)
+        def build(spec: SessionSpec) -> TemplateRenderer | WatchedRenderer:
+            r = TemplateRenderer(registry.get(spec.template_id), spec.options.image_size)
+            return r if s.render_timeout_s is None else WatchedRenderer(r, s.render_timeout_s)
 
         m = self.metrics
         store = SessionStore(
@@ -257,13 +259,42 @@ class IspaServer:
 
     def _sweep(self) -> None:
         period = max(0.05, min(self.settings.session_ttl_s / 2, 30.0))
+        held = 0
         while not self._stopped.wait(period):
             core = self.core
             if core is not None:
                 try:
                     core.store.sweep()
+                    now = len(core.store)
+                    if now < held:  # sessions went away (TTL, LRU, close, failure)
+                        trim_heap()
+                    held = now
                 except Exception:
                     log.exception("session sweep failed")
+
+
+def trim_heap() -> bool:
+    """Give freed heap back to the OS (glibc ``malloc_trim``); False where unavailable.
+
+    A closed session's OpenGL context and scene are freed into glibc's per-thread
+    arenas, which keep them: without this, RSS after a churn of sessions stays near
+    its peak (measured: 840 MB left after closing 50 renderers, 216 MB after a trim;
+    docs/performance.md). The container also sets ``MALLOC_ARENA_MAX=2``.
+    """
+    global _libc
+    if _libc is None:
+        try:
+            _libc = ctypes.CDLL("libc.so.6")
+            _libc.malloc_trim.argtypes = [ctypes.c_size_t]
+        except (OSError, AttributeError):
+            _libc = False
+    if _libc is False:
+        return False
+    _libc.malloc_trim(0)
+    return True
+
+
+_libc: Any = None
 
 
 def _executor(workers: int) -> Any:

@@ -16,6 +16,7 @@ The exceptions carry no transport codes; only :data:`STATUS_TABLE` knows them::
     aligner.InvalidInput            INVALID_ARGUMENT (box outside the image, bad tau, ...)
     templates.UnknownTemplate       NOT_FOUND
     aligner.AlignmentCancelled      CANCELLED (the caller left; nobody reads the status)
+    rendering.RenderTimedOut        UNAVAILABLE (the session was dropped; a retry rebuilds it)
     anything else                   INTERNAL with a generic message; details only in the log
 """
 
@@ -26,6 +27,7 @@ from dataclasses import dataclass
 import grpc
 
 from ispa_server.aligner import AlignmentCancelled, InvalidInput
+from ispa_server.rendering import RenderTimedOut
 from ispa_server.templates import UnknownTemplate
 
 
@@ -79,6 +81,7 @@ STATUS_TABLE: tuple[tuple[type[BaseException], grpc.StatusCode], ...] = (
     (AuthenticationFailed, grpc.StatusCode.UNAUTHENTICATED),
     (NotImplementedYet, grpc.StatusCode.UNIMPLEMENTED),
     (AlignmentCancelled, grpc.StatusCode.CANCELLED),
+    (RenderTimedOut, grpc.StatusCode.UNAVAILABLE),
 )
 """Domain exception type → status code, first match wins (subclasses before bases)."""
 

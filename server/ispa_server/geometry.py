@@ -336,3 +336,22 @@ ELEVATION_BINS = MuLawBins(n=20, mu=10.0, range_deg=45.0)
 """Reference code: 20 μ-law classes (μ = 10) over Δφ ∈ ±45°."""
 TILT_BINS = MuLawBins(n=20, mu=10.0, range_deg=45.0)
 """Reference code: 20 μ-law classes (μ = 10) over Δψ ∈ ±45°."""
+
+
+def relative_delta(
+    frame: Viewpoint, reference: Viewpoint, symmetry: int
+) -> tuple[float, float, float]:
+    """reference − frame per axis, wrapped; azimuth modulo 360°/n for symmetric templates."""
+    d_az = float(wrap_angle(reference.azimuth - frame.azimuth))
+    if symmetry == 0:
+        d_az = 0.0
+    elif symmetry > 1:
+        period = 360.0 / symmetry
+        d_az = d_az - period * round(d_az / period)
+        if d_az <= -period / 2:
+            d_az += period
+    return (
+        d_az,
+        float(reference.elevation - frame.elevation),
+        float(wrap_angle(reference.tilt - frame.tilt)),
+    )

@@ -20,7 +20,7 @@ they would in a room).  Who answers is a :class:`Localizer`:
 
 Both estimate the reference's viewpoint once per episode and cache it (the reference
 does not change), and compute the move exactly as ``EstimateRelativeViewpoint`` does
-(:func:`ispa_server.servicer.relative_delta`, azimuth modulo 360°/n for templates with
+(:func:`ispa_server.geometry.relative_delta`, azimuth modulo 360°/n for templates with
 n-fold symmetry).  Every frame is aligned from scratch (coarse classifier first), like
 the reference, so that the two are estimated alike; ``warm_start=True`` starts a frame's
 alignment from where the camera should now be instead (not measured with the final
@@ -43,10 +43,15 @@ import cv2
 import numpy as np
 
 from ispa_server.aligner import Aligner, AlignOptions
-from ispa_server.geometry import Viewpoint, geodesic_error_deg, symmetric_error_deg, wrap_angle
+from ispa_server.geometry import (
+    Viewpoint,
+    geodesic_error_deg,
+    relative_delta,
+    symmetric_error_deg,
+    wrap_angle,
+)
 from ispa_server.preprocess import Box
 from ispa_server.rendering import TemplateRenderer
-from ispa_server.servicer import relative_delta
 from ispa_server.synthesis import synthesize
 
 if TYPE_CHECKING:

@@ -16,11 +16,14 @@ OSMesa ignores the RGBA flag.
 
 from __future__ import annotations
 
+import logging
 import os
 import subprocess
 import sys
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import TimeoutError as FutureTimeout
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
@@ -49,6 +52,9 @@ _PROBE = (
 )
 
 
+log = logging.getLogger(__name__)
+
+
 class RendererUnavailable(RuntimeError):
     """Neither EGL nor OSMesa could create an OpenGL context."""
 
@@ -61,13 +67,75 @@ class RenderFailed(RuntimeError):
     """
 
 
+class RenderTimedOut(RenderFailed):
+    """A frame did not come back within the render timeout (a driver that hangs)."""
+
+
 def render_or_fail(renderer: Any, vp: Viewpoint, **kw: Any) -> RenderResult:
     """``renderer.render(vp, **kw)``, with any failure turned into :class:`RenderFailed`."""
     try:
         result: RenderResult = renderer.render(vp, **kw)
+    except RenderFailed:
+        raise
     except Exception as exc:
         raise RenderFailed(f"rendering failed: {type(exc).__name__}") from exc
     return result
+
+
+class WatchedRenderer:
+    """A session's renderer whose frames run on its own thread under a deadline.
+
+    A render that never returns (a GPU or driver that stopped answering) would otherwise
+    hold its RPC thread and its session forever.  Here the caller waits at most
+    ``timeout_s``; then :class:`RenderTimedOut` is raised, the renderer refuses further
+    frames, and the server drops the session (its next call rebuilds a fresh renderer).
+    The stuck thread cannot be killed: the inner renderer is closed if and when its
+    frame finally returns.
+
+    The OpenGL context can move between threads because :class:`TemplateRenderer`
+    releases it after every frame.  Costs one thread hand-over per frame (tens of µs
+    against a 5–100 ms render).
+
+    Parameters
+    ----------
+    inner : TemplateRenderer (or anything with ``render`` and ``close``)
+    timeout_s : float
+    """
+
+    def __init__(self, inner: Any, timeout_s: float) -> None:
+        self.inner = inner
+        self.timeout_s = timeout_s
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="render")
+        self._stuck: Any = None  # the future of a frame that timed out
+        self._lock = threading.Lock()
+
+    def render(self, vp: Viewpoint, **kw: Any) -> RenderResult:
+        """``inner.render(vp, **kw)`` on the render thread, or :class:`RenderTimedOut`."""
+        with self._lock:
+            if self._stuck is not None:
+                raise RenderTimedOut("the renderer is stuck in an earlier frame")
+            future = self._pool.submit(self.inner.render, vp, **kw)
+        try:
+            result: RenderResult = future.result(timeout=self.timeout_s)
+        except FutureTimeout:
+            with self._lock:
+                self._stuck = future
+            raise RenderTimedOut(f"a frame took longer than {self.timeout_s:g} s") from None
+        return result
+
+    def close(self) -> None:
+        """Close now, or — when a frame is stuck — as soon as that frame returns."""
+        with self._lock:
+            stuck = self._stuck
+        self._pool.shutdown(wait=stuck is None)
+        if stuck is None:
+            self.inner.close()
+        else:
+            log.warning("closing a renderer whose frame is stuck; it closes when the frame returns")
+            stuck.add_done_callback(lambda _f: self.inner.close())
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.inner, name)
 
 
 def select_platform() -> str:

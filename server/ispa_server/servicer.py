@@ -43,7 +43,7 @@ from ispa_server.errors import (
     UnknownSession,
     status_for,
 )
-from ispa_server.geometry import Viewpoint, wrap_angle
+from ispa_server.geometry import Viewpoint, relative_delta
 from ispa_server.metrics import ServerMetrics
 from ispa_server.part_transfer import transfer_parts
 from ispa_server.rendering import RenderFailed
@@ -286,23 +286,6 @@ class PoseCore:
             raise
         m.alignment_iterations.observe(result.iterations)
         return result
-
-
-def relative_delta(frame: Viewpoint, reference: Viewpoint, symmetry: int) -> conv.Tau:
-    """reference − frame per axis, wrapped; azimuth modulo 360°/n for symmetric templates."""
-    d_az = float(wrap_angle(reference.azimuth - frame.azimuth))
-    if symmetry == 0:
-        d_az = 0.0
-    elif symmetry > 1:
-        period = 360.0 / symmetry
-        d_az = d_az - period * round(d_az / period)
-        if d_az <= -period / 2:
-            d_az += period
-    return (
-        d_az,
-        float(reference.elevation - frame.elevation),
-        float(wrap_angle(reference.tilt - frame.tilt)),
-    )
 
 
 def _request_timings(

@@ -68,6 +68,12 @@ class ServerSettings(BaseSettings):
     max_delay_ms: float = Field(default=2.0, ge=0)
     """How long the batcher waits for more calls after the first one of a batch, milliseconds."""
 
+    render_timeout_s: float | None = Field(default=10.0, gt=0)
+    """Longest a template frame may take before its call fails (UNAVAILABLE) and the
+    session is dropped, so a hung driver costs one call instead of a thread and a session
+    for ever; a normal frame takes 5-100 ms. Unset: frames render on the RPC thread,
+    without a watchdog."""
+
     max_message_bytes: int = Field(default=64 * 1024 * 1024, ge=1024)
     """Largest gRPC message received or sent, bytes."""
     max_image_pixels: int = Field(default=4096 * 4096, ge=1)

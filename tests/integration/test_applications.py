@@ -25,7 +25,7 @@ from ispa.pose.v1 import pose_pb2, pose_pb2_grpc
 from ispa_client import PoseClient, Viewpoint
 from ispa_client.cli import main as cli_main
 from ispa_server.geometry import Viewpoint as ServerViewpoint
-from ispa_server.geometry import geodesic_error_deg
+from ispa_server.geometry import geodesic_error_deg, relative_delta
 from ispa_server.localization import (
     CameraSimulator,
     ServiceLocalizer,
@@ -36,7 +36,6 @@ from ispa_server.meshes import merged_mesh, to_scene
 from ispa_server.parts import label_faces
 from ispa_server.preprocess import BOX_MARGIN
 from ispa_server.rendering import TemplateRenderer
-from ispa_server.servicer import relative_delta
 from ispa_server.synthesis import synthesize
 
 SKIMAGE_DATA = Path(skimage.__file__).parent / "data"

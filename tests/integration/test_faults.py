@@ -37,7 +37,7 @@ from PIL import Image
 from ispa.pose.v1 import pose_pb2, pose_pb2_grpc
 from ispa_server.calls import request_id_var
 from ispa_server.loadgen import ServerProcess, free_port, open_channel
-from ispa_server.rendering import TemplateRenderer
+from ispa_server.rendering import TemplateRenderer, WatchedRenderer
 from ispa_server.sessions import SessionSpec, SessionStore
 
 C: TypeAlias = grpc.StatusCode
@@ -140,6 +140,8 @@ class Injector:
 
     built: list[tuple[SessionSpec, FaultyRenderer]] = field(default_factory=list)
     fail_builds: bool = False
+    render_timeout_s: float = 30.0
+    """Watchdog of the renderers built from now on (as the server's ``render_timeout_s``)."""
 
     def latest(self, size: int = FAULTY_SIZE) -> FaultyRenderer:
         return [r for s, r in self.built if s.options.image_size == size][-1]
@@ -158,14 +160,15 @@ def injector(fault_server: RunningServer) -> Iterator[Injector]:
     assert core is not None
     inj = Injector()
 
-    def factory(spec: SessionSpec) -> FaultyRenderer:
+    def factory(spec: SessionSpec) -> WatchedRenderer:
         if inj.fail_builds and spec.options.image_size == FAULTY_SIZE:
             raise RuntimeError("injected: cannot create an OpenGL context")
         r = FaultyRenderer(
             TemplateRenderer(core.registry.get(spec.template_id), spec.options.image_size)
         )
         inj.built.append((spec, r))
-        return r
+        # As the server's own factory does (ISPA_RENDER_TIMEOUT_S), around the fault.
+        return WatchedRenderer(r, inj.render_timeout_s)
 
     old = core.store
     core.store = SessionStore(factory, max_sessions=16, ttl_s=600.0)
@@ -276,6 +279,28 @@ def test_hanging_renderer_times_out_the_call_and_spares_other_sessions(
     assert wait_for(lambda: fault_server.sample("ispa_alignments_cancelled_total") > cancelled)
     r.released.clear()
     assert align(stub, victim).iterations == 2  # the session is usable again
+
+
+def test_render_watchdog_fails_the_call_and_drops_the_session(
+    fault_server: RunningServer, injector: Injector, stub: pose_pb2_grpc.PoseServiceStub
+) -> None:
+    injector.render_timeout_s = 1.0
+    victim = create(stub, FAULTY_SIZE)
+    stuck = injector.latest()
+    stuck.hang.set()
+    t0 = time.monotonic()
+    with pytest.raises(grpc.RpcError) as err:
+        align(stub, victim, timeout=30)
+    # UNAVAILABLE within about the watchdog's second, long before the client's deadline.
+    assert err.value.code() is C.UNAVAILABLE, err.value
+    assert "took longer" in err.value.details()
+    assert time.monotonic() - t0 < 10
+    assert victim not in fault_server.store
+    # A retry rebuilds the session with a fresh renderer while the old frame still hangs.
+    assert align(stub, victim).iterations == 2
+    assert injector.latest() is not stuck and not stuck.inner.closed
+    stuck.released.set()  # the driver finally answers: the stuck renderer is closed
+    assert wait_for(lambda: stuck.inner.closed)
 
 
 class PoisonRunner:

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from ispa_server.applications_eval import PartsScore, iou_counts, tuning_candidates
-from ispa_server.geometry import Viewpoint, geodesic_error_deg
+from ispa_server.geometry import Viewpoint, geodesic_error_deg, relative_delta
 from ispa_server.localization import (
     Answer,
     Controller,
@@ -27,7 +27,6 @@ from ispa_server.part_transfer import (
     region_vote,
 )
 from ispa_server.preprocess import INPUT_SIZE, Box
-from ispa_server.servicer import relative_delta
 
 
 class FakeCamera:

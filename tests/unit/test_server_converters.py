@@ -12,9 +12,8 @@ from ispa_server import converters as conv
 from ispa_server.aligner import AlignResult, AlignStep, StepTimings, Timings
 from ispa_server.calls import request_id_from, token_matches
 from ispa_server.errors import InvalidImage, InvalidRequest
-from ispa_server.geometry import DEFAULT_DISTANCE, Viewpoint
+from ispa_server.geometry import DEFAULT_DISTANCE, Viewpoint, relative_delta
 from ispa_server.main import parse_args
-from ispa_server.servicer import relative_delta
 from ispa_server.sessions import SessionOptions
 from ispa_server.settings import ServerSettings
 

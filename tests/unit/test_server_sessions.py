@@ -296,3 +296,13 @@ def test_close_all_closes_everything_and_refuses_new_sessions() -> None:
     assert all(r.closed for r in built) and rec.size == 0
     with pytest.raises(RuntimeError):
         store.create(SPEC)
+
+
+def test_trim_heap_is_available_on_glibc() -> None:
+    import platform
+
+    from ispa_server.app import trim_heap
+
+    expected = platform.libc_ver()[0] == "glibc"
+    assert trim_heap() is expected
+    assert trim_heap() is expected  # cached handle
