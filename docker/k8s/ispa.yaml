@@ -80,9 +80,15 @@ spec:
             - {name: ISPA_MAX_SESSIONS, value: "32"}
             - {name: ISPA_SESSION_TTL_S, value: "600"}
             - {name: ISPA_MAX_WORKERS, value: "16"}
+            # Behind nginx's session hash CreateSession lands on any replica: build the
+            # session where its first call is routed instead (docs/server.md).
+            - {name: ISPA_LAZY_SESSIONS, value: "true"}
             # onnxruntime threads per network: match the CPU request, not the node's
             # core count (its default); measured above: half the CPU per Align.
             - {name: ISPA_INFERENCE_THREADS, value: "1"}
+            # Mesa llvmpipe: one rasterizer thread. Same latency on a 1-CPU replica at
+            # half the CPU per Align (docs/performance.md, run 6).
+            - {name: LP_NUM_THREADS, value: "1"}
             - {name: ISPA_GRACE_PERIOD_S, value: "10"}
             - {name: ISPA_DRAIN_DELAY_S, value: "0"}
             - {name: ISPA_LOG_LEVEL, value: INFO}

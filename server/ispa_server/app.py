@@ -196,7 +196,9 @@ class IspaServer:
                 on_size=m.active_sessions.set,
             ),
         )
-        self.core = PoseCore(registry, aligner, store, defaults, self.metrics)
+        self.core = PoseCore(
+            registry, aligner, store, defaults, self.metrics, lazy_sessions=s.lazy_sessions
+        )
         self.servicer.attach(self.core)
         self._sweeper = threading.Thread(target=self._sweep, name="session-sweeper", daemon=True)
         self._sweeper.start()
@@ -258,19 +260,29 @@ class IspaServer:
             self.health.set(name, status)
 
     def _sweep(self) -> None:
+        """Expire idle sessions every ``period``; give memory back once sessions went away.
+
+        Checked every second at most: closing many sessions (CloseSession, LRU, TTL,
+        failures) leaves their freed memory in glibc's arenas until :func:`trim_heap`.
+        """
         period = max(0.05, min(self.settings.session_ttl_s / 2, 30.0))
+        tick = min(period, 1.0)
+        next_sweep = time.monotonic() + period
         held = 0
-        while not self._stopped.wait(period):
+        while not self._stopped.wait(tick):
             core = self.core
-            if core is not None:
-                try:
+            if core is None:
+                continue
+            try:
+                if time.monotonic() >= next_sweep:
                     core.store.sweep()
-                    now = len(core.store)
-                    if now < held:  # sessions went away (TTL, LRU, close, failure)
-                        trim_heap()
-                    held = now
-                except Exception:
-                    log.exception("session sweep failed")
+                    next_sweep = time.monotonic() + period
+                now = len(core.store)
+                if now < held:  # sessions went away (TTL, LRU, close, failure)
+                    trim_heap()
+                held = now
+            except Exception:
+                log.exception("session sweep failed")
 
 
 def trim_heap() -> bool:

@@ -478,6 +478,11 @@ def bench_reference(cfg: BenchConfig, photos: list[HeldOutPhoto]) -> dict[str, A
 # --- memory -------------------------------------------------------------------------------
 
 
+TRIM_WAIT_S = 1.5
+"""After closing sessions, wait this long: the server gives freed memory back to the OS
+(``malloc_trim``) within a second of seeing sessions go away."""
+
+
 def bench_memory(cfg: BenchConfig) -> dict[str, Any]:
     """Server RSS per open session at the default and the small render size."""
     from ispa.pose.v1 import pose_pb2, pose_pb2_grpc
@@ -504,7 +509,7 @@ def bench_memory(cfg: BenchConfig) -> dict[str, Any]:
             full = srv.rss_mb()
             for sid in sids:
                 close(sid)
-            time.sleep(0.5)
+            time.sleep(TRIM_WAIT_S)
             after = srv.rss_mb()
             # A second cycle tells retention (freed memory reused) from a leak (growth).
             sids = [stub.CreateSession(create, timeout=120).session_id for _ in range(n)]
@@ -512,7 +517,7 @@ def bench_memory(cfg: BenchConfig) -> dict[str, Any]:
             full2 = srv.rss_mb()
             for sid in sids:
                 close(sid)
-            time.sleep(0.5)
+            time.sleep(TRIM_WAIT_S)
             after2 = srv.rss_mb()
             ch.close()
         out[str(size)] = {
@@ -523,6 +528,8 @@ def bench_memory(cfg: BenchConfig) -> dict[str, Any]:
             "rss_after_close_again_mb": round(after2, 1),
             "mb_per_session": round((full - base) / n, 3),
             "mb_per_session_second_cycle": round((full2 - after) / n, 3),
+            # Growth of the peak from one cycle to the next: ~0 unless something leaks.
+            "peak_growth_mb_per_session": round((full2 - full) / n, 3),
         }
         log.info("memory size=%d: %s", size, out[str(size)])
     return out

@@ -11,9 +11,15 @@ renderer, the three costs a session pays:
 The one-off cost of choosing the OpenGL platform (a probe subprocess) and importing
 pyrender is reported once, apart from the per-renderer numbers.
 
+``--parallel N`` measures instead whether renderers draw in parallel: frames per
+second of one renderer, of N renderers in N threads of one process, and of N renderers
+in N processes, trials interleaved (what bounds the server's concurrency gain: Mesa's
+llvmpipe draws one frame at a time per process; docs/performance.md).
+
 Example::
 
     ispa-bench-render --templates templates --sizes 128 224 --frames 100 --json bench.json
+    LP_NUM_THREADS=1 ispa-bench-render --parallel 2 --sizes 192
 """
 
 from __future__ import annotations
@@ -26,6 +32,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -186,6 +193,82 @@ def run_bench(
     )
 
 
+def _render_frames(template: Template, size: int, frames: int, start: Any = None) -> float:
+    """Seconds for ``frames`` frames of a fresh, warmed renderer (after ``start`` is set)."""
+    r = TemplateRenderer(template, size)
+    try:
+        vps = bench_viewpoints(frames)
+        if start is not None:
+            start.wait()
+        t0 = time.perf_counter()
+        for vp in vps:
+            r.render(vp)
+        return time.perf_counter() - t0
+    finally:
+        r.close()
+
+
+def _process_worker(
+    store: str, template_id: str, size: int, frames: int, start: Any, out: Any
+) -> None:
+    select_platform()
+    template = TemplateRegistry.load(Path(store)).get(template_id)
+    out.put(_render_frames(template, size, frames, start))
+
+
+def bench_parallel(
+    store: Path, template: Template, size: int, frames: int, workers: int, trials: int = 3
+) -> dict[str, Any]:
+    """Frames/s of 1 renderer, of ``workers`` renderers in threads, and in processes.
+
+    Each trial starts every renderer (and waits for its warm-up) before a common start
+    signal; the wall time is the slowest renderer's. Medians over ``trials``, the three
+    modes interleaved trial by trial.
+    """
+    import multiprocessing as mp
+    import threading
+    from concurrent.futures import ThreadPoolExecutor
+
+    select_platform()
+    ctx = mp.get_context("spawn")
+    rates: dict[str, list[float]] = {"one": [], "threads": [], "processes": []}
+    for _ in range(trials):
+        rates["one"].append(frames / _render_frames(template, size, frames))
+        start = threading.Barrier(workers)
+        with ThreadPoolExecutor(workers) as pool:
+            futures = [
+                pool.submit(_render_frames, template, size, frames, start) for _ in range(workers)
+            ]
+            walls = [f.result() for f in futures]
+        rates["threads"].append(workers * frames / max(walls))
+        pstart, out = ctx.Barrier(workers), ctx.Queue()
+        procs = [
+            ctx.Process(
+                target=_process_worker, args=(str(store), template.id, size, frames, pstart, out)
+            )
+            for _ in range(workers)
+        ]
+        for p in procs:
+            p.start()
+        pwalls = [out.get(timeout=300) for _ in procs]
+        for p in procs:
+            p.join()
+        rates["processes"].append(workers * frames / max(pwalls))
+    med = {k: float(np.median(v)) for k, v in rates.items()}
+    return {
+        "template_id": template.id,
+        "size": size,
+        "frames": frames,
+        "workers": workers,
+        "trials": trials,
+        "lp_num_threads": os.environ.get("LP_NUM_THREADS"),
+        "frames_per_s": {k: round(v, 1) for k, v in med.items()},
+        "threads_speedup": round(med["threads"] / med["one"], 3),
+        "processes_speedup": round(med["processes"] / med["one"], 3),
+        "all_trials": {k: [round(x, 1) for x in v] for k, v in rates.items()},
+    }
+
+
 def format_report(report: BenchReport) -> str:
     """A fixed-width text table of a report, one line per template and size."""
     lines = [
@@ -241,6 +324,12 @@ def main(argv: list[str] | None = None) -> int:
         help="timed frames per template and size (default: %(default)s)",
     )
     ap.add_argument("--parts", action="store_true", help="also compute part-label images")
+    ap.add_argument(
+        "--parallel",
+        type=_positive_int,
+        metavar="N",
+        help="measure 1 renderer vs N in threads vs N in processes instead (first size)",
+    )
     ap.add_argument("--seed", type=int, default=0, help="viewpoint sequence seed")
     ap.add_argument("--json", type=Path, metavar="OUT", help="also write the report as JSON")
     args = ap.parse_args(argv)
@@ -253,6 +342,15 @@ def main(argv: list[str] | None = None) -> int:
             ap.error(f"{exc}; known: {', '.join(t.id for t in registry.templates)}")
     else:
         templates = list(registry.templates)
+    if args.parallel:
+        par = bench_parallel(
+            args.templates, templates[0], args.sizes[0], args.frames, args.parallel
+        )
+        sys.stdout.write(json.dumps(par, indent=1) + "\n")
+        if args.json is not None:
+            args.json.parent.mkdir(parents=True, exist_ok=True)
+            args.json.write_text(json.dumps(par, indent=1) + "\n")
+        return 0
     report = run_bench(templates, args.sizes, args.frames, parts=args.parts, seed=args.seed)
     sys.stdout.write(format_report(report))
     if args.json is not None:

@@ -75,6 +75,13 @@ def parse_args(argv: Sequence[str] | None) -> dict[str, Any]:
         help="run every network call on its own",
     )
     parser.add_argument(
+        "--lazy-sessions",
+        dest="lazy_sessions",
+        action="store_true",
+        default=argparse.SUPPRESS,
+        help="CreateSession does not build the session; its first call does",
+    )
+    parser.add_argument(
         "--no-metrics",
         dest="metrics_port",
         action="store_const",

@@ -77,6 +77,9 @@ class PoseCore:
     defaults : SessionOptions
         Options of sessions that do not choose their own.
     metrics : ServerMetrics
+    lazy_sessions : bool
+        CreateSession returns the id without building the session (the first call builds
+        it; see ``ServerSettings.lazy_sessions``).
     """
 
     def __init__(
@@ -86,7 +89,10 @@ class PoseCore:
         store: SessionStore,
         defaults: SessionOptions,
         metrics: ServerMetrics,
+        *,
+        lazy_sessions: bool = False,
     ) -> None:
+        self.lazy_sessions = lazy_sessions
         self.registry = registry
         self.aligner = aligner
         self.store = store
@@ -135,8 +141,11 @@ class PoseCore:
         raise InvalidRequest("set exactly one of category and template_id")
 
     def create_session(self, template: Template, options: SessionOptions) -> str:
-        """Open a session (warming its renderer) and return its id."""
-        return self.store.create(SessionSpec(template.id, options))
+        """Open a session (warming its renderer, unless sessions are lazy) and return its id."""
+        spec = SessionSpec(template.id, options)
+        if self.lazy_sessions:
+            return encode_session_id(spec)
+        return self.store.create(spec)
 
     def close_session(self, session_id: str) -> None:
         """Drop a session from this replica; unknown (well-formed) ids are fine."""

@@ -55,6 +55,12 @@ class ServerSettings(BaseSettings):
     sessions are evicted past it, and RESOURCE_EXHAUSTED is returned when none is idle."""
     session_ttl_s: float = Field(default=600.0, gt=0)
     """A session unused for this many seconds is closed (a later call rebuilds it from its id)."""
+    lazy_sessions: bool = False
+    """CreateSession only checks the template and options and returns the id; the first
+    call with it builds the renderer on whichever replica the balancer routes it to. Set
+    it behind a session-hashing balancer: CreateSession carries no session header yet and
+    lands on any replica, so an eagerly built session is usually built where its calls
+    will never go (and holds a slot there until LRU or TTL)."""
     max_workers: int = Field(default=16, ge=1)
     """Threads serving RPCs (at most this many calls run at once; more wait in a queue)."""
     max_concurrent_rpcs: int | None = Field(default=None, ge=1)

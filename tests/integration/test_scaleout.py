@@ -173,7 +173,7 @@ def start_replica(name: str, tmp: Path) -> Replica:
         "--host", "127.0.0.1", "--port", str(port), "--metrics-port", str(metrics_port),
         "--models-dir", str(MODELS), "--templates-dir", str(TEMPLATES),
         "--max-sessions", str(MAX_SESSIONS), "--max-workers", "8", "--inference-threads", "1",
-        "--grace-period", "3", "--log-level", "INFO",
+        "--grace-period", "3", "--log-level", "INFO", "--lazy-sessions",
     ]  # fmt: skip
     log = tmp / f"{name}.log"
     with open(log, "wb") as out:
@@ -415,6 +415,9 @@ def test_sessions_stick_to_one_replica_and_survive_losing_it(cluster) -> None:
             mine = sum(1 for a in owners.values() if a == addr)
             assert m["align"] == 2 * mine, (addr, m, mine)
         assert sum(m["align"] for m in metrics.values()) == 2 * SESSIONS
+        # Lazy sessions: each was built once, where its calls go, and nowhere else.
+        assert sum(m["active"] for m in metrics.values()) == SESSIONS, metrics
+        assert sum(m["rebuilds"] for m in metrics.values()) == SESSIONS, metrics
         assert len(set(owners.values())) >= 2, "consistent hashing put every session on one replica"
         t1 = time.perf_counter()
 

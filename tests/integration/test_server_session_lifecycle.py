@@ -127,3 +127,16 @@ def test_metrics_scrape_has_every_series(ttl_server: RunningServer) -> None:
     assert value("ispa_alignment_iterations_sum") >= 4
     assert "ispa_alignments_cancelled_total" in samples
     assert "ispa_iterations_after_cancel_total" in samples
+
+
+def test_lazy_sessions_are_built_by_their_first_call() -> None:
+    with (
+        running_server(test_settings(lazy_sessions=True, metrics_port=None)) as s,
+        PoseClient(s.target, timeout=60) as client,
+    ):
+        session = client.session("chair", max_iterations=1)
+        assert len(s.store) == 0 and session.session_id not in s.store
+        with pytest.raises(Exception, match="(?i)template"):
+            client.session("no-such-category")  # still validated up front
+        assert session.align(IMAGE).iterations == 1
+        assert session.session_id in s.store and len(s.store) == 1

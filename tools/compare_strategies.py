@@ -1,0 +1,178 @@
+"""Compare ways of spending more compute on one photo's alignment (issue #6 evidence).
+
+The localization bar (final error within 15° in 80 % of episodes) is bounded by how
+often a single image's estimate is within 15° (the reference image is estimated once).
+This script measures, on the ``ispa-eval`` protocol (held-out meshes, MATE nature
+backgrounds, seed 7), whether cheap test-time strategies raise that share:
+
+``base``        the server's loop: CNN_G top-1 start, 5 iterations, τ 1°
+``k2``          two CNN_G hypotheses, the more confident kept
+``flip``        the loop on the mirrored photo, mirrored back ((θ, φ, ψ) → (−θ, φ, −ψ))
+``pick_bf``     base or flip, whichever the pose head is more confident about
+``avg_bf``      their circular mean when they agree within 20°, else ``pick_bf``
+``direct``      the direct classifier alone
+``dstart``      the loop started from the direct classifier instead of CNN_G
+``pick4``       the most confident of base, flip, dstart and dstart-on-the-mirror
+
+Usage::
+
+    python tools/compare_strategies.py --count 25 --json build/strategies.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+from ispa_export.importer import read_index
+from ispa_server.aligner import Aligner, AlignOptions, AlignResult
+from ispa_server.evaluate import (
+    PHOTO_DISTANCE,
+    PHOTO_SIZE,
+    TEMPLATE_SIZE,
+    DirectBaseline,
+    randomize_untextured,
+)
+from ispa_server.geometry import Viewpoint, geodesic_error_deg, symmetric_error_deg, wrap_angle
+from ispa_server.meshes import to_scene
+from ispa_server.networks import NetworkSet
+from ispa_server.preprocess import Box
+from ispa_server.rendering import TemplateRenderer
+from ispa_server.synthesis import load_backgrounds, sample_viewpoint, synthesize
+from ispa_server.templates import TemplateRegistry
+
+
+def mirrored(v: Viewpoint) -> Viewpoint:
+    """The viewpoint of the horizontally mirrored image of a left-right symmetric object."""
+    return Viewpoint(float(wrap_angle(-v.azimuth)), v.elevation, float(wrap_angle(-v.tilt)))
+
+
+def circular_mean(a: float, b: float) -> float:
+    """Mean of two angles, degrees."""
+    x = np.deg2rad([a, b])
+    return float(np.rad2deg(np.arctan2(np.sin(x).mean(), np.cos(x).mean())))
+
+
+def strategies(
+    al: Aligner, direct: DirectBaseline, tr: TemplateRenderer, photo: np.ndarray, box: Box
+) -> dict[str, Viewpoint]:
+    """Every strategy's estimate for one photo."""
+    opts = AlignOptions(tau=(1.0, 1.0, 1.0), max_iterations=5)
+    w = photo.shape[1]
+    pf = al.photo_features(photo, box)
+    pff = al.photo_features(
+        np.ascontiguousarray(photo[:, ::-1]), Box(w - box.x1, box.y0, w - box.x0, box.y1)
+    )
+    runs: dict[str, tuple[Viewpoint, float]] = {}
+
+    def keep(name: str, r: AlignResult, mirror: bool = False) -> None:
+        runs[name] = (mirrored(r.viewpoint) if mirror else r.viewpoint, r.score)
+
+    keep("base", al.align_features(tr, pf, opts))
+    keep("k2", al.align_features(tr, pf, replace(opts, hypotheses=2)))
+    keep("flip", al.align_features(tr, pff, opts), mirror=True)
+    d = direct.predict(pf.features)
+    keep("dstart", al.align_features(tr, pf, replace(opts, start=d)))
+    keep(
+        "dstart_flip",
+        al.align_features(tr, pff, replace(opts, start=direct.predict(pff.features))),
+        mirror=True,
+    )
+    out = {k: v for k, (v, _) in runs.items()}
+    out["direct"] = d
+    (b, bs), (f, fs) = runs["base"], runs["flip"]
+    out["pick_bf"] = b if bs >= fs else f
+    if abs(float(wrap_angle(b.azimuth - f.azimuth))) < 20:
+        out["avg_bf"] = Viewpoint(
+            circular_mean(b.azimuth, f.azimuth),
+            (b.elevation + f.elevation) / 2,
+            (b.tilt + f.tilt) / 2,
+        )
+    else:
+        out["avg_bf"] = out["pick_bf"]
+    out["pick4"] = max(
+        (runs[k] for k in ("base", "flip", "dstart", "dstart_flip")), key=lambda z: z[1]
+    )[0]
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument("--count", type=int, default=25, help="photos per category")
+    ap.add_argument("--seed", type=int, default=7)
+    ap.add_argument("--index", type=Path, default=Path("data/sweethome3d/index.json"))
+    ap.add_argument("--backgrounds", type=Path, default=Path("/usr/share/backgrounds/mate/nature"))
+    ap.add_argument("--models", type=Path, default=Path("models"))
+    ap.add_argument("--templates", type=Path, default=Path("templates"))
+    ap.add_argument("--json", type=Path)
+    a = ap.parse_args()
+    os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+    al = Aligner(NetworkSet(a.models))
+    direct = DirectBaseline(a.models, None)
+    registry = TemplateRegistry.load(a.templates)
+    backgrounds = load_backgrounds([a.backgrounds])
+    rng = np.random.default_rng(a.seed)  # the same draws as ispa-eval
+    groups: dict[str, list[tuple[str, trimesh.Scene]]] = {}
+    for e in read_index(a.index):
+        if e.split == "test":
+            scene = to_scene(trimesh.load(str(a.index.parent / e.path), process=False))
+            groups.setdefault(e.category, []).append((e.id, randomize_untextured(scene, rng)))
+    errors: dict[str, dict[str, list[float]]] = {}
+    for k, (cat, meshes) in enumerate(sorted(groups.items())):
+        rng = np.random.default_rng(a.seed * 100 + k)
+        template = registry.for_category(cat)
+        tr = TemplateRenderer(template, TEMPLATE_SIZE)
+        pr = TemplateRenderer(meshes[0][1], PHOTO_SIZE)
+        t0 = time.perf_counter()
+        try:
+            for i in range(a.count):
+                pr.set_object(meshes[i % len(meshes)][1])
+                v = sample_viewpoint(rng)
+                truth = Viewpoint(v.azimuth, v.elevation, v.tilt, PHOTO_DISTANCE)
+                photo = synthesize(rng, pr, backgrounds, truth)
+                for name, est in strategies(al, direct, tr, photo.full, photo.box).items():
+                    if template.symmetry > 1:
+                        e = symmetric_error_deg(est, truth, template.symmetry)
+                    else:
+                        e = geodesic_error_deg(est, truth)
+                    errors.setdefault(name, {}).setdefault(cat, []).append(float(e))
+        finally:
+            tr.close()
+            pr.close()
+        print(f"{cat}: {a.count} photos in {time.perf_counter() - t0:.0f} s", flush=True)
+    report: dict[str, dict[str, dict[str, float]]] = {}
+    print(f"{'strategy':12s} {'category':12s} {'MedErr':>7s} {'<15°':>6s} {'<30°':>6s}")
+    for name, per_cat in errors.items():
+        per_cat = {**per_cat, "all": [x for v in per_cat.values() for x in v]}
+        for cat, v in per_cat.items():
+            arr = np.array(v)
+            row = {
+                "med_err_deg": round(float(np.median(arr)), 2),
+                "within_15deg": round(float(np.mean(arr < 15)), 3),
+                "within_30deg": round(float(np.mean(arr < 30)), 3),
+                "n": len(arr),
+            }
+            report.setdefault(name, {})[cat] = row
+            print(
+                f"{name:12s} {cat:12s} {row['med_err_deg']:7.1f} {row['within_15deg']:6.2f} {row['within_30deg']:6.2f}"
+            )
+    if a.json:
+        a.json.parent.mkdir(parents=True, exist_ok=True)
+        a.json.write_text(
+            json.dumps(
+                {"config": vars(a) | {"json": str(a.json)}, "report": report}, indent=1, default=str
+            )
+        )
+
+
+if __name__ == "__main__":
+    main()
