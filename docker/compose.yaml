@@ -20,7 +20,9 @@ services:
       ISPA_MAX_SESSIONS: "32"
       ISPA_SESSION_TTL_S: "600"
       ISPA_GRACE_PERIOD_S: "10"
-      ISPA_INFERENCE_THREADS: "2"
+      # Render worker processes: unset = one per core (at most 4), so sessions render
+      # in parallel on a multi-core host; each adds ~150 MiB. 0 renders in-process.
+      # ISPA_RENDER_PROCESSES: "2"
       ISPA_LOG_LEVEL: INFO
       # ISPA_TOKEN: change-me          # require "authorization: Bearer <token>"
     # SIGTERM drains; in-flight calls get ISPA_GRACE_PERIOD_S, so wait longer than that.
@@ -31,8 +33,9 @@ services:
     security_opt:
       - no-new-privileges:true
     cap_drop: [ALL]
-    # Measured (docker/measure_resources.py): ~320 MiB serving, +~12 MiB per session.
-    mem_limit: 1g
+    # Measured (docker/measure_resources.py): ~320 MiB serving, +~12 MiB per session,
+    # +~150 MiB per render worker process.
+    mem_limit: 1536m
     restart: unless-stopped
     # The image's HEALTHCHECK (ispa health over the gRPC health service) applies.
 

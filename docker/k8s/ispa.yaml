@@ -89,6 +89,10 @@ spec:
             # Mesa llvmpipe: one rasterizer thread. Same latency on a 1-CPU replica at
             # half the CPU per Align (docs/performance.md, run 6).
             - {name: LP_NUM_THREADS, value: "1"}
+            # Render in the server process: a 1-CPU replica gains nothing from render
+            # worker processes (they let several cores render at once) and each would
+            # add ~150 MiB. Scale with replicas instead.
+            - {name: ISPA_RENDER_PROCESSES, value: "0"}
             - {name: ISPA_GRACE_PERIOD_S, value: "10"}
             - {name: ISPA_DRAIN_DELAY_S, value: "0"}
             - {name: ISPA_LOG_LEVEL, value: INFO}

@@ -21,6 +21,7 @@ import logging
 import signal
 import threading
 import time
+from collections.abc import Callable
 from types import FrameType
 from typing import Any
 
@@ -37,9 +38,10 @@ from ispa_server.geometry import AZIMUTH_BINS, ELEVATION_BINS, TILT_BINS, MuLawB
 from ispa_server.images import configure_pillow
 from ispa_server.metrics import InstrumentedRunner, ServerMetrics
 from ispa_server.networks import NetworkSet, Runner
+from ispa_server.render_pool import RenderPool
 from ispa_server.rendering import TemplateRenderer, WatchedRenderer
 from ispa_server.servicer import PoseCore, PoseServicer
-from ispa_server.sessions import SessionOptions, SessionSpec, SessionStore, StoreEvents
+from ispa_server.sessions import Closeable, SessionOptions, SessionSpec, SessionStore, StoreEvents
 from ispa_server.settings import ServerSettings
 from ispa_server.templates import TemplateRegistry
 
@@ -105,6 +107,7 @@ class IspaServer:
         self._server: grpc.Server | None = None
         self._metrics_httpd: Any = None
         self._batcher: BatchingRunner | None = None
+        self._render_pool: RenderPool | None = None
         self._stop_lock = threading.Lock()
         self._stopped = threading.Event()
         self._sweeper: threading.Thread | None = None
@@ -176,14 +179,28 @@ class IspaServer:
             runner = self._batcher
         aligner = Aligner(runner, bins_from_manifest(networks.manifest.raw))
         defaults = default_options(s)
-        # One warm-up proves that offscreen OpenGL works before we claim to be SERVING.
-        probe = TemplateRenderer(registry.templates[0], defaults.image_size)
-        warmup_s = probe.warmup_seconds
-        probe.close()
+        build: Callable[[SessionSpec], Closeable]
+        if s.render_workers > 0:
+            pool = RenderPool(s.templates_dir, s.render_workers, timeout_s=s.render_timeout_s)
+            self._render_pool = pool
+            # One warm-up per worker proves that offscreen OpenGL works there.
+            warmup_s = pool.warm_up(registry.templates[0].id, defaults.image_size)
 
-        def build(spec: SessionSpec) -> TemplateRenderer | WatchedRenderer:
-            r = TemplateRenderer(registry.get(spec.template_id), spec.options.image_size)
-            return r if s.render_timeout_s is None else WatchedRenderer(r, s.render_timeout_s)
+            def build(spec: SessionSpec) -> Closeable:
+                template = registry.get(spec.template_id)  # UnknownTemplate before any work
+                return pool.renderer(template.id, spec.options.image_size)
+
+        else:
+            # One warm-up proves that offscreen OpenGL works before we claim to be SERVING.
+            probe = TemplateRenderer(registry.templates[0], defaults.image_size)
+            warmup_s = probe.warmup_seconds
+            probe.close()
+
+            def build(spec: SessionSpec) -> Closeable:
+                r = TemplateRenderer(registry.get(spec.template_id), spec.options.image_size)
+                if s.render_timeout_s is None:
+                    return r
+                return WatchedRenderer(r, s.render_timeout_s)
 
         m = self.metrics
         store = SessionStore(
@@ -209,6 +226,7 @@ class IspaServer:
                 "templates": len(registry.templates),
                 "models": str(s.models_dir),
                 "batching": s.batching,
+                "render_processes": s.render_workers,
                 "renderer_warmup_ms": round(warmup_s * 1000, 1),
                 "load_ms": round((time.perf_counter() - t0) * 1000, 1),
             },
@@ -238,6 +256,8 @@ class IspaServer:
                 self.core.store.close_all()
             if self._batcher is not None:
                 self._batcher.close()
+            if self._render_pool is not None:
+                self._render_pool.close()
             if self._metrics_httpd is not None:
                 self._metrics_httpd.shutdown()
                 self._metrics_httpd.server_close()

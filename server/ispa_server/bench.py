@@ -15,8 +15,9 @@ of medians taken in the same run:
     loop, and the Python/gRPC overhead.
 ``throughput``
     Alignments/s (5 iterations, τ = 0) with 1, 2, 4, 8 and 16 concurrent clients, one
-    channel and session each, batching on and off; ``concurrency_gain`` = 8 ÷ 1
-    clients with batching on. Medians over trials. The throughput is the closed-loop
+    channel and session each, with the defaults (batching on, render worker processes),
+    batching off, and every renderer in the server process; ``concurrency_gain`` = 8 ÷ 1
+    clients with the defaults. Medians over trials. The throughput is the closed-loop
     estimate of :attr:`LoadResult.throughput`; the CPU seconds the server and the
     clients spend per alignment give ``concurrency_gain_bound``, what two cores allow.
 ``reference``
@@ -65,6 +66,7 @@ from ispa_server.loadgen import (
     open_channel,
     run_clients,
     soak,
+    tree_cpu_seconds,
 )
 from ispa_server.networks import NetworkSet, Runner
 from ispa_server.preprocess import (
@@ -78,6 +80,7 @@ from ispa_server.preprocess import (
 )
 from ispa_server.reference_loop import ReferenceLoop
 from ispa_server.rendering import TemplateRenderer
+from ispa_server.settings import ServerSettings
 from ispa_server.templates import TemplateRegistry
 
 log = logging.getLogger("ispa_server.bench")
@@ -173,6 +176,11 @@ def _median(xs: Sequence[float]) -> float:
     return float(np.median(np.asarray(xs, dtype=np.float64))) if len(xs) else float("nan")
 
 
+SERVER_THREADS: int = ServerSettings.model_fields["inference_threads"].default
+"""onnxruntime threads of the in-process loops: the server's default, so both sides of a
+comparison run the networks alike."""
+
+
 def _server_args(cfg: BenchConfig, *extra: str) -> list[str]:
     return [
         "--models-dir",
@@ -201,11 +209,11 @@ spin for a while after a run, are idle again (both paths share the two cores).""
 
 def _grpc_align_ms(stub: Any, req: Any, md: tuple, cpu: list[float], pid: int) -> float:
     time.sleep(SETTLE_S)
-    c0 = cpu_seconds(pid) + cpu_seconds()
+    c0 = tree_cpu_seconds(pid) + cpu_seconds()
     t0 = time.perf_counter()
     stub.Align(req, metadata=md, timeout=300)
     ms = (time.perf_counter() - t0) * 1000
-    cpu.append(cpu_seconds(pid) + cpu_seconds() - c0)
+    cpu.append(tree_cpu_seconds(pid) + cpu_seconds() - c0)
     return ms
 
 
@@ -216,7 +224,7 @@ def bench_latency(cfg: BenchConfig, photos: list[HeldOutPhoto]) -> dict[str, Any
     trials = cfg.sizes.latency_trials
     registry = TemplateRegistry.load(cfg.templates)
     template = registry.for_category(cfg.category)
-    timed = TimedRunner(NetworkSet(cfg.models))
+    timed = TimedRunner(NetworkSet(cfg.models, threads=SERVER_THREADS))
     aligner = Aligner(timed, _bins(cfg.models))
     renderer = TemplateRenderer(template, DEFAULT_SIZE)
     chairs = [p for p in photos if p.category == cfg.category] or photos
@@ -378,17 +386,21 @@ def bench_throughput(cfg: BenchConfig, photos: list[HeldOutPhoto]) -> dict[str, 
         "seconds_per_level": s.throughput_s,
         "trials": s.throughput_trials,
     }
-    for batching in (True, False):
-        key = "batching" if batching else "no_batching"
-        flag = "--batching" if batching else "--no-batching"
+    modes = {
+        "batching": ["--batching"],
+        "no_batching": ["--no-batching"],
+        # The same defaults with every renderer in the server process (no render workers).
+        "in_process_renderers": ["--batching", "--render-processes", "0"],
+    }
+    for key, flags in modes.items():
         runs: dict[int, list[dict]] = {c: [] for c in CLIENT_COUNTS}
-        with ServerProcess(_server_args(cfg, flag)) as srv:
+        with ServerProcess(_server_args(cfg, *flags)) as srv:
             run_clients(srv.target, req, clients=2, calls_per_client=2)  # warm the server
             for _ in range(s.throughput_trials):
                 for c in CLIENT_COUNTS:
-                    cpu0, mine0 = cpu_seconds(srv.pid), cpu_seconds()
+                    cpu0, mine0 = tree_cpu_seconds(srv.pid), cpu_seconds()
                     r = run_clients(srv.target, req, clients=c, duration_s=s.throughput_s)
-                    cpu, mine = cpu_seconds(srv.pid) - cpu0, cpu_seconds() - mine0
+                    cpu, mine = tree_cpu_seconds(srv.pid) - cpu0, cpu_seconds() - mine0
                     summary = r.summary()
                     # CPU time per alignment barely depends on what else runs on the
                     # machine, unlike wall time; it bounds the throughput two cores allow.
@@ -421,7 +433,7 @@ def bench_throughput(cfg: BenchConfig, photos: list[HeldOutPhoto]) -> dict[str, 
 def bench_reference(cfg: BenchConfig, photos: list[HeldOutPhoto]) -> dict[str, Any]:
     """Time and MedErr of the reference loop and of ours on the same held-out photos."""
     registry = TemplateRegistry.load(cfg.templates)
-    aligner = Aligner(NetworkSet(cfg.models), _bins(cfg.models))
+    aligner = Aligner(NetworkSet(cfg.models, threads=SERVER_THREADS), _bins(cfg.models))
     reference = ReferenceLoop(aligner)
     rng = np.random.default_rng(cfg.seed)
     renderers: dict[str, TemplateRenderer] = {}
@@ -598,10 +610,14 @@ def run(cfg: BenchConfig, sections: Sequence[str]) -> dict[str, Any]:
         for c in CLIENT_COUNTS:
             report[f"throughput_{c}"] = tp["batching"][str(c)]["throughput_per_s"]
         report["concurrency_gain"] = round(report["throughput_8"] / report["throughput_1"], 3)
-        nb = tp["no_batching"]
-        report["concurrency_gain_no_batching"] = round(
-            nb["8"]["throughput_per_s"] / nb["1"]["throughput_per_s"], 3
-        )
+        for mode in ("no_batching", "in_process_renderers"):
+            m = tp[mode]
+            report[f"concurrency_gain_{mode}"] = round(
+                m["8"]["throughput_per_s"] / m["1"]["throughput_per_s"], 3
+            )
+        report["throughput_8_in_process_renderers"] = tp["in_process_renderers"]["8"][
+            "throughput_per_s"
+        ]
         # Two cores can at most run 2 / (CPU seconds per alignment) alignments a second.
         b = tp["batching"]
         cpu1 = b["1"]["server_cpu_s_per_alignment"] + b["1"]["client_cpu_s_per_alignment"]
@@ -642,6 +658,8 @@ HEADLINE = (
     "throughput_8",
     "concurrency_gain",
     "concurrency_gain_no_batching",
+    "concurrency_gain_in_process_renderers",
+    "throughput_8_in_process_renderers",
     "cores_busy_with_1_client",
     "concurrency_gain_bound",
     "reference_speedup",

@@ -54,12 +54,56 @@ def rss_mb(pid: int | None = None) -> float:
     raise OSError(f"no VmRSS in {path}")
 
 
+def children(pid: int) -> list[int]:
+    """Direct child processes of ``pid`` (from ``/proc/*/stat``)."""
+    out = []
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/stat") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            out.append(int(entry))
+    return out
+
+
+def tree_rss_mb(pid: int) -> float:
+    """RSS of a process and all its descendants (render workers included), MiB."""
+    total = 0.0
+    todo = [pid]
+    while todo:
+        p = todo.pop()
+        try:
+            total += rss_mb(p)
+        except OSError:
+            continue  # exited meanwhile
+        todo += children(p)
+    return total
+
+
 def cpu_seconds(pid: int | None = None) -> float:
     """User + system CPU time a process (this one when None) has used, seconds."""
     with open(f"/proc/{pid if pid is not None else 'self'}/stat") as f:
         # Fields after the parenthesised command name; utime and stime are 14 and 15.
         fields = f.read().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def tree_cpu_seconds(pid: int) -> float:
+    """CPU seconds of a process and its live descendants (render workers included)."""
+    total = 0.0
+    todo = [pid]
+    while todo:
+        p = todo.pop()
+        try:
+            total += cpu_seconds(p)
+        except OSError:
+            continue
+        todo += children(p)
+    return total
 
 
 def free_port() -> int:
@@ -206,8 +250,8 @@ class ServerProcess:
         return out
 
     def rss_mb(self) -> float:
-        """The server's resident memory, MiB."""
-        return rss_mb(self.pid)
+        """The server's resident memory with its render workers' (if any), MiB."""
+        return tree_rss_mb(self.pid)
 
     def metrics_text(self) -> str:
         """The Prometheus endpoint's text (needs a metrics port)."""
@@ -550,7 +594,7 @@ def soak(
     while worker.is_alive():
         t = time.monotonic() - t0
         if t <= total:  # after that the clients are finishing and closing sessions
-            samples.append((t, rss_mb(server_pid)))
+            samples.append((t, tree_rss_mb(server_pid)))
         worker.join(timeout=sample_every_s)
     if "result" not in holder:
         raise RuntimeError("the soak's clients failed")

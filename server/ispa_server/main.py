@@ -38,6 +38,7 @@ _FLAGS: tuple[tuple[str, str, Any, str], ...] = (
     ("--max-concurrent-rpcs", "max_concurrent_rpcs", int, "calls accepted at once (shed beyond)"),
     ("--max-batch", "max_batch", int, "largest inference batch (rows)"),
     ("--max-delay-ms", "max_delay_ms", float, "batching delay, milliseconds"),
+    ("--render-processes", "render_processes", int, "render worker processes (0 = in-process)"),
     ("--render-timeout", "render_timeout_s", float, "longest one template frame may take, s"),
     ("--max-message-bytes", "max_message_bytes", int, "largest gRPC message, bytes"),
     ("--max-image-pixels", "max_image_pixels", int, "largest image, width*height pixels"),

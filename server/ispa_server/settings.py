@@ -13,6 +13,7 @@ Example
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Literal
 
@@ -47,8 +48,10 @@ class ServerSettings(BaseSettings):
     """Template store (``registry.json`` plus one folder per template)."""
     verify_models: bool = True
     """Check every ONNX file's sha256 against the manifest at start-up."""
-    inference_threads: int | None = Field(default=None, ge=1)
-    """onnxruntime intra-op threads per network (onnxruntime's default when unset)."""
+    inference_threads: int = Field(default=1, ge=0)
+    """onnxruntime intra-op threads per network; 0: onnxruntime's default (one per core).
+    One thread measured best: the same single-client latency at half the CPU per Align,
+    because onnxruntime's threads spin between the small per-iteration runs."""
 
     max_sessions: int = Field(default=32, ge=1)
     """Most sessions (each owning a warmed renderer) held at once; least recently used idle
@@ -74,6 +77,11 @@ class ServerSettings(BaseSettings):
     max_delay_ms: float = Field(default=2.0, ge=0)
     """How long the batcher waits for more calls after the first one of a batch, milliseconds."""
 
+    render_processes: int | None = Field(default=None, ge=0, le=64)
+    """Worker processes that host the sessions' renderers; 0: render in the server
+    process; unset: one per core this process may run on (at most 4), or 0 on a single
+    core. llvmpipe draws one frame at a time per process, so concurrent sessions only
+    render in parallel from separate processes (docs/performance.md)."""
     render_timeout_s: float | None = Field(default=10.0, gt=0)
     """Longest a template frame may take before its call fails (UNAVAILABLE) and the
     session is dropped, so a hung driver costs one call instead of a thread and a session
@@ -117,6 +125,14 @@ class ServerSettings(BaseSettings):
         if (self.tls_cert is None) != (self.tls_key is None):
             raise ValueError("tls_cert and tls_key must be given together")
         return self
+
+    @property
+    def render_workers(self) -> int:
+        """``render_processes`` with "unset" resolved for this machine."""
+        if self.render_processes is not None:
+            return self.render_processes
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1
+        return 0 if cores < 2 else min(cores, 4)
 
     @property
     def tls(self) -> bool:

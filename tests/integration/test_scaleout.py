@@ -174,6 +174,7 @@ def start_replica(name: str, tmp: Path) -> Replica:
         "--models-dir", str(MODELS), "--templates-dir", str(TEMPLATES),
         "--max-sessions", str(MAX_SESSIONS), "--max-workers", "8", "--inference-threads", "1",
         "--grace-period", "3", "--log-level", "INFO", "--lazy-sessions",
+        "--render-processes", "0",  # as docker/k8s: 1-CPU replicas render in-process
     ]  # fmt: skip
     log = tmp / f"{name}.log"
     with open(log, "wb") as out:

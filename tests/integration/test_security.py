@@ -275,57 +275,67 @@ TRAVERSALS = [
 ]
 
 
-def test_template_ids_never_name_a_path_outside_the_store(server: RunningServer) -> None:
+def test_template_ids_never_name_a_path_outside_the_store() -> None:
+    # Renderers in the server process, so that the audit hook sees every file they open.
+    # (Render workers only ever get template ids the server's registry has resolved, and
+    # resolve them with the same registry code.)
+    with (
+        running_server(test_settings(render_processes=0, metrics_port=None)) as server,
+        open_channel(server.target) as ch,
+    ):
+        _check_template_ids(ch)
+
+
+def _check_template_ids(ch: grpc.Channel) -> None:
     watch = OpenWatch.get()
     store_root = str(TEMPLATES.resolve())
-    with open_channel(server.target) as ch:
-        stub = pose_pb2_grpc.PoseServiceStub(ch)
+    stub = pose_pb2_grpc.PoseServiceStub(ch)
 
-        @settings(
-            max_examples=200, deadline=None, database=None, suppress_health_check=list(HealthCheck)
+    @settings(
+        max_examples=200, deadline=None, database=None, suppress_health_check=list(HealthCheck)
+    )
+    @given(
+        st.one_of(
+            st.sampled_from(TRAVERSALS),
+            st.text(alphabet="./\\abcdehilprt-_0~%\x00", max_size=40),
+            st.text(max_size=80),
         )
-        @given(
-            st.one_of(
-                st.sampled_from(TRAVERSALS),
-                st.text(alphabet="./\\abcdehilprt-_0~%\x00", max_size=40),
-                st.text(max_size=80),
-            )
-        )
-        def one(tid: str) -> None:
-            watch.armed = True
-            try:
-                create = code_of(
-                    lambda: stub.CreateSession(
-                        pose_pb2.CreateSessionRequest(template_id=tid), timeout=30
-                    )
-                )
-                try:
-                    sid = encode_session_id(_spec(tid))
-                except ValueError:
-                    sid = "v1.x.y"
-                align = code_of(
-                    lambda: stub.Align(
-                        pose_pb2.AlignRequest(session_id=sid, image=IMAGE_MSG, max_iterations=1),
-                        timeout=30,
-                    )
-                )
-            finally:
-                watch.armed = False
-            assert create in (C.NOT_FOUND, C.INVALID_ARGUMENT), (tid, create)
-            assert align in (C.NOT_FOUND, C.INVALID_ARGUMENT), (tid, align)
-
-        one()
-        outside = [p for p in watch.opened if not str(Path(p).resolve()).startswith(store_root)]
-        assert not outside, outside[:10]
-        # The watch does see opens: a valid template id reads its mesh from the store.
+    )
+    def one(tid: str) -> None:
         watch.armed = True
         try:
-            sid = stub.CreateSession(
-                pose_pb2.CreateSessionRequest(template_id="chair-chair"), timeout=60
-            ).session_id
+            create = code_of(
+                lambda: stub.CreateSession(
+                    pose_pb2.CreateSessionRequest(template_id=tid), timeout=30
+                )
+            )
+            try:
+                sid = encode_session_id(_spec(tid))
+            except ValueError:
+                sid = "v1.x.y"
+            align = code_of(
+                lambda: stub.Align(
+                    pose_pb2.AlignRequest(session_id=sid, image=IMAGE_MSG, max_iterations=1),
+                    timeout=30,
+                )
+            )
         finally:
             watch.armed = False
-        stub.CloseSession(pose_pb2.CloseSessionRequest(session_id=sid), timeout=30)
+        assert create in (C.NOT_FOUND, C.INVALID_ARGUMENT), (tid, create)
+        assert align in (C.NOT_FOUND, C.INVALID_ARGUMENT), (tid, align)
+
+    one()
+    outside = [p for p in watch.opened if not str(Path(p).resolve()).startswith(store_root)]
+    assert not outside, outside[:10]
+    # The watch does see opens: a valid template id reads its mesh from the store.
+    watch.armed = True
+    try:
+        sid = stub.CreateSession(
+            pose_pb2.CreateSessionRequest(template_id="chair-chair"), timeout=60
+        ).session_id
+    finally:
+        watch.armed = False
+    stub.CloseSession(pose_pb2.CloseSessionRequest(session_id=sid), timeout=30)
     assert any(str(Path(p).resolve()).startswith(store_root) for p in watch.opened)
 
 
