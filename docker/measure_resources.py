@@ -13,7 +13,8 @@ Usage (from the repository root, with the server's dependencies installed)::
 
     python docker/measure_resources.py [--sessions 1,8,16,32] [--aligns 20] [--json out.json]
 
-``ISPA_*`` variables in the environment reach the server (e.g. ``ISPA_INFERENCE_THREADS``).
+``ISPA_*`` variables in the environment reach the server (e.g. ``ISPA_INFERENCE_THREADS``);
+``ISPA_RENDER_PROCESSES`` defaults to 0 here, as in the Kubernetes manifest.
 """
 
 from __future__ import annotations
@@ -85,6 +86,9 @@ def measure(session_counts: list[int], aligns: int) -> dict[str, object]:
         [str(REPO / "server"), str(REPO / "client"), env.get("PYTHONPATH", "")]
     )
     env.setdefault("ISPA_MAX_SESSIONS", str(max(session_counts) + 4))
+    # As docker/k8s/ispa.yaml: renderers in the server process, so that /proc/<pid>
+    # counts everything (render worker processes would hold the sessions' memory).
+    env.setdefault("ISPA_RENDER_PROCESSES", "0")
     cmd = [
         sys.executable, "-m", "ispa_server.main", "--host", "127.0.0.1", "--port", str(port),
         "--metrics-port", str(mport), "--models-dir", str(REPO / "models"),

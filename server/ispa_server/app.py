@@ -16,7 +16,6 @@ the PoseService, health and reflection services.
 
 from __future__ import annotations
 
-import ctypes
 import logging
 import signal
 import threading
@@ -35,6 +34,7 @@ from ispa_server.aligner import Aligner
 from ispa_server.batching import BatchingRunner
 from ispa_server.calls import CallContextInterceptor
 from ispa_server.geometry import AZIMUTH_BINS, ELEVATION_BINS, TILT_BINS, MuLawBins
+from ispa_server.heap import trim_heap
 from ispa_server.images import configure_pillow
 from ispa_server.metrics import InstrumentedRunner, ServerMetrics
 from ispa_server.networks import NetworkSet, Runner
@@ -303,30 +303,6 @@ class IspaServer:
                 held = now
             except Exception:
                 log.exception("session sweep failed")
-
-
-def trim_heap() -> bool:
-    """Give freed heap back to the OS (glibc ``malloc_trim``); False where unavailable.
-
-    A closed session's OpenGL context and scene are freed into glibc's per-thread
-    arenas, which keep them: without this, RSS after a churn of sessions stays near
-    its peak (measured: 840 MB left after closing 50 renderers, 216 MB after a trim;
-    docs/performance.md). The container also sets ``MALLOC_ARENA_MAX=2``.
-    """
-    global _libc
-    if _libc is None:
-        try:
-            _libc = ctypes.CDLL("libc.so.6")
-            _libc.malloc_trim.argtypes = [ctypes.c_size_t]
-        except (OSError, AttributeError):
-            _libc = False
-    if _libc is False:
-        return False
-    _libc.malloc_trim(0)
-    return True
-
-
-_libc: Any = None
 
 
 def _executor(workers: int) -> Any:

@@ -57,6 +57,7 @@ def _serve(conn: Connection, templates_dir: str) -> None:
     """The worker process: build, render and close renderers on request until EOF."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    from ispa_server.heap import trim_heap
     from ispa_server.rendering import TemplateRenderer, select_platform
     from ispa_server.templates import TemplateRegistry
 
@@ -85,6 +86,7 @@ def _serve(conn: Connection, templates_dir: str) -> None:
             elif op == "close":
                 if msg[1] in renderers:
                     renderers.pop(msg[1]).close()
+                    trim_heap()  # the closed scene and context sit in glibc's arenas
                 conn.send(("ok",))
             elif op == "stop":
                 break
@@ -271,7 +273,7 @@ class RenderPool:
         processes: int,
         *,
         timeout_s: float | None = 10.0,
-        lp_threads: int | None = 1,
+        lp_threads: int | None = None,
     ) -> None:
         if processes < 1:
             raise ValueError("processes must be >= 1")

@@ -301,7 +301,7 @@ def test_close_all_closes_everything_and_refuses_new_sessions() -> None:
 def test_trim_heap_is_available_on_glibc() -> None:
     import platform
 
-    from ispa_server.app import trim_heap
+    from ispa_server.heap import trim_heap
 
     expected = platform.libc_ver()[0] == "glibc"
     assert trim_heap() is expected
