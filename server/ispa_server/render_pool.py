@@ -110,6 +110,7 @@ class _Worker:
         self.renderers = 0
         self.proc: subprocess.Popen[bytes] | None = None
         self.conn: Connection | None = None
+        self.stopped = False
 
     @property
     def pid(self) -> int | None:
@@ -174,6 +175,8 @@ class _Worker:
         worker reports an error.
         """
         with self.lock:
+            if self.stopped:
+                raise RenderFailed("the render pool is closed")
             if generation is not None and generation != self.generation:
                 raise RenderFailed("the render worker holding this renderer was restarted")
             assert self.conn is not None
@@ -192,6 +195,7 @@ class _Worker:
 
     def stop(self) -> None:
         with self.lock:
+            self.stopped = True
             if self.conn is not None:
                 try:
                     self.conn.send(("stop",))

@@ -20,7 +20,7 @@ import pytest
 from conftest import RunningServer, running_server, test_settings
 
 from ispa_client import IspaError, PoseClient, RetryPolicy
-from ispa_server.render_pool import RemoteRenderer
+from ispa_server.render_pool import RemoteRenderer, RenderPool
 
 IMAGE = np.random.default_rng(3).integers(0, 256, (120, 160, 3), dtype=np.uint8)
 
@@ -123,3 +123,21 @@ def _alive(pid: int) -> bool:
             return f.read().rsplit(")", 1)[1].split()[0] != "Z"
     except FileNotFoundError:
         return False
+
+
+def test_closed_pool_fails_renders_without_respawning() -> None:
+    from conftest import TEMPLATES
+
+    from ispa_server.geometry import Viewpoint
+    from ispa_server.rendering import RenderFailed
+
+    pool = RenderPool(TEMPLATES, 1, timeout_s=30)
+    r = pool.renderer("chair-chair", 96)
+    frame = r.render(Viewpoint(30, 10, 0))
+    assert frame.rgb.shape == (96, 96, 3) and frame.alpha.max() == 1.0
+    (pid,) = pool.pids
+    pool.close()
+    with pytest.raises(RenderFailed):
+        r.render(Viewpoint(30, 10, 0))
+    r.close()  # closing after the pool is harmless
+    assert not _alive(pid) and pool.pids == [pid]  # nothing was started again
