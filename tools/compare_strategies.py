@@ -2,8 +2,9 @@
 
 The localization bar (final error within 15° in 80 % of episodes) is bounded by how
 often a single image's estimate is within 15° (the reference image is estimated once).
-This script measures, on the ``ispa-eval`` protocol (held-out meshes, MATE nature
-backgrounds, seed 7), whether cheap test-time strategies raise that share:
+This script measures, on the held-out photos the bench uses
+(:func:`ispa_server.heldout.heldout_photos`: held-out meshes drawn as ``ispa-eval`` draws
+them, MATE nature backgrounds, seed 7), whether cheap test-time strategies raise that share:
 
 ``base``        the server's loop: CNN_G top-1 start, 5 iterations, τ 1°
 ``k2``          two CNN_G hypotheses, the more confident kept
@@ -29,23 +30,14 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
-import trimesh
 
-from ispa_export.importer import read_index
 from ispa_server.aligner import Aligner, AlignOptions, AlignResult
-from ispa_server.evaluate import (
-    PHOTO_DISTANCE,
-    PHOTO_SIZE,
-    TEMPLATE_SIZE,
-    DirectBaseline,
-    randomize_untextured,
-)
+from ispa_server.evaluate import TEMPLATE_SIZE, DirectBaseline
 from ispa_server.geometry import Viewpoint, geodesic_error_deg, symmetric_error_deg, wrap_angle
-from ispa_server.meshes import to_scene
+from ispa_server.heldout import CATEGORIES, heldout_photos
 from ispa_server.networks import NetworkSet
 from ispa_server.preprocess import Box
 from ispa_server.rendering import TemplateRenderer
-from ispa_server.synthesis import load_backgrounds, sample_viewpoint, synthesize
 from ispa_server.templates import TemplateRegistry
 
 
@@ -119,36 +111,26 @@ def main() -> None:
     al = Aligner(NetworkSet(a.models))
     direct = DirectBaseline(a.models, None)
     registry = TemplateRegistry.load(a.templates)
-    backgrounds = load_backgrounds([a.backgrounds])
-    rng = np.random.default_rng(a.seed)  # the same draws as ispa-eval
-    groups: dict[str, list[tuple[str, trimesh.Scene]]] = {}
-    for e in read_index(a.index):
-        if e.split == "test":
-            scene = to_scene(trimesh.load(str(a.index.parent / e.path), process=False))
-            groups.setdefault(e.category, []).append((e.id, randomize_untextured(scene, rng)))
+    t0 = time.perf_counter()
+    photos = heldout_photos(a.index, [a.backgrounds], a.count * len(CATEGORIES), a.seed)
+    print(f"{len(photos)} held-out photos in {time.perf_counter() - t0:.0f} s", flush=True)
     errors: dict[str, dict[str, list[float]]] = {}
-    for k, (cat, meshes) in enumerate(sorted(groups.items())):
-        rng = np.random.default_rng(a.seed * 100 + k)
-        template = registry.for_category(cat)
-        tr = TemplateRenderer(template, TEMPLATE_SIZE)
-        pr = TemplateRenderer(meshes[0][1], PHOTO_SIZE)
-        t0 = time.perf_counter()
-        try:
-            for i in range(a.count):
-                pr.set_object(meshes[i % len(meshes)][1])
-                v = sample_viewpoint(rng)
-                truth = Viewpoint(v.azimuth, v.elevation, v.tilt, PHOTO_DISTANCE)
-                photo = synthesize(rng, pr, backgrounds, truth)
-                for name, est in strategies(al, direct, tr, photo.full, photo.box).items():
-                    if template.symmetry > 1:
-                        e = symmetric_error_deg(est, truth, template.symmetry)
-                    else:
-                        e = geodesic_error_deg(est, truth)
-                    errors.setdefault(name, {}).setdefault(cat, []).append(float(e))
-        finally:
-            tr.close()
-            pr.close()
-        print(f"{cat}: {a.count} photos in {time.perf_counter() - t0:.0f} s", flush=True)
+    renderers: dict[str, TemplateRenderer] = {}
+    try:
+        for p in photos:
+            template = registry.for_category(p.category)
+            if p.category not in renderers:
+                renderers[p.category] = TemplateRenderer(template, TEMPLATE_SIZE)
+            tr = renderers[p.category]
+            for name, est in strategies(al, direct, tr, p.rgb, p.box).items():
+                if template.symmetry > 1:
+                    e = symmetric_error_deg(est, p.truth, template.symmetry)
+                else:
+                    e = geodesic_error_deg(est, p.truth)
+                errors.setdefault(name, {}).setdefault(p.category, []).append(float(e))
+    finally:
+        for r in renderers.values():
+            r.close()
     report: dict[str, dict[str, dict[str, float]]] = {}
     print(f"{'strategy':12s} {'category':12s} {'MedErr':>7s} {'<15°':>6s} {'<30°':>6s}")
     for name, per_cat in errors.items():

@@ -98,6 +98,8 @@ class BatchingRunner:
         # Registered callers (threads inside caller()) and how many of them wait on a run.
         self._callers = 0
         self._blocked = 0
+        # Queues whose worker is blocked waiting for batch-mates (only they need a wake-up).
+        self._waiting: set[queue.SimpleQueue[_Call | object | None]] = set()
         self._local = threading.local()
 
     @contextmanager
@@ -128,9 +130,13 @@ class BatchingRunner:
 
     def _wake_all(self) -> None:
         with self._lock:
-            if not self._all_blocked():
-                return
-            for q in self._queues.values():
+            if self._all_blocked():
+                self._wake_waiting_locked()
+
+    def _wake_waiting_locked(self, but: object = None) -> None:
+        """Nudge every worker now blocked waiting for batch-mates (except ``but``'s)."""
+        for q in self._waiting:
+            if q is not but:
                 q.put(_WAKE)
 
     def run(self, name: str, feeds: dict[str, np.ndarray]) -> Outputs:
@@ -180,9 +186,7 @@ class BatchingRunner:
             q.put(call)
             if registered and self._all_blocked():
                 # This was the last caller still free: workers waiting for it, stop.
-                for other in self._queues.values():
-                    if other is not q:
-                        other.put(_WAKE)
+                self._wake_waiting_locked(but=q)
 
     # --- worker ----------------------------------------------------------------------
 
@@ -224,13 +228,16 @@ class BatchingRunner:
             except queue.Empty:
                 timeout = deadline - time.monotonic()
                 with self._lock:
-                    nobody_left = self._all_blocked()
-                if timeout <= 0 or nobody_left:
-                    return False
+                    if timeout <= 0 or self._all_blocked():
+                        return False
+                    self._waiting.add(q)  # from now on a submit that blocks all wakes us
                 try:
                     item = q.get(timeout=timeout)
                 except queue.Empty:
                     return False
+                finally:
+                    with self._lock:
+                        self._waiting.discard(q)
             if item is None:
                 return True
             if isinstance(item, _Call):

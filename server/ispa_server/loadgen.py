@@ -70,20 +70,6 @@ def children(pid: int) -> list[int]:
     return out
 
 
-def tree_rss_mb(pid: int) -> float:
-    """RSS of a process and all its descendants (render workers included), MiB."""
-    total = 0.0
-    todo = [pid]
-    while todo:
-        p = todo.pop()
-        try:
-            total += rss_mb(p)
-        except OSError:
-            continue  # exited meanwhile
-        todo += children(p)
-    return total
-
-
 def cpu_seconds(pid: int | None = None) -> float:
     """User + system CPU time a process (this one when None) has used, seconds."""
     with open(f"/proc/{pid if pid is not None else 'self'}/stat") as f:
@@ -92,18 +78,28 @@ def cpu_seconds(pid: int | None = None) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def tree_cpu_seconds(pid: int) -> float:
-    """CPU seconds of a process and its live descendants (render workers included)."""
+def _tree_sum(pid: int, measure: Callable[[int], float]) -> float:
+    """``measure`` summed over a process and its live descendants (exited ones skipped)."""
     total = 0.0
     todo = [pid]
     while todo:
         p = todo.pop()
         try:
-            total += cpu_seconds(p)
+            total += measure(p)
         except OSError:
-            continue
+            continue  # exited meanwhile
         todo += children(p)
     return total
+
+
+def tree_rss_mb(pid: int) -> float:
+    """RSS of a process and all its descendants (render workers included), MiB."""
+    return _tree_sum(pid, rss_mb)
+
+
+def tree_cpu_seconds(pid: int) -> float:
+    """CPU seconds of a process and its live descendants (render workers included)."""
+    return _tree_sum(pid, cpu_seconds)
 
 
 def free_port() -> int:

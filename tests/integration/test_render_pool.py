@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 from conftest import RunningServer, running_server, test_settings
 
-from ispa_client import IspaError, PoseClient, RetryPolicy
+from ispa_client import IspaError, PoseClient, RetryPolicy, Session
 from ispa_server.render_pool import RemoteRenderer, RenderPool
 
 IMAGE = np.random.default_rng(3).integers(0, 256, (120, 160, 3), dtype=np.uint8)
@@ -66,13 +66,21 @@ def test_sessions_spread_over_workers(pool_server: RunningServer) -> None:
     assert pids == set(pool_server.app._render_pool.pids)
 
 
+def _two_sessions_on_two_workers(
+    server: RunningServer, client: PoseClient, category: str
+) -> tuple[Session, Session, int]:
+    """Two aligned sessions, each on its own worker, and the first one's worker pid."""
+    a, b = (client.session(category, max_iterations=1) for _ in range(2))
+    a.align(IMAGE)
+    b.align(IMAGE)
+    pid_a = _worker_pid(server, a.session_id)
+    assert pid_a != _worker_pid(server, b.session_id)
+    return a, b, pid_a
+
+
 def test_killed_worker_costs_its_calls_only(pool_server: RunningServer) -> None:
     with PoseClient(pool_server.target, timeout=60, retries=RetryPolicy(max_attempts=1)) as client:
-        a, b = (client.session("chair", max_iterations=1) for _ in range(2))
-        a.align(IMAGE)
-        b.align(IMAGE)
-        pid_a = _worker_pid(pool_server, a.session_id)
-        assert pid_a != _worker_pid(pool_server, b.session_id)
+        a, b, pid_a = _two_sessions_on_two_workers(pool_server, client, "chair")
         os.kill(pid_a, signal.SIGKILL)
         with pytest.raises(IspaError) as err:
             a.align(IMAGE)
@@ -86,11 +94,7 @@ def test_killed_worker_costs_its_calls_only(pool_server: RunningServer) -> None:
 
 def test_hung_worker_is_replaced_after_the_render_timeout(pool_server: RunningServer) -> None:
     with PoseClient(pool_server.target, timeout=60, retries=RetryPolicy(max_attempts=1)) as client:
-        a, b = (client.session("bed", max_iterations=1) for _ in range(2))
-        a.align(IMAGE)
-        b.align(IMAGE)
-        pid_a = _worker_pid(pool_server, a.session_id)
-        assert pid_a != _worker_pid(pool_server, b.session_id)
+        a, b, pid_a = _two_sessions_on_two_workers(pool_server, client, "bed")
         os.kill(pid_a, signal.SIGSTOP)  # a driver that stops answering
         try:
             t0 = time.monotonic()
