@@ -108,7 +108,8 @@ def main() -> None:
     ap.add_argument("--json", type=Path)
     a = ap.parse_args()
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
-    al = Aligner(NetworkSet(a.models))
+    nets = NetworkSet(a.models)
+    al = Aligner(nets)
     direct = DirectBaseline(a.models, None)
     registry = TemplateRegistry.load(a.templates)
     t0 = time.perf_counter()
@@ -120,7 +121,9 @@ def main() -> None:
         for p in photos:
             template = registry.for_category(p.category)
             if p.category not in renderers:
-                renderers[p.category] = TemplateRenderer(template, TEMPLATE_SIZE)
+                renderers[p.category] = TemplateRenderer(
+                    template, TEMPLATE_SIZE, multisample=nets.manifest.template_multisample
+                )
             tr = renderers[p.category]
             for name, est in strategies(al, direct, tr, p.rgb, p.box).items():
                 if template.symmetry > 1:

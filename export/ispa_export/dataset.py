@@ -12,7 +12,10 @@ Cache layout (one ``.npz`` per category under ``--cache``):
   ``photo_nocs`` (N, 3, 10, 10), ``photo_mask`` (N, 1, 10, 10), ``photo_instance`` (N,) int
   and ``instances`` (names; a few are kept for validation);
 * ``grid_feats`` (V, 112, 10, 10) float16, ``grid_vp`` (V, 3), ``grid_alpha`` (V, 1, 10, 10),
-  ``grid_disp`` (V, 2, 40, 40) float16, ``grid_nocs``, ``grid_mask``.
+  ``grid_disp`` (V, 2, 40, 40) float16, ``grid_nocs``, ``grid_mask`` and
+  ``grid_multisample`` (the MSAA samples of the grid renders; absent = 4, the caches
+  made before it was recorded).  A cache whose grid was rendered with other samples
+  than :data:`~ispa_server.rendering.TEMPLATE_MULTISAMPLE` gets its grid rebuilt.
 """
 
 from __future__ import annotations
@@ -21,8 +24,10 @@ import argparse
 import logging
 import os
 import zlib
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -33,7 +38,7 @@ from ispa_export.networks import Trunk
 from ispa_server.geometry import Viewpoint
 from ispa_server.meshes import to_scene
 from ispa_server.preprocess import normalize, prepare_render
-from ispa_server.rendering import TemplateRenderer
+from ispa_server.rendering import TEMPLATE_MULTISAMPLE, TemplateRenderer
 from ispa_server.synthesis import load_backgrounds, nocs_grid, synthesize
 from ispa_server.templates import Template, TemplateRegistry
 
@@ -118,7 +123,7 @@ class TrunkRunner:
 
 def build_grid(template: Template, trunk: TrunkRunner, batch: int = 64) -> dict[str, np.ndarray]:
     """Render and featurize the template at every grid view."""
-    r = TemplateRenderer(template, TEMPLATE_RENDER_SIZE)
+    r = TemplateRenderer(template, TEMPLATE_RENDER_SIZE, multisample=TEMPLATE_MULTISAMPLE)
     gvps = grid_viewpoints()
     feats, alpha, disp, nocs, mask, pending = [], [], [], [], [], []
     for vp in tqdm(gvps, desc=f"{template.category} grid", unit="view", mininterval=5):
@@ -144,7 +149,13 @@ def build_grid(template: Template, trunk: TrunkRunner, batch: int = 64) -> dict[
         "grid_nocs": np.stack(nocs).astype(np.float16),
         "grid_mask": np.stack(mask).astype(np.float16),
         "template_id": np.asarray(template.id),
+        "grid_multisample": np.asarray(r.multisample),
     }
+
+
+def grid_multisample(cache: Mapping[str, Any]) -> int:
+    """MSAA samples a cache's template grid was rendered with (4 when not recorded)."""
+    return int(cache["grid_multisample"]) if "grid_multisample" in cache else 4
 
 
 def build_photos(
@@ -245,15 +256,22 @@ def main(argv: list[str] | None = None) -> None:
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
     reg = TemplateRegistry.load(args.templates)
     for c in args.category:
-        if (args.cache / f"{c}.npz").exists() and not args.grid_only:
-            log.info("cached: %s", c)
-            continue
+        path = args.cache / f"{c}.npz"
+        grid_only = args.grid_only
+        if path.exists() and not grid_only:
+            with np.load(path) as z:
+                stale = grid_multisample(z) != TEMPLATE_MULTISAMPLE
+            if not stale:
+                log.info("cached: %s", c)
+                continue
+            log.info("%s: grid rendered with other MSAA samples; rebuilding the grid", c)
+            grid_only = True
         cfg = CacheConfig(
             category=c,
             photos=args.photos or PHOTOS_PER_CATEGORY.get(c, 6000),
             seed=args.seed * 1000 + zlib.crc32(c.encode()) % 1000,
         )
-        p = build_category(cfg, args.index, reg, args.cache, args.grid_only)
+        p = build_category(cfg, args.index, reg, args.cache, grid_only)
         log.info("wrote %s", p)
 
 

@@ -39,6 +39,7 @@ from torch import nn
 from tqdm import tqdm
 
 from ispa_export import networks as N
+from ispa_export.dataset import grid_multisample
 from ispa_server.geometry import (
     AZIMUTH_BINS,
     ELEVATION_BINS,
@@ -61,7 +62,7 @@ class TrainConfig:
     categories: tuple[str, ...] = CATEGORIES
     cache: str = "data/cache/features"
     out: str = "runs/train"
-    steps: int = 5600
+    steps: int = 8000
     horizon: int | None = None
     anneal_from: int | None = None
     batch: int = 96
@@ -121,8 +122,14 @@ class PairSource:
                     "grid_nocs": torch.from_numpy(z["grid_nocs"]),
                     "grid_mask": torch.from_numpy(z["grid_mask"]),
                     "template_id": str(z["template_id"]),
+                    "grid_multisample": grid_multisample(z),
                 }
             )
+        samples = {c["grid_multisample"] for c in self.cats}
+        if len(samples) != 1:
+            raise ValueError(f"template grids rendered with different MSAA samples: {samples}")
+        self.grid_multisample = samples.pop()
+        """MSAA samples of the template renders trained on (recorded in the manifest)."""
 
     def sample(
         self, rng: np.random.Generator, batch: int, split: str = "train"
@@ -325,6 +332,7 @@ def train(cfg: TrainConfig) -> Path:
                 "step": step,
                 "config": asdict(cfg),
                 "template_ids": template_ids,
+                "template_multisample": src.grid_multisample,
             },
             tmp,
         )
@@ -377,8 +385,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--out", default=d.out)
     ap.add_argument("--steps", type=int, default=d.steps)
     # The defaults reproduce the committed models' run (see lr_at).
-    ap.add_argument("--horizon", type=int, default=8000, help="cosine horizon (0: --steps)")
-    ap.add_argument("--anneal-from", type=int, default=5000, help="cut the cosine here (0: never)")
+    ap.add_argument("--horizon", type=int, default=0, help="cosine horizon (0: --steps)")
+    ap.add_argument("--anneal-from", type=int, default=0, help="cut the cosine here (0: never)")
     ap.add_argument("--batch", type=int, default=d.batch)
     ap.add_argument("--lr", type=float, default=d.lr)
     ap.add_argument("--seed", type=int, default=d.seed)

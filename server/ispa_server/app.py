@@ -179,9 +179,13 @@ class IspaServer:
             runner = self._batcher
         aligner = Aligner(runner, bins_from_manifest(networks.manifest.raw))
         defaults = default_options(s)
+        # Templates are rendered exactly as the networks saw them in training.
+        msaa = networks.manifest.template_multisample
         build: Callable[[SessionSpec], Closeable]
         if s.render_workers > 0:
-            pool = RenderPool(s.templates_dir, s.render_workers, timeout_s=s.render_timeout_s)
+            pool = RenderPool(
+                s.templates_dir, s.render_workers, timeout_s=s.render_timeout_s, multisample=msaa
+            )
             self._render_pool = pool
             # One warm-up per worker proves that offscreen OpenGL works there.
             warmup_s = pool.warm_up(registry.templates[0].id, defaults.image_size)
@@ -192,12 +196,13 @@ class IspaServer:
 
         else:
             # One warm-up proves that offscreen OpenGL works before we claim to be SERVING.
-            probe = TemplateRenderer(registry.templates[0], defaults.image_size)
+            probe = TemplateRenderer(registry.templates[0], defaults.image_size, multisample=msaa)
             warmup_s = probe.warmup_seconds
             probe.close()
 
             def build(spec: SessionSpec) -> Closeable:
-                r = TemplateRenderer(registry.get(spec.template_id), spec.options.image_size)
+                template = registry.get(spec.template_id)
+                r = TemplateRenderer(template, spec.options.image_size, multisample=msaa)
                 if s.render_timeout_s is None:
                     return r
                 return WatchedRenderer(r, s.render_timeout_s)
@@ -227,6 +232,7 @@ class IspaServer:
                 "models": str(s.models_dir),
                 "batching": s.batching,
                 "render_processes": s.render_workers,
+                "template_multisample": msaa,
                 "renderer_warmup_ms": round(warmup_s * 1000, 1),
                 "load_ms": round((time.perf_counter() - t0) * 1000, 1),
             },

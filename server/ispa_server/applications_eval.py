@@ -79,6 +79,8 @@ class Setup:
     backgrounds: list[np.ndarray]
     index: Path
     trained: bool
+    template_multisample: int
+    """MSAA samples of template renders (the models' ``template_render.multisample``)."""
 
     def meshes(self, category: str, split: str, rng: np.random.Generator) -> list[Any]:
         """(id, scene) of one category's meshes of a split, untextured ones coloured."""
@@ -111,6 +113,7 @@ def load_setup(a: argparse.Namespace) -> Setup:
         backgrounds=load_backgrounds(a.backgrounds),
         index=a.index,
         trained=bool(nets.manifest.raw.get("training", {}).get("trained", False)),
+        template_multisample=nets.manifest.template_multisample,
     )
 
 
@@ -190,7 +193,7 @@ def localize_category(
     orders = [rotational_symmetry(scene) for _, scene in meshes]
     out: list[dict[str, Any]] = []
     with (
-        TemplateRenderer(template, setup.image_size) as tr,
+        TemplateRenderer(template, setup.image_size, multisample=setup.template_multisample) as tr,
         TemplateRenderer(meshes[0][1], PHOTO_SIZE) as ref_r,
         TemplateRenderer(meshes[0][1], PHOTO_SIZE) as cam_r,
     ):
@@ -359,7 +362,7 @@ def parts_category(
     align_err: list[float] = []
     t0 = time.perf_counter()
     with (
-        TemplateRenderer(template, setup.image_size) as tr,
+        TemplateRenderer(template, setup.image_size, multisample=setup.template_multisample) as tr,
         TemplateRenderer(meshes[0][1], PHOTO_SIZE) as pr,
     ):
         for k in range(images):

@@ -224,9 +224,12 @@ def bench_latency(cfg: BenchConfig, photos: list[HeldOutPhoto]) -> dict[str, Any
     trials = cfg.sizes.latency_trials
     registry = TemplateRegistry.load(cfg.templates)
     template = registry.for_category(cfg.category)
-    timed = TimedRunner(NetworkSet(cfg.models, threads=SERVER_THREADS))
+    nets = NetworkSet(cfg.models, threads=SERVER_THREADS)
+    timed = TimedRunner(nets)
     aligner = Aligner(timed, _bins(cfg.models))
-    renderer = TemplateRenderer(template, DEFAULT_SIZE)
+    renderer = TemplateRenderer(
+        template, DEFAULT_SIZE, multisample=nets.manifest.template_multisample
+    )
     chairs = [p for p in photos if p.category == cfg.category] or photos
 
     inproc_cpu: list[float] = []
@@ -433,7 +436,8 @@ def bench_throughput(cfg: BenchConfig, photos: list[HeldOutPhoto]) -> dict[str, 
 def bench_reference(cfg: BenchConfig, photos: list[HeldOutPhoto]) -> dict[str, Any]:
     """Time and MedErr of the reference loop and of ours on the same held-out photos."""
     registry = TemplateRegistry.load(cfg.templates)
-    aligner = Aligner(NetworkSet(cfg.models, threads=SERVER_THREADS), _bins(cfg.models))
+    nets = NetworkSet(cfg.models, threads=SERVER_THREADS)
+    aligner = Aligner(nets, _bins(cfg.models))
     reference = ReferenceLoop(aligner)
     rng = np.random.default_rng(cfg.seed)
     renderers: dict[str, TemplateRenderer] = {}
@@ -442,7 +446,9 @@ def bench_reference(cfg: BenchConfig, photos: list[HeldOutPhoto]) -> dict[str, A
         for i, p in enumerate(photos):
             if p.category not in renderers:
                 renderers[p.category] = TemplateRenderer(
-                    registry.for_category(p.category), DEFAULT_SIZE
+                    registry.for_category(p.category),
+                    DEFAULT_SIZE,
+                    multisample=nets.manifest.template_multisample,
                 )
             r = renderers[p.category]
             if i == 0:  # warm both paths once

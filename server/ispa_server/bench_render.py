@@ -11,6 +11,10 @@ renderer, the three costs a session pays:
 The one-off cost of choosing the OpenGL platform (a probe subprocess) and importing
 pyrender is reported once, apart from the per-renderer numbers.
 
+``--multisample 4 0`` repeats every row per MSAA sample count (templates are served
+single-sampled, :data:`~ispa_server.rendering.TEMPLATE_MULTISAMPLE`; pyrender's own
+default is 4×).
+
 ``--parallel N`` measures instead whether renderers draw in parallel: frames per
 second of one renderer, of N renderers in N threads of one process, and of N renderers
 in N processes, trials interleaved (what bounds the server's concurrency gain: Mesa's
@@ -19,6 +23,7 @@ llvmpipe draws one frame at a time per process; docs/performance.md).
 Example::
 
     ispa-bench-render --templates templates --sizes 128 224 --frames 100 --json bench.json
+    ispa-bench-render --sizes 192 --multisample 4 0
     LP_NUM_THREADS=1 ispa-bench-render --parallel 2 --sizes 192
 """
 
@@ -37,7 +42,7 @@ from typing import Any
 import numpy as np
 
 from ispa_server.geometry import Viewpoint
-from ispa_server.rendering import TemplateRenderer, select_platform
+from ispa_server.rendering import TEMPLATE_MULTISAMPLE, TemplateRenderer, select_platform
 from ispa_server.templates import Template, TemplateRegistry, UnknownTemplate
 
 DEFAULT_SIZES = (128, 224)
@@ -56,6 +61,8 @@ class RenderBench:
         Triangles in the template mesh.
     size : int
         Images are ``size``×``size`` pixels.
+    multisample : int
+        MSAA samples (0 = off).
     parts : bool
         Whether each frame also computed the part-label image.
     frames : int
@@ -72,6 +79,7 @@ class RenderBench:
     category: str
     faces: int
     size: int
+    multisample: int
     parts: bool
     frames: int
     create_ms: float
@@ -117,7 +125,13 @@ def bench_viewpoints(n: int, seed: int = 0) -> list[Viewpoint]:
 
 
 def bench_template(
-    template: Template, size: int, frames: int, *, parts: bool = False, seed: int = 0
+    template: Template,
+    size: int,
+    frames: int,
+    *,
+    parts: bool = False,
+    seed: int = 0,
+    multisample: int = TEMPLATE_MULTISAMPLE,
 ) -> RenderBench:
     """Time creation, warm-up and ``frames`` frames of one renderer.
 
@@ -133,11 +147,13 @@ def bench_template(
         Also compute the part-label image in every frame.
     seed : int
         Seed of the viewpoint sequence (the same for every template and size).
+    multisample : int
+        MSAA samples of the renderer.
     """
     if frames < 1:
         raise ValueError(f"frames must be at least 1, got {frames}")
     t0 = time.perf_counter()
-    renderer = TemplateRenderer(template, size, warmup=False)
+    renderer = TemplateRenderer(template, size, warmup=False, multisample=multisample)
     create = time.perf_counter() - t0
     try:
         t0 = time.perf_counter()
@@ -156,6 +172,7 @@ def bench_template(
         category=template.category,
         faces=int(len(template.face_parts())),
         size=int(size),
+        multisample=int(multisample),
         parts=parts,
         frames=frames,
         create_ms=create * 1e3,
@@ -174,15 +191,19 @@ def run_bench(
     *,
     parts: bool = False,
     seed: int = 0,
+    multisample: Sequence[int] = (TEMPLATE_MULTISAMPLE,),
 ) -> BenchReport:
-    """Benchmark every template at every size; see :func:`bench_template`."""
+    """Benchmark every template at every size and MSAA count; see :func:`bench_template`."""
     t0 = time.perf_counter()
     platform = select_platform()
     import pyrender  # noqa: F401  (its import cost belongs to setup, not to the first renderer)
 
     setup = time.perf_counter() - t0
     results = [
-        bench_template(t, s, frames, parts=parts, seed=seed) for t in templates for s in sizes
+        bench_template(t, s, frames, parts=parts, seed=seed, multisample=m)
+        for t in templates
+        for s in sizes
+        for m in multisample
     ]
     return BenchReport(
         platform=platform,
@@ -274,12 +295,13 @@ def format_report(report: BenchReport) -> str:
     lines = [
         f"platform {report.platform}, setup {report.setup_ms:.0f} ms (once per process), "
         f"{report.cpu_count} CPUs, seed {report.seed}",
-        f"{'template':<22}{'faces':>7}{'size':>6}{'parts':>6}{'frames':>7}"
+        f"{'template':<22}{'faces':>7}{'size':>6}{'msaa':>6}{'parts':>6}{'frames':>7}"
         f"{'create':>9}{'warmup':>9}{'median':>9}{'p90':>9}   (ms)",
     ]
     for r in report.results:
         lines.append(
-            f"{r.template_id:<22}{r.faces:>7}{r.size:>6}{'yes' if r.parts else 'no':>6}"
+            f"{r.template_id:<22}{r.faces:>7}{r.size:>6}{r.multisample:>6}"
+            f"{'yes' if r.parts else 'no':>6}"
             f"{r.frames:>7}{r.create_ms:>9.1f}{r.warmup_ms:>9.1f}{r.median_ms:>9.2f}"
             f"{r.p90_ms:>9.2f}"
         )
@@ -325,6 +347,14 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--parts", action="store_true", help="also compute part-label images")
     ap.add_argument(
+        "--multisample",
+        type=int,
+        nargs="+",
+        default=[TEMPLATE_MULTISAMPLE],
+        metavar="N",
+        help="MSAA sample counts to measure (default: the served %(default)s)",
+    )
+    ap.add_argument(
         "--parallel",
         type=_positive_int,
         metavar="N",
@@ -351,7 +381,14 @@ def main(argv: list[str] | None = None) -> int:
             args.json.parent.mkdir(parents=True, exist_ok=True)
             args.json.write_text(json.dumps(par, indent=1) + "\n")
         return 0
-    report = run_bench(templates, args.sizes, args.frames, parts=args.parts, seed=args.seed)
+    report = run_bench(
+        templates,
+        args.sizes,
+        args.frames,
+        parts=args.parts,
+        seed=args.seed,
+        multisample=args.multisample,
+    )
     sys.stdout.write(format_report(report))
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)

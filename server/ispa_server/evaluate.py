@@ -121,6 +121,7 @@ class Evaluation:
     backgrounds: list[np.ndarray]
     options: AlignOptions
     direct: DirectBaseline | None = None
+    template_multisample: int | None = None
     outcomes: list[Outcome] = field(default_factory=list)
 
     def run_category(
@@ -129,7 +130,7 @@ class Evaluation:
         """Evaluate ``count`` photos of ``meshes`` (cycled) for one category."""
         rng = np.random.default_rng(seed)
         template = self.templates.for_category(category)
-        tr = TemplateRenderer(template, TEMPLATE_SIZE)
+        tr = TemplateRenderer(template, TEMPLATE_SIZE, multisample=self.template_multisample)
         pr = TemplateRenderer(meshes[0][1], PHOTO_SIZE)
         try:
             for i in range(count):
@@ -320,6 +321,10 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--hypotheses", type=int, default=2)
     ap.add_argument("--method", choices=["ispa", "direct", "both"], default="both")
     ap.add_argument("--threads", type=int, default=None)
+    ap.add_argument(
+        "--template-multisample", type=int, default=None,
+        help="MSAA samples of template renders (default: the models' manifest)",
+    )  # fmt: skip
     ap.add_argument("--json", type=Path)
     ap.add_argument("--plot", type=Path)
     ap.add_argument("--model-card", type=Path)
@@ -327,6 +332,8 @@ def main(argv: list[str] | None = None) -> None:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
     nets = NetworkSet(a.models, threads=a.threads)
+    if a.template_multisample is None:  # render templates as the networks saw them
+        a.template_multisample = nets.manifest.template_multisample
     opts = AlignOptions(tau=(a.tau,) * 3, max_iterations=a.max_iterations, hypotheses=a.hypotheses)
     ev = Evaluation(
         aligner=Aligner(nets),
@@ -334,6 +341,7 @@ def main(argv: list[str] | None = None) -> None:
         backgrounds=load_backgrounds(a.backgrounds),
         options=opts,
         direct=DirectBaseline(a.models, a.threads) if a.method in ("direct", "both") else None,
+        template_multisample=a.template_multisample,
     )
     rng = np.random.default_rng(a.seed)
     groups: dict[str, list[tuple[str, trimesh.Scene]]] = {}
@@ -371,6 +379,7 @@ def main(argv: list[str] | None = None) -> None:
         "backgrounds": [str(b) for b in a.backgrounds],
         "source": str(a.index or a.meshes),
         "split": a.split,
+        "template_multisample": a.template_multisample,
     }
     text = json.dumps(rep, indent=1)
     if a.json:

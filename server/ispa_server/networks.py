@@ -60,6 +60,15 @@ class Manifest:
         return list(self.raw["template_ids"])
 
     @property
+    def template_multisample(self) -> int:
+        """MSAA samples of the template renders the networks were trained against.
+
+        Templates must be served rendered the same way.  Model sets exported before
+        the field was recorded were trained on pyrender's fixed 4× MSAA.
+        """
+        return int(self.raw.get("template_render", {}).get("multisample", 4))
+
+    @property
     def bins(self) -> dict[str, dict[str, Any]]:
         """μ-law bin settings per head: {"azimuth": {"n", "mu", "range_deg"}, ...}."""
         return dict(self.raw["bins"])

@@ -53,7 +53,7 @@ CREATE_TIMEOUT_S = 60.0
 """Longest building and warming one renderer may take."""
 
 
-def _serve(conn: Connection, templates_dir: str) -> None:
+def _serve(conn: Connection, templates_dir: str, multisample: int | None = None) -> None:
     """The worker process: build, render and close renderers on request until EOF."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
@@ -75,7 +75,7 @@ def _serve(conn: Connection, templates_dir: str) -> None:
         try:
             if op == "create":
                 _, template_id, size = msg
-                r = TemplateRenderer(registry.get(template_id), size)
+                r = TemplateRenderer(registry.get(template_id), size, multisample=multisample)
                 next_id += 1
                 renderers[next_id] = r
                 conn.send(("ok", next_id, r.warmup_seconds))
@@ -101,10 +101,13 @@ def _serve(conn: Connection, templates_dir: str) -> None:
 class _Worker:
     """One worker process and the connection to it (replaced by :meth:`restart`)."""
 
-    def __init__(self, index: int, templates_dir: Path, lp_threads: int | None) -> None:
+    def __init__(
+        self, index: int, templates_dir: Path, lp_threads: int | None, multisample: int | None
+    ) -> None:
         self.index = index
         self._templates_dir = str(templates_dir)
         self._lp_threads = lp_threads
+        self._multisample = multisample
         self.lock = threading.Lock()
         self.generation = 0
         self.renderers = 0
@@ -125,6 +128,8 @@ class _Worker:
         ]  # fmt: skip
         if self._lp_threads is not None:
             cmd += ["--lp-threads", str(self._lp_threads)]
+        if self._multisample is not None:
+            cmd += ["--multisample", str(self._multisample)]
         try:
             self.proc = subprocess.Popen(cmd, pass_fds=[child.fileno()], stdin=subprocess.DEVNULL)
         finally:
@@ -269,6 +274,9 @@ class RenderPool:
     lp_threads : int or None
         ``LP_NUM_THREADS`` for the workers' llvmpipe unless the environment sets it
         (1: one rasterizer thread per worker, so N workers use N cores).
+    multisample : int or None
+        MSAA samples of the template renders (None: the renderer's default); the
+        server passes its models' ``template_render.multisample``.
     """
 
     def __init__(
@@ -278,12 +286,15 @@ class RenderPool:
         *,
         timeout_s: float | None = 10.0,
         lp_threads: int | None = None,
+        multisample: int | None = None,
     ) -> None:
         if processes < 1:
             raise ValueError("processes must be >= 1")
         self.timeout_s = timeout_s
         self._lock = threading.Lock()
-        self._workers = [_Worker(i, templates_dir, lp_threads) for i in range(processes)]
+        self._workers = [
+            _Worker(i, templates_dir, lp_threads, multisample) for i in range(processes)
+        ]
         try:
             for w in self._workers:  # start them all, then wait: they load in parallel
                 w.launch()
@@ -339,10 +350,11 @@ def main(argv: Sequence[str] | None = None) -> None:
     ap.add_argument("--fd", type=int, required=True, help="connected socket to the server")
     ap.add_argument("--templates", required=True)
     ap.add_argument("--lp-threads", type=int)
+    ap.add_argument("--multisample", type=int, help="MSAA samples of template renders")
     a = ap.parse_args(argv)
     if a.lp_threads is not None:  # before Mesa loads; the environment wins if it sets one
         os.environ.setdefault("LP_NUM_THREADS", str(a.lp_threads))
-    _serve(Connection(a.fd), a.templates)
+    _serve(Connection(a.fd), a.templates, a.multisample)
 
 
 if __name__ == "__main__":

@@ -41,6 +41,18 @@ YFOV_DEG = 30.0
 TEMPLATE_BACKGROUND = (128, 128, 128)
 """Default background: mid-grey, so dark and light parts of a template both stand out."""
 
+TEMPLATE_MULTISAMPLE = 0
+"""MSAA samples of template renders (what the networks compare photos against).
+
+pyrender always renders 4× multisampled; on llvmpipe that costs 2.6–3.3× the frame time
+of a single-sampled render (chair 24.5 → 9.2 ms, bed 65 → 20 ms at 192²,
+``ispa-bench-render --multisample``) and changes well under 1% of the pixels (edges).
+The template grid the networks train on is rendered the same way
+(:mod:`ispa_export.dataset`)."""
+PHOTO_MULTISAMPLE = 4
+"""MSAA samples of synthetic photos (bare scenes): anti-aliased like a camera's image."""
+_MSAA_LOCK = threading.Lock()
+
 _PLATFORM_LOCK = threading.Lock()
 _PLATFORM: str | None = None
 _PROBE = (
@@ -290,6 +302,10 @@ class TemplateRenderer:
         RGB of the background, 0–255.
     warmup : bool
         Render one frame on creation so shader compilation is paid up front.
+    multisample : int, optional
+        MSAA samples (0 = off).  Default: :data:`TEMPLATE_MULTISAMPLE` for a
+        :class:`~ispa_server.templates.Template`, :data:`PHOTO_MULTISAMPLE` for a bare
+        scene (a synthetic photo).
     """
 
     def __init__(
@@ -300,6 +316,7 @@ class TemplateRenderer:
         light: LightConfig | None = None,
         background: tuple[int, int, int] = TEMPLATE_BACKGROUND,
         warmup: bool = True,
+        multisample: int | None = None,
     ) -> None:
         select_platform()
         # pyrender imports pyglet, which otherwise looks for X11 libraries.
@@ -320,8 +337,14 @@ class TemplateRenderer:
         self._light = pyrender.DirectionalLight(color=np.ones(3), intensity=3.0)
         self._light_node = self._scene.add(self._light, pose=np.eye(4), parent_node=self._camera)
         self._object = _Object()
+        if multisample is None:
+            multisample = (
+                PHOTO_MULTISAMPLE if isinstance(obj, trimesh.Scene) else TEMPLATE_MULTISAMPLE
+            )
+        self.multisample = int(multisample)
         self._renderer = pyrender.OffscreenRenderer(self.size, self.size)
         self._patch_platform()
+        self._set_multisample(self.multisample)
         self.set_light(light or LightConfig())
         self.set_object(obj)
         self.warmup_seconds = 0.0
@@ -352,6 +375,36 @@ class TemplateRenderer:
         platform.make_uncurrent = make_uncurrent
         platform.delete_context = delete_context
         make_uncurrent()
+
+    def _set_multisample(self, samples: int) -> None:
+        """Make the framebuffer pyrender creates on the first frame ``samples``× multisampled.
+
+        pyrender hard-codes 4 samples in ``Renderer._configure_main_framebuffer``; this
+        renderer's instance gets a wrapper that creates the same buffers with ``samples``
+        (0 = a plain single-sampled buffer; the resolve blit is then a copy).
+        """
+        if samples == 4:
+            return
+        import pyrender.renderer as pr
+
+        inner = self._renderer._renderer
+        configure = inner._configure_main_framebuffer
+
+        def configure_with_samples() -> None:
+            if inner._main_fb is not None:  # created already (called every frame)
+                configure()
+                return
+            with _MSAA_LOCK:  # the GL function is swapped module-wide while it runs
+                real = pr.glRenderbufferStorageMultisample
+                pr.glRenderbufferStorageMultisample = lambda target, _n, *a: real(
+                    target, samples, *a
+                )
+                try:
+                    configure()
+                finally:
+                    pr.glRenderbufferStorageMultisample = real
+
+        inner._configure_main_framebuffer = configure_with_samples
 
     def set_object(
         self, obj: Template | trimesh.Scene, *, face_parts: np.ndarray | None = None

@@ -17,10 +17,13 @@ from collections.abc import Iterator
 import grpc
 import numpy as np
 import pytest
-from conftest import RunningServer, running_server, test_settings
+from conftest import REPO, RunningServer, running_server, test_settings
 
 from ispa_client import IspaError, PoseClient, RetryPolicy, Session
+from ispa_server.geometry import Viewpoint
 from ispa_server.render_pool import RemoteRenderer, RenderPool
+from ispa_server.rendering import TemplateRenderer
+from ispa_server.templates import TemplateRegistry
 
 IMAGE = np.random.default_rng(3).integers(0, 256, (120, 160, 3), dtype=np.uint8)
 
@@ -53,6 +56,24 @@ def test_pool_aligns_like_in_process_rendering(pool_server: RunningServer) -> No
                 r = client.session("chair", max_iterations=3).align(IMAGE)
                 answers.append((r.viewpoint.azimuth, r.viewpoint.elevation, r.viewpoint.tilt))
     np.testing.assert_allclose(answers[0], answers[1], atol=0.05)
+
+
+def test_workers_render_templates_with_the_pools_multisample() -> None:
+    template = TemplateRegistry.load(REPO / "templates").for_category("chair")
+    vp = Viewpoint(35.0, 20.0, 0.0)
+    local = {}
+    for samples in (0, 4):
+        with TemplateRenderer(template, 96, multisample=samples) as r:
+            local[samples] = r.render(vp).rgb
+    assert not np.array_equal(local[0], local[4])
+    for samples in (0, 4):
+        pool = RenderPool(REPO / "templates", 1, multisample=samples)
+        try:
+            remote = pool.renderer(template.id, 96)
+            np.testing.assert_array_equal(remote.render(vp).rgb, local[samples])
+            remote.close()
+        finally:
+            pool.close()
 
 
 def test_sessions_spread_over_workers(pool_server: RunningServer) -> None:

@@ -23,7 +23,9 @@ from ispa_server import bench_render
 from ispa_server.geometry import Viewpoint, camera_pose
 from ispa_server.meshes import merged_mesh
 from ispa_server.rendering import (
+    PHOTO_MULTISAMPLE,
     TEMPLATE_BACKGROUND,
+    TEMPLATE_MULTISAMPLE,
     RenderResult,
     TemplateRenderer,
     backproject,
@@ -313,15 +315,39 @@ def test_write_contact_sheets(
             assert img.size == (SIZE * len(AZIMUTHS), 2 * SIZE)
 
 
+def test_multisample_changes_only_edges_and_defaults_by_what_is_rendered(
+    registry: TemplateRegistry,
+) -> None:
+    template = registry.for_category("chair")
+    vp = Viewpoint(35.0, 20.0, 0.0)
+    frames = {}
+    for samples in (4, 0):
+        with TemplateRenderer(template, SIZE, multisample=samples) as r:
+            assert r.multisample == samples
+            frames[samples] = r.render(vp)
+    a, b = frames[4], frames[0]
+    # The silhouette moves by at most a sample offset (the resolved depth is one sample).
+    assert (a.alpha != b.alpha).sum() < 0.05 * a.alpha.sum()
+    changed = np.abs(a.rgb.astype(int) - b.rgb.astype(int)).max(axis=2) > 8
+    assert changed.any()  # the sample count reached the framebuffer
+    # ... and changed only pixels near a silhouette or crease, a small share of the object.
+    assert changed.sum() < 0.15 * a.alpha.sum()
+    with TemplateRenderer(template, 32) as t, TemplateRenderer(template.load_scene(), 32) as p:
+        assert (t.multisample, p.multisample) == (TEMPLATE_MULTISAMPLE, PHOTO_MULTISAMPLE)
+
+
 def test_bench_render_cli_writes_json(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "bench" / "render.json"
     argv = ["--templates", str(REPO / "templates"), "--template", "diningtable-table"]
-    rc = bench_render.main([*argv, "--sizes", "32", "48", "--frames", "3", "--json", str(out)])
+    sizes = ["--sizes", "32", "48", "--multisample", "4", "0"]
+    rc = bench_render.main([*argv, *sizes, "--frames", "3", "--json", str(out)])
     assert rc == 0
     assert "diningtable-table" in capsys.readouterr().out
     doc = json.loads(out.read_text())
     assert doc["platform"] in ("egl", "osmesa")
-    assert [r["size"] for r in doc["results"]] == [32, 48]
+    assert [(r["size"], r["multisample"]) for r in doc["results"]] == [
+        (32, 4), (32, 0), (48, 4), (48, 0)
+    ]  # fmt: skip
     for r in doc["results"]:
         assert r["frames"] == 3
         assert 0 < r["min_ms"] <= r["median_ms"] <= r["p90_ms"] <= r["max_ms"]

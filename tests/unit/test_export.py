@@ -21,7 +21,8 @@ import onnxruntime as ort  # noqa: E402
 
 from ispa_export import onnx_export as E  # noqa: E402
 from ispa_server.geometry import AZIMUTH_BINS  # noqa: E402
-from ispa_server.networks import NETWORK_NAMES, ModelSetError, NetworkSet, sha256  # noqa: E402
+from ispa_server.networks import NETWORK_NAMES, Manifest, ModelSetError, NetworkSet, sha256  # noqa: E402
+from ispa_server.rendering import TEMPLATE_MULTISAMPLE  # noqa: E402
 
 ALL = ("correspondence", "coarse", "disparity", "pose", "direct")
 # The legacy (TorchScript) exporter that onnx_export uses warns on every export.
@@ -61,6 +62,7 @@ def test_export_writes_five_networks_and_a_manifest(
     assert set(manifest["baselines"]) == {"direct"}
     assert manifest["training"] == {"trained": False}
     assert manifest["template_ids"] == []
+    assert manifest["template_render"] == {"multisample": TEMPLATE_MULTISAMPLE}
     assert manifest["bins"]["azimuth"]["n"] == AZIMUTH_BINS.n
     for name, e in entries(manifest).items():
         assert e["file"] == f"{name}.onnx"
@@ -142,6 +144,9 @@ def test_export_of_a_checkpoint_carries_its_weights_and_metadata(tmp_path: Path)
     out = tmp_path / "models"
     manifest = E.export(ckpt, out, extra={"note": "test"})
     assert manifest["template_ids"] == ["chair-chair", "sofa-sofa2"]
+    # A checkpoint that does not say how its template grid was rendered predates the
+    # field: pyrender's 4x MSAA.
+    assert manifest["template_render"] == {"multisample": 4}
     assert manifest["note"] == "test"
     t = manifest["training"]
     assert t["trained"] is True and t["step"] == 8
@@ -153,3 +158,21 @@ def test_export_of_a_checkpoint_carries_its_weights_and_metadata(tmp_path: Path)
         want = heads.coarse(torch.from_numpy(feats))[0].numpy()
     got = NetworkSet(out, threads=1).run("coarse", {"features": feats})["azimuth"]
     assert np.abs(got - want).max() < 1e-4
+
+
+def test_checkpoint_records_how_its_templates_were_rendered(tmp_path: Path) -> None:
+    from ispa_export.train import Heads
+
+    ckpt = tmp_path / "checkpoint.pt"
+    torch.save(
+        {"heads": Heads().state_dict(), "step": 1, "config": {}, "template_multisample": 0},
+        ckpt,
+    )
+    manifest = E.export(ckpt, tmp_path / "models")
+    assert manifest["template_render"] == {"multisample": 0}
+    assert NetworkSet(tmp_path / "models", threads=1).manifest.template_multisample == 0
+
+
+def test_manifest_without_template_render_means_4x_msaa() -> None:
+    assert Manifest({}).template_multisample == 4
+    assert Manifest({"template_render": {"multisample": 0}}).template_multisample == 0

@@ -202,6 +202,23 @@ def test_val_instances_setting_moves_the_split(cache: Path) -> None:
     assert src.cats[0]["template_id"] == "chair-template"
 
 
+def test_a_cache_without_grid_multisample_was_rendered_with_4x_msaa(cache: Path) -> None:
+    with np.load(cache / "chair.npz") as z:
+        assert D.grid_multisample(z) == 4
+    assert D.grid_multisample({"grid_multisample": np.asarray(0)}) == 0
+    assert T.PairSource(T.TrainConfig(categories=CATS, cache=str(cache))).grid_multisample == 4
+
+
+def test_grids_rendered_differently_cannot_be_trained_together(tmp_path: Path) -> None:
+    write_cache(tmp_path, 0, "chair")
+    write_cache(tmp_path, 1, "sofa")
+    with np.load(tmp_path / "sofa.npz") as z:
+        arrays = {k: z[k] for k in z.files}
+    np.savez(tmp_path / "sofa.npz", **arrays, grid_multisample=np.asarray(0))
+    with pytest.raises(ValueError, match="MSAA"):
+        T.PairSource(T.TrainConfig(categories=("chair", "sofa"), cache=str(tmp_path)))
+
+
 # -- labels -----------------------------------------------------------------------------
 
 
@@ -326,6 +343,7 @@ def test_train_checkpoints_resumes_and_is_deterministic(
     state = torch.load(ckpt, map_location="cpu", weights_only=False)
     assert state["step"] == 6
     assert state["template_ids"] == ["chair-template"]
+    assert state["template_multisample"] == 4  # the test cache predates the field
     assert state["config"]["steps"] == 6
     log = [json.loads(x) for x in (run / "log.jsonl").read_text().splitlines()]
     assert [r["step"] for r in log] == [6]
