@@ -24,11 +24,13 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ispa_server.geometry import COARSE_BINS
+
 TRUNK_CHANNELS = 112
 DESCRIPTOR_DIM = 64
 GRID = 10
-COARSE_AZIMUTH_BINS = 16
-COARSE_ELEVATION_EDGES = (-10.0, 0.0, 10.0, 20.0, 30.0, 40.0, 50.0, 70.0)
+COARSE_AZIMUTH_BINS = COARSE_BINS.azimuth_bins
+COARSE_ELEVATION_EDGES = COARSE_BINS.elevation_edges
 """Coarse elevation classes: [-10,0), [0,10), ..., [50,70] degrees (7 classes)."""
 AUX_AZIMUTH_BINS = 36
 DIRECT_AZIMUTH_BINS = 360

@@ -42,6 +42,7 @@ from ispa_export import networks as N
 from ispa_export.dataset import grid_multisample
 from ispa_server.geometry import (
     AZIMUTH_BINS,
+    COARSE_BINS,
     ELEVATION_BINS,
     TILT_BINS,
     soft_class_labels,
@@ -177,6 +178,7 @@ def labels(b: dict[str, torch.Tensor], sigma: float) -> dict[str, torch.Tensor]:
     d = b["delta"].numpy()
     va = b["va"].numpy()
     az_a = np.asarray(wrap_angle(va[:, 0]))
+    c_az, c_el = COARSE_BINS.classes(az_a, va[:, 1])
     lab = {
         "d_az": AZIMUTH_BINS.soft_labels(d[:, 0], sigma),
         "d_el": ELEVATION_BINS.soft_labels(d[:, 1], sigma),
@@ -187,17 +189,8 @@ def labels(b: dict[str, torch.Tensor], sigma: float) -> dict[str, torch.Tensor]:
             1.0,
             True,
         ),
-        "c_az": soft_class_labels(
-            np.floor((az_a + 180) / 22.5).astype(int) % N.COARSE_AZIMUTH_BINS,
-            N.COARSE_AZIMUTH_BINS,
-            0.5,
-            True,
-        ),
-        "c_el": soft_class_labels(
-            np.clip(np.searchsorted(N.COARSE_ELEVATION_EDGES, va[:, 1], side="right") - 1, 0, 6),
-            len(N.COARSE_ELEVATION_EDGES) - 1,
-            0.5,
-        ),
+        "c_az": soft_class_labels(c_az, COARSE_BINS.azimuth_bins, 0.5, True),
+        "c_el": soft_class_labels(c_el, COARSE_BINS.elevation_bins, 0.5),
         "x_az": soft_class_labels(
             np.floor(az_a + 180).astype(int) % N.DIRECT_AZIMUTH_BINS,
             N.DIRECT_AZIMUTH_BINS,

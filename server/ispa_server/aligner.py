@@ -24,6 +24,7 @@ import numpy as np
 
 from ispa_server.geometry import (
     AZIMUTH_BINS,
+    COARSE_BINS,
     DEFAULT_DISTANCE,
     ELEVATION_BINS,
     TILT_BINS,
@@ -35,8 +36,7 @@ from ispa_server.networks import Runner
 from ispa_server.preprocess import Box, mask_box, prepare_photo, prepare_render, square_crop_matrix
 from ispa_server.rendering import TemplateRenderer, render_or_fail
 
-COARSE_AZIMUTH_BINS = 16
-COARSE_ELEVATION_CENTERS = np.array([-5.0, 5.0, 15.0, 25.0, 35.0, 45.0, 60.0])
+COARSE_AZIMUTH_BINS = COARSE_BINS.azimuth_bins
 RENDER_ELEVATION_RANGE = (-10.0, 65.0)
 """Elevations the template was rendered at in training; renders are clipped to it."""
 ALIGNED_WINDOW_DEG = 5.0
@@ -250,13 +250,9 @@ class Aligner:
         out = self.runner.run("coarse", {"features": pf.features})
         p_az = softmax(out["azimuth"][0])
         p_el = softmax(out["elevation"][0])
-        el = float(p_el @ COARSE_ELEVATION_CENTERS)
-        width = 360.0 / COARSE_AZIMUTH_BINS
+        el = float(p_el @ COARSE_BINS.elevation_centers)
         order = np.argsort(-p_az)[:k]
-        return [
-            (Viewpoint(float(wrap_angle(-180.0 + width * (i + 0.5))), el, 0.0), float(p_az[i]))
-            for i in order
-        ]
+        return [(Viewpoint(COARSE_BINS.azimuth_center(i), el, 0.0), float(p_az[i])) for i in order]
 
     def step(
         self, renderer: TemplateRenderer, pf: PhotoFeatures, vp: Viewpoint

@@ -355,3 +355,52 @@ def relative_delta(
         float(reference.elevation - frame.elevation),
         float(wrap_angle(reference.tilt - frame.tilt)),
     )
+
+
+@dataclass(frozen=True)
+class CoarseBins:
+    """CNN_G's classes: equal azimuth sectors from −180° and elevation bands.
+
+    One definition for the training labels (:meth:`classes`) and the aligner's
+    starting viewpoints (:meth:`azimuth_center`, :attr:`elevation_centers`).
+
+    Attributes
+    ----------
+    azimuth_bins : int
+        Sectors of 360°/n each, the first starting at −180°.
+    elevation_edges : tuple of float
+        Band edges in degrees; elevations outside fall in the first or last band.
+    """
+
+    azimuth_bins: int = 16
+    elevation_edges: tuple[float, ...] = (-10.0, 0.0, 10.0, 20.0, 30.0, 40.0, 50.0, 70.0)
+
+    @property
+    def elevation_bins(self) -> int:
+        """Number of elevation bands."""
+        return len(self.elevation_edges) - 1
+
+    @property
+    def azimuth_width(self) -> float:
+        """Width of one azimuth sector, degrees."""
+        return 360.0 / self.azimuth_bins
+
+    @property
+    def elevation_centers(self) -> np.ndarray:
+        """(elevation_bins,) band centres, degrees."""
+        e = np.asarray(self.elevation_edges, dtype=np.float64)
+        return (e[:-1] + e[1:]) / 2
+
+    def classes(self, az: np.ndarray, el: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(azimuth class, elevation class) of viewpoints, int arrays."""
+        a = np.floor((np.asarray(az) + 180.0) / self.azimuth_width).astype(int) % self.azimuth_bins
+        e = np.searchsorted(self.elevation_edges, np.asarray(el), side="right") - 1
+        return a, np.clip(e, 0, self.elevation_bins - 1)
+
+    def azimuth_center(self, i: int) -> float:
+        """Centre of azimuth sector ``i`` in [−180°, 180°)."""
+        return float(wrap_angle(-180.0 + self.azimuth_width * (i + 0.5)))
+
+
+COARSE_BINS = CoarseBins()
+"""CNN_G's 16 azimuth sectors of 22.5° and 7 elevation bands."""

@@ -461,3 +461,15 @@ def test_continuous_symmetry_forgives_any_azimuth(az: float, el: float, delta: f
     truth = Viewpoint(az, el, 5.0)
     pred = Viewpoint(az + delta, el, 5.0)
     assert symmetric_error_deg(pred, truth, 0) <= 2.5 + GEO_TOL  # 72 steps of 5°
+
+
+def test_coarse_bins_classes_and_centres_agree() -> None:
+    from ispa_server.geometry import COARSE_BINS
+
+    b = COARSE_BINS
+    np.testing.assert_allclose(b.elevation_centers, [-5, 5, 15, 25, 35, 45, 60])
+    az, el = b.classes(np.array([-180.0, -157.6, 0.0, 179.9]), np.array([-20.0, 0.0, 49.9, 80.0]))
+    assert az.tolist() == [0, 0, 8, 15]
+    assert el.tolist() == [0, 1, 5, 6]  # outside the edges: the first or last band
+    centres = np.array([b.azimuth_center(i) for i in range(b.azimuth_bins)])
+    assert b.classes(centres, np.zeros(b.azimuth_bins))[0].tolist() == list(range(b.azimuth_bins))
