@@ -23,8 +23,9 @@ ARG BASE=docker.io/library/debian:bookworm-slim
 # copy-per-layer store (buildah's vfs) every layer after a big one costs a full copy, so
 # metadata goes first and the code, which changes most, comes last and small.
 
-# --- deps: a virtual environment with the pinned dependencies of the server extra ------
-FROM ${BASE} AS deps
+# --- venv: Debian's Python, an empty virtual environment, the project's metadata -------
+# (shared by the two stages below)
+FROM ${BASE} AS venv
 ENV DEBIAN_FRONTEND=noninteractive \
     PIP_DISABLE_PIP_VERSION_CHECK=1 \
     PIP_ROOT_USER_ACTION=ignore
@@ -33,10 +34,13 @@ RUN apt-get update \
  && apt-get install -y --no-install-recommends python3 python3-venv ca-certificates \
  && rm -rf /var/lib/apt/lists/* \
  && python3 -m venv /opt/ispa
+COPY pyproject.toml README.md ./
+
+# --- deps: the venv with the pinned dependencies of the server extra -----------------
 # The base install's and the server extra's pins and the build backend, read from
 # pyproject.toml: code changes do not re-download ~250 MB of wheels, and the code layer
 # below builds offline (--no-build-isolation).
-COPY pyproject.toml README.md ./
+FROM venv AS deps
 RUN --mount=type=cache,target=/root/.cache/pip \
     --mount=type=secret,id=ca \
     if [ -s /run/secrets/ca ]; then export PIP_CERT=/run/secrets/ca; fi; \
@@ -53,16 +57,7 @@ LABEL org.opencontainers.image.title="ispa dependencies"
 # (so the console scripts' shebang is /opt/ispa/bin/python3); small, so a code change
 # rebuilds small layers. export/ (training, torch) is not in the build context: only
 # ispa_client and ispa_server are installed, without dependencies (deps has them).
-FROM ${BASE} AS build
-ENV DEBIAN_FRONTEND=noninteractive \
-    PIP_DISABLE_PIP_VERSION_CHECK=1 \
-    PIP_ROOT_USER_ACTION=ignore
-WORKDIR /src
-RUN apt-get update \
- && apt-get install -y --no-install-recommends python3 python3-venv ca-certificates \
- && rm -rf /var/lib/apt/lists/* \
- && python3 -m venv /opt/ispa
-COPY pyproject.toml README.md ./
+FROM venv AS build
 RUN --mount=type=cache,target=/root/.cache/pip \
     --mount=type=secret,id=ca \
     if [ -s /run/secrets/ca ]; then export PIP_CERT=/run/secrets/ca; fi; \

@@ -224,11 +224,11 @@ def bench_latency(cfg: BenchConfig, photos: list[HeldOutPhoto]) -> dict[str, Any
     trials = cfg.sizes.latency_trials
     registry = TemplateRegistry.load(cfg.templates)
     template = registry.for_category(cfg.category)
-    nets = NetworkSet(cfg.models, threads=SERVER_THREADS)
-    timed = TimedRunner(nets)
+    networks = NetworkSet(cfg.models, threads=SERVER_THREADS)
+    timed = TimedRunner(networks)
     aligner = Aligner(timed, _bins(cfg.models))
     renderer = TemplateRenderer(
-        template, DEFAULT_SIZE, multisample=nets.manifest.template_multisample
+        template, DEFAULT_SIZE, multisample=networks.manifest.template_multisample
     )
     chairs = [p for p in photos if p.category == cfg.category] or photos
 

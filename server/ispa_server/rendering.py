@@ -477,8 +477,9 @@ class TemplateRenderer:
             rgb, depth = self._renderer.render(self._scene, flags=flags)
         depth = np.asarray(depth, dtype=np.float32)
         alpha = (depth > 0).astype(np.float32)
-        # Colour is 4× multisampled but depth is not: thin parts can tint background
-        # pixels that alpha calls empty.  Keep colour and alpha consistent.
+        # With MSAA (synthetic photos) colour is multisampled but the resolved depth is
+        # one sample: thin parts can tint background pixels that alpha calls empty.
+        # Keep colour and alpha consistent.
         rgb = np.where(alpha[..., None] > 0, rgb[..., :3], self._background).astype(np.uint8)
         out = RenderResult(rgb=rgb, alpha=alpha, depth=depth)
         if parts:
