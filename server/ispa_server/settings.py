@@ -74,8 +74,12 @@ class ServerSettings(BaseSettings):
     """Batch concurrent network calls from different sessions into one onnxruntime run."""
     max_batch: int = Field(default=16, ge=1)
     """Largest batch (rows on axis 0) the batcher sends to one network run."""
-    max_delay_ms: float = Field(default=2.0, ge=0)
-    """How long the batcher waits for more calls after the first one of a batch, milliseconds."""
+    max_delay_ms: float = Field(default=0.0, ge=0)
+    """How long the batcher waits for more calls after the first one of a batch, milliseconds.
+
+    0 (the default): never wait; a run takes every call that queued while the previous
+    run of that network was busy.  Waiting measured slower on 2 cores once template
+    renders got cheap (docs/performance.md, runs 11–13)."""
 
     render_processes: int | None = Field(default=None, ge=0, le=64)
     """Worker processes that host the sessions' renderers; 0: render in the server

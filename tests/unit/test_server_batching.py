@@ -43,6 +43,23 @@ def test_single_call_passes_through() -> None:
     runner.close()
 
 
+def test_without_a_delay_calls_that_queue_during_a_run_share_the_next() -> None:
+    inner = FakeInner(delay=0.5)  # the first run is busy while the others arrive
+    runner = BatchingRunner(inner, max_batch=16, max_delay_ms=0)
+    first = threading.Thread(target=runner.run, args=("net", {"x": np.zeros((1, 4), np.float32)}))
+    first.start()
+    time.sleep(0.05)  # the first call is running alone: nothing was waited for
+    assert inner.batches == [("net", 1)]
+    xs = [np.full((1, 4), i, dtype=np.float32) for i in range(5)]
+    with ThreadPoolExecutor(5) as pool:
+        outs = list(pool.map(lambda x: runner.run("net", {"x": x}), xs))
+    first.join()
+    for i, out in enumerate(outs):
+        np.testing.assert_array_equal(out["double"], np.full((1, 4), 2 * i))
+    assert inner.batches == [("net", 1), ("net", 5)]  # the five queued behind it, together
+    runner.close()
+
+
 def test_concurrent_calls_are_batched_and_split_back() -> None:
     inner = FakeInner(delay=0.02)
     runner = BatchingRunner(inner, max_batch=16, max_delay_ms=20)
