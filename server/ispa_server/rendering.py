@@ -44,9 +44,10 @@ TEMPLATE_BACKGROUND = (128, 128, 128)
 TEMPLATE_MULTISAMPLE = 0
 """MSAA samples of template renders (what the networks compare photos against).
 
-pyrender always renders 4× multisampled; on llvmpipe that costs 2.6–3.3× the frame time
-of a single-sampled render (chair 24.5 → 9.2 ms, bed 65 → 20 ms at 192²,
-``ispa-bench-render --multisample``) and changes well under 1% of the pixels (edges).
+pyrender always renders 4× multisampled; on llvmpipe that costs 1.9–3.2× the frame time
+of a single-sampled render (192², ``ispa-bench-render --sizes 192 --multisample 4 0``:
+chair 24.6 → 9.1 ms, sofa 32.6 → 10.4, table 8.9 → 4.8, bed 65.2 → 21.1) and changes
+only pixels at edges.
 The template grid the networks train on is rendered the same way
 (:mod:`ispa_export.dataset`)."""
 PHOTO_MULTISAMPLE = 4
