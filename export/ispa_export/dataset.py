@@ -38,7 +38,7 @@ from ispa_export.networks import Trunk
 from ispa_server.geometry import Viewpoint
 from ispa_server.meshes import to_scene
 from ispa_server.preprocess import normalize, prepare_render
-from ispa_server.rendering import TEMPLATE_MULTISAMPLE, TemplateRenderer
+from ispa_server.rendering import PYRENDER_MULTISAMPLE, TEMPLATE_MULTISAMPLE, TemplateRenderer
 from ispa_server.synthesis import load_backgrounds, nocs_grid, synthesize
 from ispa_server.templates import Template, TemplateRegistry
 
@@ -155,7 +155,7 @@ def build_grid(template: Template, trunk: TrunkRunner, batch: int = 64) -> dict[
 
 def grid_multisample(cache: Mapping[str, Any]) -> int:
     """MSAA samples a cache's template grid was rendered with (4 when not recorded)."""
-    return int(cache["grid_multisample"]) if "grid_multisample" in cache else 4
+    return int(cache.get("grid_multisample", PYRENDER_MULTISAMPLE))
 
 
 def build_photos(

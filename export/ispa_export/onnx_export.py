@@ -24,7 +24,7 @@ from ispa_export.train import Heads
 from ispa_server.geometry import AZIMUTH_BINS, ELEVATION_BINS, TILT_BINS
 from ispa_server.networks import sha256
 from ispa_server.preprocess import DISPARITY_SHIFT, DISPARITY_SIZE, INPUT_SIZE
-from ispa_server.rendering import TEMPLATE_MULTISAMPLE
+from ispa_server.rendering import PYRENDER_MULTISAMPLE, TEMPLATE_MULTISAMPLE
 
 log = logging.getLogger(__name__)
 PARITY_TOLERANCE = 1e-4
@@ -154,8 +154,8 @@ def export(
         state = torch.load(checkpoint, map_location="cpu", weights_only=False)
         heads.load_state_dict(state["heads"])
         template_ids = list(state.get("template_ids", []))
-        # Checkpoints from before the field trained on pyrender's 4x MSAA grid.
-        multisample = int(state.get("template_multisample", 4))
+        # Checkpoints from before the field trained on pyrender's own MSAA grid.
+        multisample = int(state.get("template_multisample", PYRENDER_MULTISAMPLE))
         cfg = dict(state["config"])
         history = cfg.pop("history", [])
         meta = {

@@ -56,6 +56,7 @@ from typing import Any
 import numpy as np
 
 from ispa_server.aligner import Aligner, AlignOptions
+from ispa_server.app import bins_from_manifest
 from ispa_server.geometry import geodesic_error_deg, med_err
 from ispa_server.heldout import HeldOutPhoto, heldout_photos
 from ispa_server.images import decode_encoded
@@ -193,12 +194,6 @@ def _server_args(cfg: BenchConfig, *extra: str) -> list[str]:
     ]
 
 
-def _bins(models: Path) -> Any:
-    from ispa_server.app import bins_from_manifest
-
-    return bins_from_manifest(json.loads((models / "manifest.json").read_text()))
-
-
 # --- latency, overhead and the stage breakdown ------------------------------------------
 
 
@@ -226,7 +221,7 @@ def bench_latency(cfg: BenchConfig, photos: list[HeldOutPhoto]) -> dict[str, Any
     template = registry.for_category(cfg.category)
     networks = NetworkSet(cfg.models, threads=SERVER_THREADS)
     timed = TimedRunner(networks)
-    aligner = Aligner(timed, _bins(cfg.models))
+    aligner = Aligner(timed, bins_from_manifest(networks.manifest.raw))
     renderer = TemplateRenderer(
         template, DEFAULT_SIZE, multisample=networks.manifest.template_multisample
     )
@@ -437,7 +432,7 @@ def bench_reference(cfg: BenchConfig, photos: list[HeldOutPhoto]) -> dict[str, A
     """Time and MedErr of the reference loop and of ours on the same held-out photos."""
     registry = TemplateRegistry.load(cfg.templates)
     nets = NetworkSet(cfg.models, threads=SERVER_THREADS)
-    aligner = Aligner(nets, _bins(cfg.models))
+    aligner = Aligner(nets, bins_from_manifest(nets.manifest.raw))
     reference = ReferenceLoop(aligner)
     rng = np.random.default_rng(cfg.seed)
     renderers: dict[str, TemplateRenderer] = {}

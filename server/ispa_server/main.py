@@ -50,6 +50,11 @@ _FLAGS: tuple[tuple[str, str, Any, str], ...] = (
     ("--log-level", "log_level", str, "DEBUG, INFO, WARNING or ERROR"),
     ("--inference-threads", "inference_threads", int, "onnxruntime threads per network"),
 )
+_SWITCHES: tuple[tuple[str, str, str], ...] = (
+    # (flag, boolean settings field, help); each also gets its --no- form
+    ("--batching", "batching", "batch network calls across sessions (default: on)"),
+    ("--lazy-sessions", "lazy_sessions", "build a session on its first call, not in CreateSession"),
+)
 
 
 def parse_args(argv: Sequence[str] | None) -> dict[str, Any]:
@@ -60,28 +65,14 @@ def parse_args(argv: Sequence[str] | None) -> dict[str, Any]:
     )
     for flag, field, kind, text in _FLAGS:
         parser.add_argument(flag, dest=field, type=kind, default=argparse.SUPPRESS, help=text)
-    group = parser.add_mutually_exclusive_group()
-    group.add_argument(
-        "--batching",
-        dest="batching",
-        action="store_true",
-        default=argparse.SUPPRESS,
-        help="batch network calls across sessions (default)",
-    )
-    group.add_argument(
-        "--no-batching",
-        dest="batching",
-        action="store_false",
-        default=argparse.SUPPRESS,
-        help="run every network call on its own",
-    )
-    parser.add_argument(
-        "--lazy-sessions",
-        dest="lazy_sessions",
-        action="store_true",
-        default=argparse.SUPPRESS,
-        help="CreateSession does not build the session; its first call does",
-    )
+    for flag, field, text in _SWITCHES:  # --flag / --no-flag
+        parser.add_argument(
+            flag,
+            dest=field,
+            action=argparse.BooleanOptionalAction,
+            default=argparse.SUPPRESS,
+            help=text,
+        )
     parser.add_argument(
         "--no-metrics",
         dest="metrics_port",

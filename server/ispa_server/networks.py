@@ -28,6 +28,8 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from ispa_server.rendering import PYRENDER_MULTISAMPLE
+
 NETWORK_NAMES = ("correspondence", "coarse", "disparity", "pose")
 
 
@@ -66,7 +68,7 @@ class Manifest:
         Templates must be served rendered the same way.  Model sets exported before
         the field was recorded were trained on pyrender's fixed 4× MSAA.
         """
-        return int(self.raw.get("template_render", {}).get("multisample", 4))
+        return int(self.raw.get("template_render", {}).get("multisample", PYRENDER_MULTISAMPLE))
 
     @property
     def bins(self) -> dict[str, dict[str, Any]]:

@@ -52,6 +52,9 @@ The template grid the networks train on is rendered the same way
 (:mod:`ispa_export.dataset`)."""
 PHOTO_MULTISAMPLE = 4
 """MSAA samples of synthetic photos (bare scenes): anti-aliased like a camera's image."""
+PYRENDER_MULTISAMPLE = 4
+"""pyrender's own, fixed MSAA: what feature caches, checkpoints and model manifests that
+do not record their template samples were made with."""
 _MSAA_LOCK = threading.Lock()
 
 _PLATFORM_LOCK = threading.Lock()
@@ -384,7 +387,7 @@ class TemplateRenderer:
         renderer's instance gets a wrapper that creates the same buffers with ``samples``
         (0 = a plain single-sampled buffer; the resolve blit is then a copy).
         """
-        if samples == 4:
+        if samples == PYRENDER_MULTISAMPLE:
             return
         import pyrender.renderer as pr
 
