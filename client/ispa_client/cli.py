@@ -165,7 +165,9 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="az,el,tilt",
         help="camera's start viewpoint in degrees (default: drawn from --seed)",
     )
-    sim.add_argument("--steps", type=int, default=8, metavar="N", help="at most N moves")
+    sim.add_argument(
+        "--steps", type=int, default=8, metavar="N", help="at most N moves after the survey"
+    )
     sim.add_argument(
         "--backgrounds",
         action="append",
@@ -180,6 +182,15 @@ def build_parser() -> argparse.ArgumentParser:
         help="fused (default): move by the consensus of every frame's estimate, carried "
         "by the camera's own motion; gated: by each answer unless it contradicts that "
         "consensus; latest: by each answer as the server gives it",
+    )
+    sim.add_argument(
+        "--survey",
+        type=_survey,
+        default=12,
+        metavar="N",
+        help="first circle the object: N frames 360/N degrees apart, so that the camera "
+        "knows where it started from views all around (default 12; 0 = head straight "
+        "for the reference)",
     )
     sim.add_argument("--seed", type=int, default=0)
     sim.add_argument("--strip", metavar="OUT.png", help="write the camera's view at every step")
@@ -346,6 +357,7 @@ def _simulate(client: PoseClient, args: argparse.Namespace) -> int:
             tau=args.tau or 5.0,
             max_steps=args.steps,
             controller=args.controller,
+            survey=args.survey,
             backgrounds=backgrounds,
             seed=args.seed,
             up=up,
@@ -555,6 +567,16 @@ def _floats(n: int) -> Any:
         return values
 
     return parse
+
+
+def _survey(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError("expected a whole number of frames") from None
+    if n < 0 or n == 1:
+        raise argparse.ArgumentTypeError("expected 0 (no survey) or at least 2 frames")
+    return n
 
 
 def _tau(text: str) -> tuple[float, ...]:

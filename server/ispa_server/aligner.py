@@ -10,14 +10,17 @@ One alignment of a photo I_a against a session's template:
    tilt ψ of I_a relative to the untilted render; update θ += Δθ, φ += Δφ, ψ = Δψ;
 4. stop when |Δθ|, |Δφ| and the change of ψ are all below τ, or after n iterations;
 5. with several hypotheses, keep the one whose final render the pose head is most
-   confident is already aligned (the probability mass of Δθ within ±5°).
+   confident is already aligned (the probability mass of Δθ within ±5°);
+6. with ``mirror``, run 1–5 also on the horizontally mirrored photo, mirror its result
+   back ((θ, φ, ψ) → (−θ, φ, −ψ): the templates are symmetric about their left-right
+   plane) and keep the more confident of the two.
 """
 
 from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -70,12 +73,17 @@ class AlignOptions:
         Start here instead of from the coarse classifier.
     hypotheses : int
         Refine from the top-k coarse azimuths and keep the best.
+    mirror : bool
+        Also align the horizontally mirrored photo and keep the more confident result
+        (twice the work; a front/back or left/right confusion of the photo is often not
+        made on its mirror image).
     """
 
     tau: tuple[float, float, float] = (1.0, 1.0, 1.0)
     max_iterations: int = 5
     start: Viewpoint | None = None
     hypotheses: int = 1
+    mirror: bool = False
 
     def validate(self) -> None:
         """Raise :class:`InvalidInput` on out-of-range options."""
@@ -187,6 +195,7 @@ class PhotoFeatures:
     matrix: np.ndarray  # (2, 3) photo pixels → crop pixels
     shape: tuple[int, int]  # photo (H, W)
     ms: float = 0.0
+    crop: np.ndarray | None = None  # (3, S, S) network input, kept for the mirrored run
 
 
 @dataclass
@@ -243,6 +252,7 @@ class Aligner:
             matrix=m,
             shape=(h, w),
             ms=(time.perf_counter() - t0) * 1000,
+            crop=x,
         )
 
     def coarse(self, pf: PhotoFeatures, k: int = 1) -> list[tuple[Viewpoint, float]]:
@@ -338,7 +348,91 @@ class Aligner:
         t_start: float | None = None,
     ) -> AlignResult:
         """:meth:`align` on precomputed photo features."""
+        if opts.mirror and pf.crop is None:
+            raise ValueError("mirror needs photo features that keep their crop")
         t_start = t_start if t_start is not None else time.perf_counter()
+        result = self._refine(renderer, pf, opts, on_step, cancelled, t_start)
+        if not opts.mirror:
+            return result
+        return self._with_mirror(renderer, pf, opts, result, on_step, cancelled, t_start)
+
+    def mirrored_features(self, pf: PhotoFeatures) -> PhotoFeatures:
+        """F_a of the horizontally mirrored crop (the crop of the mirrored photo)."""
+        if pf.crop is None:
+            raise ValueError("these photo features do not keep their crop")
+        t0 = time.perf_counter()
+        crop = np.ascontiguousarray(pf.crop[:, :, ::-1])
+        out = self.runner.run("correspondence", {"image": crop[None]})
+        size = crop.shape[2]
+        flip = np.array([[-1.0, 0.0, size - 1.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+        return PhotoFeatures(
+            descriptors=out["descriptors"],
+            features=out["features"],
+            matrix=(flip @ np.vstack([pf.matrix, [0, 0, 1]]))[:2],
+            shape=pf.shape,
+            ms=(time.perf_counter() - t0) * 1000,
+            crop=crop,
+        )
+
+    def _with_mirror(
+        self,
+        renderer: TemplateRenderer,
+        pf: PhotoFeatures,
+        opts: AlignOptions,
+        result: AlignResult,
+        on_step: Callable[[AlignStep], None] | None,
+        cancelled: Callable[[], bool] | None,
+        t_start: float,
+    ) -> AlignResult:
+        """Align the mirrored photo too; keep whichever result the pose head trusts more.
+
+        The mirrored run's hypotheses are numbered after the photo's (k … 2k−1) and its
+        steps and viewpoints are mirrored back into the photo's frame.
+        """
+        k = len(result.alternatives)
+
+        def back(s: AlignStep) -> AlignStep:
+            d = s.delta
+            return replace(
+                s, hypothesis=s.hypothesis + k, rendered_at=s.rendered_at.mirrored(),
+                delta=(-d[0], d[1], -d[2]), updated=s.updated.mirrored(),
+            )  # fmt: skip
+
+        relay = None if on_step is None else (lambda s: on_step(back(s)))
+        pfm = self.mirrored_features(pf)
+        start = opts.start.mirrored() if opts.start is not None else None
+        m = self._refine(renderer, pfm, replace(opts, start=start), relay, cancelled, t_start)
+        alternatives = result.alternatives + tuple((v.mirrored(), c) for v, c in m.alternatives)
+        t, tm = result.timings, m.timings
+        timings = Timings(
+            features_ms=t.features_ms + tm.features_ms,
+            coarse_ms=t.coarse_ms + tm.coarse_ms,
+            render_ms=t.render_ms + tm.render_ms,
+            inference_ms=t.inference_ms + tm.inference_ms,
+            total_ms=(time.perf_counter() - t_start) * 1000,
+        )
+        if result.score >= m.score:
+            return replace(result, timings=timings, alternatives=alternatives)
+        return replace(
+            m,
+            viewpoint=m.viewpoint.mirrored(),
+            coarse=m.coarse.mirrored(),
+            trajectory=tuple(back(s) for s in m.trajectory),
+            hypothesis=m.hypothesis + k,
+            timings=timings,
+            alternatives=alternatives,
+        )
+
+    def _refine(
+        self,
+        renderer: TemplateRenderer,
+        pf: PhotoFeatures,
+        opts: AlignOptions,
+        on_step: Callable[[AlignStep], None] | None,
+        cancelled: Callable[[], bool] | None,
+        t_start: float,
+    ) -> AlignResult:
+        """Steps 2–5 of the module docstring: every hypothesis refined, the best kept."""
         clock = _Clock(features=pf.ms)
         if opts.start is not None:
             starts = [opts.start.wrapped()]

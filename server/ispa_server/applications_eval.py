@@ -46,6 +46,7 @@ from ispa_server.geometry import Viewpoint, geodesic_error_deg
 from ispa_server.localization import (
     CONTROLLERS,
     DEFAULT_STEPS,
+    DEFAULT_SURVEY,
     DEFAULT_TAU,
     CameraSimulator,
     CoreLocalizer,
@@ -168,6 +169,18 @@ def _photo_viewpoint(rng: np.random.Generator) -> Viewpoint:
 # --- localization ----------------------------------------------------------------------
 
 
+def category_seed(seed: int, category: str) -> int:
+    """The seed of one category's episodes or images: the same whether or not the other
+    categories are measured in the same run (``--category``)."""
+    order = list(CATEGORIES)
+    return seed * 100 + (order.index(category) if category in order else len(order))
+
+
+def strategy_label(controller: str, survey: int) -> str:
+    """How a localization strategy is named in reports: ``fused``, ``fused/survey8``."""
+    return controller if survey == 0 else f"{controller}/survey{survey}"
+
+
 def localize_category(
     setup: Setup,
     category: str,
@@ -177,7 +190,9 @@ def localize_category(
     tau: float,
     max_steps: int,
     controllers: Sequence[str] = ("fused",),
+    surveys: Sequence[int] = (0,),
     warm_start: bool = False,
+    mirror: str = "none",
     strips: Path | None = None,
     n_strips: int = 0,
 ) -> list[dict[str, Any]]:
@@ -207,29 +222,34 @@ def localize_category(
             cam_r.set_object(meshes[i][1])
             camera = CameraSimulator(cam_r, setup.backgrounds, cam_seed)
             t0 = time.perf_counter()
+            frame_opts = replace(setup.options, mirror=mirror == "all")
             loc = CoreLocalizer(
-                setup.aligner, tr, ref_rgb, ref_box, setup.options, template.symmetry,
+                setup.aligner, tr, ref_rgb, ref_box, frame_opts, template.symmetry,
                 warm_start=warm_start,
+                reference_options=replace(setup.options, mirror=mirror != "none"),
             )  # fmt: skip
             ref_s = time.perf_counter() - t0
-            for mode in controllers:
+            for mode, survey in ((m, n) for m in controllers for n in surveys):
+                label = strategy_label(mode, survey)
                 t0 = time.perf_counter()
                 loc.alignments = 0
                 keep = strips is not None and e < n_strips
                 ep = run_episode(
                     camera, loc, start, reference, tau=tau, max_steps=max_steps,
-                    symmetry=template.symmetry, controller=mode, keep_frames=keep,
+                    symmetry=template.symmetry, controller=mode, survey=survey,
+                    keep_frames=keep,
                 )  # fmt: skip
                 if keep and strips is not None:
                     from PIL import Image
 
                     strips.mkdir(parents=True, exist_ok=True)
-                    name = f"{category}-{e:03d}-{mode}.png"
+                    name = f"{category}-{e:03d}-{label.replace('/', '-')}.png"
                     Image.fromarray(strip_image(ref_rgb, ep)).save(strips / name)
                 out.append(
                     {
                         "category": category,
-                        "controller": mode,
+                        "controller": label,
+                        "survey": survey,
                         "camera_mesh": meshes[i][0],
                         "reference_mesh": meshes[j][0],
                         "reference": _vp(reference),
@@ -479,6 +499,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tau", type=float, default=DEFAULT_TAU, help="stop when |move| < tau (deg)")
     p.add_argument("--max-steps", type=int, default=DEFAULT_STEPS)
     p.add_argument("--controller", action="append", choices=CONTROLLERS, help="default fused")
+    p.add_argument(
+        "--survey", action="append", type=int,
+        help="frames taken around the object before heading for the reference "
+        f"(repeatable, each run on the same episodes; default {DEFAULT_SURVEY}, 0 = none)",
+    )  # fmt: skip
+    p.add_argument(
+        "--mirror", choices=("none", "reference", "all"), default="none",
+        help="also align the mirrored image (AlignOptions.mirror): of the reference only, "
+        "or of the reference and every frame",
+    )  # fmt: skip
     p.add_argument("--warm", action="store_true", help="warm-start frames from the prediction")
     p.add_argument("--strips", type=Path, help="folder for strip pictures of the first episodes")
     p.add_argument("--n-strips", type=int, default=2, help="strips per category")
@@ -510,16 +540,19 @@ def main(argv: list[str] | None = None) -> None:
     }
     rep: dict[str, Any] = {"command": a.command, "config": config, "categories": {}}
     if a.command == "localize":
-        modes = a.controller or ["fused"]
+        controllers = a.controller or ["fused"]
+        surveys = a.survey if a.survey is not None else [DEFAULT_SURVEY]
+        modes = [strategy_label(m, n) for m in controllers for n in surveys]
         config.update(
             episodes=a.episodes, tau_deg=a.tau, max_steps=a.max_steps, warm_start=a.warm,
             controllers=modes, reference_aligned="once per episode (cached)",
         )  # fmt: skip
         records: list[dict[str, Any]] = []
-        for k, c in enumerate(cats):
+        for c in cats:
             records += localize_category(
-                setup, c, a.episodes, a.seed * 100 + k, tau=a.tau, max_steps=a.max_steps,
-                controllers=modes, warm_start=a.warm, strips=a.strips, n_strips=a.n_strips,
+                setup, c, a.episodes, category_seed(a.seed, c), tau=a.tau, max_steps=a.max_steps,
+                controllers=controllers, surveys=surveys, warm_start=a.warm, mirror=a.mirror,
+                strips=a.strips, n_strips=a.n_strips,
             )  # fmt: skip
         rep["controllers"] = {}
         for mode in modes:
@@ -541,9 +574,9 @@ def main(argv: list[str] | None = None) -> None:
         candidates = tuning_candidates(TUNING_GRID) if a.tune else [DEFAULT_SETTINGS]
         split = "train" if a.tune else "test"
         config.update(images=a.images, split=split)
-        for k, c in enumerate(cats):
+        for c in cats:
             rep["categories"][c] = parts_category(
-                setup, c, a.images, a.seed * 100 + k, candidates, split=split,
+                setup, c, a.images, category_seed(a.seed, c), candidates, split=split,
                 with_truth=a.with_truth,
             )  # fmt: skip
             log.info("%s: %.0f s", c, rep["categories"][c]["seconds"])

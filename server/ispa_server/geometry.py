@@ -74,6 +74,14 @@ class Viewpoint:
             self.distance,
         )
 
+    def mirrored(self) -> Viewpoint:
+        """The viewpoint whose view is this one's mirror image, for an object symmetric
+        about its left-right plane (x = 0): (θ, φ, ψ) → (−θ, φ, −ψ)."""
+        return Viewpoint(
+            float(wrap_angle(-self.azimuth)), self.elevation, float(wrap_angle(-self.tilt)),
+            self.distance,
+        ).wrapped()  # fmt: skip
+
     def moved(self, delta: Sequence[float]) -> Viewpoint:
         """Return ``self + delta`` (Δθ, Δφ, Δψ in degrees), wrapped."""
         return Viewpoint(

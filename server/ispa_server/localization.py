@@ -69,7 +69,10 @@ sends the camera ever higher."""
 DEFAULT_TAU = 5.0
 """Stop tolerance on every axis, degrees (chosen by measurement, docs/applications.md)."""
 DEFAULT_STEPS = 8
-"""Most moves per episode."""
+"""Most moves per episode (after the survey)."""
+DEFAULT_SURVEY = 12
+"""Frames the simulated camera takes around the object, 30° apart, before heading for the
+reference (:func:`run_episode`; chosen by measurement, docs/applications.md)."""
 INLIER_DEG = 25.0
 """Two azimuth estimates within this many degrees agree (:func:`fuse_estimates`)."""
 
@@ -121,6 +124,8 @@ class CoreLocalizer:
         The template's symmetry order (see :func:`relative_delta`).
     warm_start : bool
         Start the frame's alignment from the predicted viewpoint after the first move.
+    reference_options : AlignOptions, optional
+        Options of the reference's (single) alignment; ``options`` when None.
     """
 
     def __init__(
@@ -133,13 +138,15 @@ class CoreLocalizer:
         symmetry: int,
         *,
         warm_start: bool = False,
+        reference_options: AlignOptions | None = None,
     ) -> None:
         self.aligner = aligner
         self.renderer = renderer
         self.options = options
         self.symmetry = symmetry
         self.warm_start = warm_start
-        self.reference = aligner.align(renderer, reference, reference_box, options).viewpoint
+        ref_opts = reference_options or options
+        self.reference = aligner.align(renderer, reference, reference_box, ref_opts).viewpoint
         self.alignments = 1
 
     def __call__(self, frame: np.ndarray, box: Box, predicted: Viewpoint | None) -> Answer:
@@ -425,6 +432,7 @@ def run_episode(
     max_steps: int = DEFAULT_STEPS,
     symmetry: int = 1,
     controller: str = "fused",
+    survey: int = 0,
     keep_frames: bool = False,
 ) -> Episode:
     """Move the camera by the controller's moves until within ``tau`` or ``max_steps``.
@@ -448,9 +456,19 @@ def run_episode(
         :attr:`Episode.symmetric_error_deg`).
     controller : str
         :class:`Controller` mode.
+    survey : int
+        Before heading for the reference, circle the object: take ``survey`` frames
+        ``360°/survey`` apart in azimuth (at the starting elevation), so that the
+        controller's consensus of where the camera started rests on views from all
+        sides, not on the first one or two (0 = no survey).  The survey's frames are
+        steps like any other (they count towards the step count), its moves are the
+        circle's; the last survey frame's move is the controller's.  ``max_steps``
+        counts the moves after the survey.
     keep_frames : bool
         Keep every frame (and the final view) for a strip picture.
     """
+    if survey < 0 or survey == 1:
+        raise ValueError(f"survey must be 0 or at least 2 frames, got {survey}")
     taus = (tau, tau, tau) if isinstance(tau, int | float) else tuple(tau)
     ctl = Controller(controller, symmetry)
     pos = start
@@ -458,7 +476,7 @@ def run_episode(
     steps: list[Step] = []
     frames: list[np.ndarray] = []
     converged = False
-    for _ in range(max_steps):
+    for index in range(max_steps + max(survey - 1, 0)):
         rgb, box = camera.frame(pos)
         if keep_frames:
             frames.append(rgb)
@@ -469,9 +487,11 @@ def run_episode(
             float(wrap_angle(pos.tilt - start.tilt)),
         )
         move = ctl.move(ans, odometry)
+        if index < survey - 1:
+            move = (360.0 / survey, 0.0, 0.0)
         goal = reference or ans.reference
         err = geodesic_error_deg(pos, goal)
-        if all(abs(d) < t for d, t in zip(move, taus, strict=True)):
+        if index >= survey - 1 and all(abs(d) < t for d, t in zip(move, taus, strict=True)):
             steps.append(Step(pos, ans, move, err, moved=False))
             converged = True
             break
@@ -571,6 +591,7 @@ def simulate_with_service(
     tau: float | Move = DEFAULT_TAU,
     max_steps: int = DEFAULT_STEPS,
     controller: str = "fused",
+    survey: int = DEFAULT_SURVEY,
     backgrounds: Sequence[str | Path] = (),
     seed: int = 0,
     up: str = "z",
@@ -590,6 +611,8 @@ def simulate_with_service(
         The reference image file (JPEG/PNG/WebP), sent as is.
     start : Viewpoint, optional
         The camera's starting viewpoint (drawn like PASCAL3D+ from ``seed`` when None).
+    controller, survey
+        How the camera moves (:func:`run_episode`).
     backgrounds : paths
         Background photo files or folders (a plain gradient when empty).
     """
@@ -609,6 +632,6 @@ def simulate_with_service(
         camera = CameraSimulator(r, bgs, int(rng.integers(0, 2**31)))
         ep = run_episode(
             camera, loc, start, None, tau=tau, max_steps=max_steps, symmetry=symmetry,
-            controller=controller, keep_frames=True,
+            controller=controller, survey=survey, keep_frames=True,
         )  # fmt: skip
     return Simulation(ep, ref_rgb, strip_image(ref_rgb, ep), loc.calls)

@@ -197,7 +197,8 @@ def test_cli_localize_simulate_writes_a_strip_and_parts_an_overlay(
     strip = tmp_path / "strip.png"
     argv = ["localize", "--simulate", "--mesh", str(chair_parts.mesh), "--reference", str(ref),
             "--category", "chair", "--steps", "1", "--start", "50,10,0", "--strip", str(strip),
-            "--backgrounds", str(SKIMAGE_DATA), "--server", server.target, "--json"]  # fmt: skip
+            "--backgrounds", str(SKIMAGE_DATA), "--server", server.target, "--survey", "0",
+            "--json"]  # fmt: skip
     assert cli_main(argv) == 0
     out = json.loads(capsys.readouterr().out)
     assert len(out["steps"]) == 1 and out["calls"] == 1
@@ -209,6 +210,18 @@ def test_cli_localize_simulate_writes_a_strip_and_parts_an_overlay(
     assert cli_main(argv[:-1]) == 0  # the same run, human-readable
     text = capsys.readouterr().out
     assert "STEP" in text and "after 1 steps" in text and f"wrote {strip}" in text
+
+    # A survey of 3 frames: the camera circles by 120° twice, then makes its one move.
+    survey = argv[:-3] + ["--survey", "3", "--json"]
+    assert cli_main(survey) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["calls"] == len(out["steps"]) == 3
+    cams = [s["camera"]["azimuth"] for s in out["steps"]]
+    assert cams == pytest.approx([50.0, 170.0, -70.0])
+    assert [s["move"]["azimuth"] for s in out["steps"][:2]] == pytest.approx([120.0, 120.0])
+    with pytest.raises(SystemExit):
+        cli_main(argv[:-3] + ["--survey", "1"])
+    assert "at least 2 frames" in capsys.readouterr().err
 
     assert (
         cli_main(["localize", "--simulate", "--category", "chair", "--server", server.target]) == 2

@@ -266,6 +266,94 @@ def test_elevation_correction_is_relative_to_the_rendered_elevation() -> None:
     assert res.viewpoint.elevation == pytest.approx(truth.elevation, abs=0.1)
 
 
+@dataclass
+class MirrorAwareRunner(OracleRunner):
+    """The oracle, told apart by the photo's sides: on the mirrored photo the truth is
+    mirrored too, and the head's confidence there is ``mirror_height``."""
+
+    mirror_height: float = 50.0
+    photo_height: float = 50.0
+    flipped: bool = False
+    photos: list[np.ndarray] = field(default_factory=list)
+
+    def run(self, name: str, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        if name == "correspondence":
+            img = feeds["image"][0, 0]
+            left, right = img[:, :80].mean(), img[:, 80:].mean()
+            if abs(left - right) > 0.2:  # the photo (renders are symmetric discs)
+                self.flipped = bool(left > right)
+                self.photos.append(feeds["image"][0])
+        out = OracleRunner.run(self, name, feeds)
+        if name == "pose":
+            truth = self.truth.mirrored() if self.flipped else self.truth
+            at = self.renderer.rendered[-1]
+            d_az = float(wrap_angle(truth.azimuth - at.azimuth))
+            h = self.mirror_height if self.flipped else self.photo_height
+            out["d_azimuth"] = logits(AZIMUTH_BINS.n, int(AZIMUTH_BINS.encode(d_az)), h)
+            out["d_tilt"] = logits(TILT_BINS.n, int(TILT_BINS.encode(truth.tilt)))
+        return out
+
+
+SIDED = np.concatenate(
+    [np.full((90, 60, 3), 40, np.uint8), np.full((90, 60, 3), 220, np.uint8)], axis=1
+)
+
+
+@pytest.mark.parametrize("mirror_wins", [True, False])
+def test_mirror_aligns_the_mirrored_photo_too_and_keeps_the_more_confident(
+    mirror_wins: bool,
+) -> None:
+    r = FakeRenderer()
+    # A head that is sure of itself only on one of the two images.
+    low, high = 0.5, 50.0
+    runner = MirrorAwareRunner(
+        r, TRUTH, mirror_height=high if mirror_wins else low,
+        photo_height=low if mirror_wins else high,
+    )  # fmt: skip
+    seen: list[AlignStep] = []
+    opts = AlignOptions(tau=(0.0, 0.0, 0.0), max_iterations=3, mirror=True)
+    res = Aligner(runner).align(r, SIDED, box=Box(0, 0, 100, 90), options=opts, on_step=seen.append)  # type: ignore[arg-type]
+    assert runner.calls.count("coarse") == 2 and len(r.rendered) == 6
+    assert len(res.alternatives) == 2 and len(seen) == 6
+    # Both runs walk to the truth, the mirrored one in the mirrored photo's frame, and
+    # come back mirrored: every reported viewpoint is in the photo's frame.
+    for v, _ in res.alternatives:
+        assert az_gap(v, TRUTH) < 1.0 and abs(v.tilt - TRUTH.tilt) < 2.5
+    assert res.hypothesis == (1 if mirror_wins else 0)
+    assert res.score == max(c for _, c in res.alternatives) > 0.99
+    assert {s.hypothesis for s in res.trajectory} == {res.hypothesis}
+    assert [s.hypothesis for s in seen] == [0, 0, 0, 1, 1, 1]
+    for a, b in zip(res.trajectory, res.trajectory[1:], strict=False):
+        assert b.rendered_at == a.updated
+        assert a.updated.azimuth == pytest.approx(
+            float(wrap_angle(a.rendered_at.azimuth + a.delta[0])), abs=1e-6
+        )
+    assert res.viewpoint == res.trajectory[-1].updated
+    assert res.timings.render_ms >= 0 and res.timings.total_ms >= res.timings.render_ms
+
+
+def test_mirror_of_a_start_is_mirrored_and_the_mirrored_run_sees_the_mirrored_crop() -> None:
+    r = FakeRenderer()
+    runner = MirrorAwareRunner(r, TRUTH)
+    start = Viewpoint(50.0, 10.0, 3.0)
+    opts = AlignOptions(tau=(0.0, 0.0, 0.0), max_iterations=1, start=start, mirror=True)
+    sided = SIDED.copy()
+    sided[20:30, 15:25] = 0  # a mark inside the box, off its centre
+    Aligner(runner).align(r, sided, box=Box(10, 5, 70, 80), options=opts)  # type: ignore[arg-type]
+    assert "coarse" not in runner.calls
+    assert [v.azimuth for v in r.rendered] == pytest.approx([50.0, -50.0])
+    # The mirrored run sees the same object crop, mirrored.
+    first, second = runner.photos
+    np.testing.assert_array_equal(second, first[:, :, ::-1])
+    # Features that do not keep their crop cannot be mirrored.
+    aligner = Aligner(runner)
+    pf = aligner.photo_features(sided)
+    pf.crop = None
+    with pytest.raises(ValueError, match="crop"):
+        aligner.align_features(r, pf, opts)  # type: ignore[arg-type]
+    assert Viewpoint(30.0, 5.0, -7.0).mirrored() == Viewpoint(-30.0, 5.0, 7.0)
+
+
 # -- options and inputs -----------------------------------------------------------------
 
 

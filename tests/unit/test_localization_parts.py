@@ -99,6 +99,35 @@ def test_per_axis_tau() -> None:
     assert len(ep.steps) == 1 and ep.converged and ep.final == ref
 
 
+def test_survey_circles_the_object_and_outvotes_a_flipped_frame() -> None:
+    cam = FakeCamera()
+    ref = Viewpoint(-120.0, 30.0, 0.0, 3.0)
+    start = Viewpoint(100.0, 5.0, 0.0, 3.0)
+    oracle = OracleLocalizer(cam, ref)
+    calls = []
+
+    def flipped_first(frame: np.ndarray, box: Box, predicted: Viewpoint | None) -> Answer:
+        calls.append(cam.at)
+        if len(calls) == 1:  # a front/back confusion on the very first frame
+            assert cam.at is not None
+            est = cam.at.moved((180.0, 0.0, 0.0))
+            return Answer(relative_delta(est, ref, 1), est, ref)
+        return oracle(frame, box, predicted)
+
+    ep = run_episode(cam, flipped_first, start, ref, tau=1.0, max_steps=3, survey=4)  # type: ignore[arg-type]
+    azimuths = [s.camera.azimuth for s in ep.steps[:4]]
+    assert azimuths == pytest.approx([100.0, -170.0, -80.0, 10.0])
+    assert all(s.camera.elevation == 5.0 for s in ep.steps[:4])
+    # Three of four survey frames agree on where the camera started: the flip is outvoted.
+    assert len(ep.steps) == 5 and ep.converged and ep.error_deg == pytest.approx(0.0, abs=1e-4)
+    # Without the survey the fused controller follows the flipped first answer.
+    calls.clear()
+    ep = run_episode(cam, flipped_first, start, ref, tau=1.0, max_steps=1)  # type: ignore[arg-type]
+    assert ep.error_deg == pytest.approx(180.0, abs=1e-3)
+    with pytest.raises(ValueError, match="survey"):
+        run_episode(cam, oracle, start, ref, survey=1)  # type: ignore[arg-type]
+
+
 def test_move_camera_wraps_and_limits_elevation() -> None:
     v = move_camera(Viewpoint(170.0, 80.0, 175.0, 3.0), (20.0, 30.0, 10.0))
     assert v.azimuth == pytest.approx(-170.0) and v.elevation == 65.0
