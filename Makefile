@@ -75,7 +75,7 @@ eval: data ## Evaluate the committed models on the held-out instances; writes mo
 	  --count 50 --seed 7 --json models/evaluation.json --plot docs/evaluation.png --model-card models/README.md
 
 eval-apps: data ## Measure the applications (localization, part transfer) on held-out meshes; writes build/localize.json, build/parts.json
-	$(PY) -m ispa_server.applications_eval localize --episodes 50 --json build/localize.json & \
+	$(PY) -m ispa_server.applications_eval localize --episodes 50 --survey 12 --survey 0 --strips build/strips --n-strips 1 --json build/localize.json & \
 	$(PY) -m ispa_server.applications_eval parts --images 50 --with-truth --json build/parts.json & wait
 
 bench-render: venv ## Render benchmark: per-frame time at 128² and 224², creation and warm-up

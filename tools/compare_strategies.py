@@ -10,6 +10,7 @@ them, MATE nature backgrounds, seed 7), whether cheap test-time strategies raise
 ``k2``          two CNN_G hypotheses, the more confident kept
 ``flip``        the loop on the mirrored photo, mirrored back ((θ, φ, ψ) → (−θ, φ, −ψ))
 ``pick_bf``     base or flip, whichever the pose head is more confident about
+                (``AlignOptions(mirror=True)``)
 ``avg_bf``      their circular mean when they agree within 20°, else ``pick_bf``
 ``direct``      the direct classifier alone
 ``dstart``      the loop started from the direct classifier instead of CNN_G
@@ -41,11 +42,6 @@ from ispa_server.rendering import TemplateRenderer
 from ispa_server.templates import TemplateRegistry
 
 
-def mirrored(v: Viewpoint) -> Viewpoint:
-    """The viewpoint of the horizontally mirrored image of a left-right symmetric object."""
-    return Viewpoint(float(wrap_angle(-v.azimuth)), v.elevation, float(wrap_angle(-v.tilt)))
-
-
 def circular_mean(a: float, b: float) -> float:
     """Mean of two angles, degrees."""
     x = np.deg2rad([a, b])
@@ -57,15 +53,12 @@ def strategies(
 ) -> dict[str, Viewpoint]:
     """Every strategy's estimate for one photo."""
     opts = AlignOptions(tau=(1.0, 1.0, 1.0), max_iterations=5)
-    w = photo.shape[1]
     pf = al.photo_features(photo, box)
-    pff = al.photo_features(
-        np.ascontiguousarray(photo[:, ::-1]), Box(w - box.x1, box.y0, w - box.x0, box.y1)
-    )
+    pff = al.mirrored_features(pf)
     runs: dict[str, tuple[Viewpoint, float]] = {}
 
     def keep(name: str, r: AlignResult, mirror: bool = False) -> None:
-        runs[name] = (mirrored(r.viewpoint) if mirror else r.viewpoint, r.score)
+        runs[name] = (r.viewpoint.mirrored() if mirror else r.viewpoint, r.score)
 
     keep("base", al.align_features(tr, pf, opts))
     keep("k2", al.align_features(tr, pf, replace(opts, hypotheses=2)))
@@ -80,7 +73,7 @@ def strategies(
     out = {k: v for k, (v, _) in runs.items()}
     out["direct"] = d
     (b, bs), (f, fs) = runs["base"], runs["flip"]
-    out["pick_bf"] = b if bs >= fs else f
+    out["pick_bf"] = b if bs >= fs else f  # what AlignOptions(mirror=True) returns
     if abs(float(wrap_angle(b.azimuth - f.azimuth))) < 20:
         out["avg_bf"] = Viewpoint(
             circular_mean(b.azimuth, f.azimuth),

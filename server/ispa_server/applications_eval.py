@@ -99,7 +99,10 @@ def load_setup(a: argparse.Namespace) -> Setup:
     """Networks, templates, options and backgrounds from the command line."""
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
     settings = ServerSettings(models_dir=a.models, templates_dir=a.templates, metrics_port=None)
-    nets = NetworkSet(a.models, threads=a.threads)
+    # The server's threads unless told otherwise (one per network: also deterministic,
+    # where onnxruntime's default of one per core varies a few estimates from run to run).
+    threads = a.threads if a.threads is not None else settings.inference_threads
+    nets = NetworkSet(a.models, threads=threads or None)
     defaults = default_options(settings)
     options = AlignOptions(
         tau=defaults.tau,
@@ -488,7 +491,11 @@ def build_parser() -> argparse.ArgumentParser:
     common.add_argument("--templates", type=Path, default=Path("templates"))
     common.add_argument("--category", action="append", help="repeatable; default all four")
     common.add_argument("--seed", type=int, default=11)
-    common.add_argument("--threads", type=int, default=None)
+    common.add_argument(
+        "--threads", type=int, default=None,
+        help="onnxruntime threads per network (default: the server's ISPA_INFERENCE_THREADS, "
+        "1; 0 = one per core)",
+    )  # fmt: skip
     common.add_argument("--max-iterations", type=int, default=None, help="default: server's")
     common.add_argument("--hypotheses", type=int, default=None, help="default: server's")
     common.add_argument("--json", type=Path)

@@ -8,7 +8,15 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from ispa_server.applications_eval import PartsScore, iou_counts, tuning_candidates
+from ispa_server.applications_eval import (
+    CATEGORIES,
+    PartsScore,
+    build_parser,
+    category_seed,
+    iou_counts,
+    strategy_label,
+    tuning_candidates,
+)
 from ispa_server.geometry import Viewpoint, geodesic_error_deg, relative_delta
 from ispa_server.localization import (
     Answer,
@@ -126,6 +134,16 @@ def test_survey_circles_the_object_and_outvotes_a_flipped_frame() -> None:
     assert ep.error_deg == pytest.approx(180.0, abs=1e-3)
     with pytest.raises(ValueError, match="survey"):
         run_episode(cam, oracle, start, ref, survey=1)  # type: ignore[arg-type]
+
+
+def test_category_seeds_and_strategy_labels() -> None:
+    # A category's episodes are the same whether or not the others run beside it.
+    seeds = [category_seed(11, c) for c in CATEGORIES]
+    assert seeds == [1100, 1101, 1102, 1103] and category_seed(11, "bed") == seeds[3]
+    assert strategy_label("fused", 0) == "fused"
+    assert strategy_label("gated", 12) == "gated/survey12"
+    a = build_parser().parse_args(["localize", "--survey", "0", "--survey", "12"])
+    assert a.survey == [0, 12] and a.mirror == "none" and a.threads is None
 
 
 def test_move_camera_wraps_and_limits_elevation() -> None:
