@@ -38,17 +38,13 @@ import numpy as np
 import trimesh
 
 from ispa_server.aligner import (
-    DEFAULT_DISTANCE,
-    RENDER_ELEVATION_RANGE,
     Aligner,
     AlignOptions,
-    softmax,
 )
 from ispa_server.app import bins_from_manifest
 from ispa_server.evaluate import TEMPLATE_SIZE, randomize_untextured
 from ispa_server.geometry import (
     Viewpoint,
-    geodesic_error_deg,
     relative_delta,
     symmetric_error_deg,
     wrap_angle,
@@ -84,35 +80,20 @@ class Probe:
             r.close()
 
     def error(self, t: Template, est: Viewpoint, truth: Viewpoint) -> float:
-        if t.symmetry > 1:
-            return float(symmetric_error_deg(est, truth, t.symmetry))
-        return float(geodesic_error_deg(est, truth))
+        """Geodesic error, modulo the template's symmetry (as ``ispa-eval``)."""
+        return float(symmetric_error_deg(est, truth, t.symmetry))
 
     def slot_b(self, renderer: TemplateRenderer, vp: Viewpoint) -> tuple[np.ndarray, np.ndarray]:
         """α and CNN_D features of the template rendered at ``vp`` (the template's slot)."""
-        lo, hi = RENDER_ELEVATION_RANGE
-        at = Viewpoint(vp.azimuth, float(np.clip(vp.elevation, lo, hi)), 0.0, DEFAULT_DISTANCE)
-        r = renderer.render(at)
+        at, r = self.al.render_template(renderer, vp)
         prep = prepare_render(r.rgb, r.alpha, r.depth, at)
         d = self.nets.run("disparity", {"disparity": prep.disparity[None]})
         return prep.alpha[None], d["disparity_features"]
 
-    def pose(
-        self, desc_a: np.ndarray, desc_b: np.ndarray, alpha: np.ndarray, disp: np.ndarray
-    ) -> np.ndarray:
-        """CNN_R's decoded (Δθ, Δφ, ψ) = v_a − v_b, degrees."""
-        out = self.nets.run(
-            "pose",
-            {"desc_a": desc_a, "desc_b": desc_b, "alpha_b": alpha, "disparity_features": disp},
-        )
-        al = self.al
-        return np.array(
-            [
-                al.az_bins.decode_probs(softmax(out["d_azimuth"][0])),
-                al.el_bins.decode_probs(softmax(out["d_elevation"][0])),
-                al.tilt_bins.decode_probs(softmax(out["d_tilt"][0])),
-            ]
-        )
+
+def gap(deg: float, period: float) -> float:
+    """|deg| wrapped to [0, period/2]."""
+    return abs((float(deg) + period / 2) % period - period / 2)
 
 
 def hypotheses(p: Probe, a: argparse.Namespace) -> list[dict]:
@@ -179,6 +160,7 @@ def pairs(p: Probe, a: argparse.Namespace) -> None:
 
         for cat in CATEGORIES:
             t, tr = p.template(cat)
+            period = 360.0 / t.symmetry if t.symmetry > 1 else 360.0
             scenes = [
                 randomize_untextured(to_scene(trimesh.load(str(m), process=False)), rng)  # type: ignore[arg-type]
                 for _, m in meshes[cat]
@@ -197,12 +179,12 @@ def pairs(p: Probe, a: argparse.Namespace) -> None:
                 ea = p.al.align_features(tr, fa, opts).viewpoint
                 truth = float(wrap_angle(vb.azimuth - va.azimuth))
                 mediated = relative_delta(ea, eb, t.symmetry)[0]
-                direct = -p.pose(fa.descriptors, fb.descriptors, *p.slot_b(tr, eb))[0]
+                (direct, _, _), _ = p.al.compare(
+                    fa.descriptors, fb.descriptors, *p.slot_b(tr, eb)
+                )  # v_a − v_b
+                # Both modulo the template's symmetry (the service's contract).
                 near.setdefault(cat, []).append(
-                    (
-                        abs(float(wrap_angle(mediated - truth))),
-                        abs(float(wrap_angle(direct - truth))),
-                    )
+                    (gap(mediated - truth, period), gap(-direct - truth, period))
                 )
                 # (b) a ring of frames of the other instance at known viewpoints
                 start, seed = sample_viewpoint(rng), int(rng.integers(2**31))
@@ -211,11 +193,11 @@ def pairs(p: Probe, a: argparse.Namespace) -> None:
                     vk = Viewpoint(start.azimuth + 360.0 * k / a.ring, start.elevation, 0.0, 3.0)
                     vk = vk.wrapped()
                     fk = shoot(scenes[ia], vk, seed)
-                    dk = p.pose(fb.descriptors, fk.descriptors, *p.slot_b(tr, vk))  # v_ref − v_k
+                    dk, _ = p.al.compare(fb.descriptors, fk.descriptors, *p.slot_b(tr, vk))
                     ests.append(
                         (float(wrap_angle(vk.azimuth + dk[0])), vk.elevation + dk[1], dk[2])
                     )
-                fused, _ = fuse_estimates(ests)
+                fused, _ = fuse_estimates(ests, period)
                 ring.setdefault(cat, []).append(
                     (p.error(t, eb, vb), p.error(t, Viewpoint(*fused), vb))
                 )

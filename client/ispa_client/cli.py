@@ -166,7 +166,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="camera's start viewpoint in degrees (default: drawn from --seed)",
     )
     sim.add_argument(
-        "--steps", type=int, default=8, metavar="N", help="at most N moves after the survey"
+        "--steps",
+        type=_at_least_one,
+        default=8,
+        metavar="N",
+        help="at most N moves after the survey",
     )
     sim.add_argument(
         "--backgrounds",
@@ -567,6 +571,16 @@ def _floats(n: int) -> Any:
         return values
 
     return parse
+
+
+def _at_least_one(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError("expected a whole number") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError("expected at least 1")
+    return n
 
 
 def _survey(text: str) -> int:

@@ -37,7 +37,7 @@ from ispa_server.geometry import (
 )
 from ispa_server.networks import Runner
 from ispa_server.preprocess import Box, mask_box, prepare_photo, prepare_render, square_crop_matrix
-from ispa_server.rendering import TemplateRenderer, render_or_fail
+from ispa_server.rendering import RenderResult, TemplateRenderer, render_or_fail
 
 COARSE_AZIMUTH_BINS = COARSE_BINS.azimuth_bins
 RENDER_ELEVATION_RANGE = (-10.0, 65.0)
@@ -268,25 +268,49 @@ class Aligner:
         self, renderer: TemplateRenderer, pf: PhotoFeatures, vp: Viewpoint
     ) -> tuple[np.ndarray, float, StepTimings]:
         """One render-and-compare: returns (Δθ, Δφ, ψ_a) in degrees, confidence, timings."""
-        lo, hi = RENDER_ELEVATION_RANGE
-        at = Viewpoint(vp.azimuth, float(np.clip(vp.elevation, lo, hi)), 0.0, DEFAULT_DISTANCE)
         t0 = time.perf_counter()
-        r = render_or_fail(renderer, at)
+        at, r = self.render_template(renderer, vp)
         t1 = time.perf_counter()
         prep = prepare_render(r.rgb, r.alpha, r.depth, at)
         fb = self.runner.run("correspondence", {"image": prep.image[None]})
         t2 = time.perf_counter()
         dfeat = self.runner.run("disparity", {"disparity": prep.disparity[None]})
+        delta, conf = self.compare(
+            pf.descriptors, fb["descriptors"], prep.alpha[None], dfeat["disparity_features"]
+        )
+        t3 = time.perf_counter()
+        timings = StepTimings(
+            render_ms=(t1 - t0) * 1000, features_ms=(t2 - t1) * 1000, inference_ms=(t3 - t2) * 1000
+        )
+        return delta, conf, timings
+
+    def render_template(
+        self, renderer: TemplateRenderer, vp: Viewpoint
+    ) -> tuple[Viewpoint, RenderResult]:
+        """The template as CNN_R sees it at ``vp``: untilted, at the template distance,
+        elevation clipped to the trained range; returns (viewpoint rendered, render)."""
+        lo, hi = RENDER_ELEVATION_RANGE
+        at = Viewpoint(vp.azimuth, float(np.clip(vp.elevation, lo, hi)), 0.0, DEFAULT_DISTANCE)
+        return at, render_or_fail(renderer, at)
+
+    def compare(
+        self,
+        desc_a: np.ndarray,
+        desc_b: np.ndarray,
+        alpha_b: np.ndarray,
+        disparity_features: np.ndarray,
+    ) -> tuple[np.ndarray, float]:
+        """CNN_R on one pair: decoded (Δθ, Δφ, ψ_a) = v_a − v_b in degrees, and the
+        probability mass of Δθ within ±5° (the confidence that they are aligned)."""
         out = self.runner.run(
             "pose",
             {
-                "desc_a": pf.descriptors,
-                "desc_b": fb["descriptors"],
-                "alpha_b": prep.alpha[None],
-                "disparity_features": dfeat["disparity_features"],
+                "desc_a": desc_a,
+                "desc_b": desc_b,
+                "alpha_b": alpha_b,
+                "disparity_features": disparity_features,
             },
         )
-        t3 = time.perf_counter()
         p_az = softmax(out["d_azimuth"][0])
         delta = np.array(
             [
@@ -295,11 +319,7 @@ class Aligner:
                 float(self.tilt_bins.decode_probs(softmax(out["d_tilt"][0]))),
             ]
         )
-        conf = float(p_az[self._aligned].sum())
-        timings = StepTimings(
-            render_ms=(t1 - t0) * 1000, features_ms=(t2 - t1) * 1000, inference_ms=(t3 - t2) * 1000
-        )
-        return delta, conf, timings
+        return delta, float(p_az[self._aligned].sum())
 
     # -- the loop -------------------------------------------------------------------
     def align(

@@ -179,6 +179,17 @@ def category_seed(seed: int, category: str) -> int:
     return seed * 100 + (order.index(category) if category in order else len(order))
 
 
+def survey_size(text: str) -> int:
+    """``--survey``'s value: 0 or at least 2 frames."""
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError("expected a whole number of frames") from None
+    if n < 0 or n == 1:
+        raise argparse.ArgumentTypeError("expected 0 (no survey) or at least 2 frames")
+    return n
+
+
 def strategy_label(controller: str, survey: int) -> str:
     """How a localization strategy is named in reports: ``fused``, ``fused/survey8``."""
     return controller if survey == 0 else f"{controller}/survey{survey}"
@@ -201,7 +212,8 @@ def localize_category(
 ) -> list[dict[str, Any]]:
     """Run ``episodes`` episodes of one category with each controller (same episodes).
 
-    One record per episode and controller; the reference is aligned once per episode.
+    One record per episode, controller and survey size; the reference is aligned once
+    per episode.
     """
     rng = np.random.default_rng(seed)
     meshes = setup.meshes(category, "test", rng)
@@ -267,7 +279,9 @@ def localize_category(
                         "frame_estimate_error_deg": [
                             round(geodesic_error_deg(s.answer.frame, s.camera), 2) for s in ep.steps
                         ],
-                        "overruled": [s.move != s.answer.move for s in ep.steps],
+                        "overruled": [
+                            s.move != s.answer.move and not s.surveying for s in ep.steps
+                        ],
                         "final_error_deg": round(ep.error_deg, 2),
                         "symmetric_final_error_deg": round(ep.symmetric_error_deg, 2),
                         "instance_symmetry": [orders[i], orders[j]],
@@ -507,7 +521,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-steps", type=int, default=DEFAULT_STEPS)
     p.add_argument("--controller", action="append", choices=CONTROLLERS, help="default fused")
     p.add_argument(
-        "--survey", action="append", type=int,
+        "--survey", action="append", type=survey_size,
         help="frames taken around the object before heading for the reference "
         f"(repeatable, each run on the same episodes; default {DEFAULT_SURVEY}, 0 = none)",
     )  # fmt: skip
@@ -547,12 +561,12 @@ def main(argv: list[str] | None = None) -> None:
     }
     rep: dict[str, Any] = {"command": a.command, "config": config, "categories": {}}
     if a.command == "localize":
-        controllers = a.controller or ["fused"]
-        surveys = a.survey if a.survey is not None else [DEFAULT_SURVEY]
+        controllers = list(dict.fromkeys(a.controller or ["fused"]))
+        surveys = list(dict.fromkeys(a.survey)) if a.survey is not None else [DEFAULT_SURVEY]
         modes = [strategy_label(m, n) for m in controllers for n in surveys]
         config.update(
             episodes=a.episodes, tau_deg=a.tau, max_steps=a.max_steps, warm_start=a.warm,
-            controllers=modes, reference_aligned="once per episode (cached)",
+            controllers=modes, mirror=a.mirror, reference_aligned="once per episode (cached)",
         )  # fmt: skip
         records: list[dict[str, Any]] = []
         for c in cats:

@@ -6,7 +6,8 @@ current frame, the service answers how the camera must move (Δazimuth, Δelevat
 Δtilt = reference − frame, both estimated against the category's template, so both in
 the shared canonical frame), and the camera moves by the answer.  The episode ends when
 every component of the answer is below τ (the camera is where it should be) or after
-``max_steps`` answers.
+``max_steps`` answers.  Optionally the camera first *surveys* the object, taking frames
+all around it before heading for the reference (``survey`` in :func:`run_episode`).
 
 :class:`CameraSimulator` plays the camera: it renders a mesh from the camera's current
 viewpoint as a synthetic photo (:func:`~ispa_server.synthesis.synthesize`, with one seed
@@ -249,6 +250,9 @@ class Step:
         Geodesic error between ``camera`` and the reference's true viewpoint.
     moved : bool
         False on the last step of a converged episode (the camera stayed).
+    surveying : bool
+        True for the survey's frames but its last (``move`` is the circle's, not the
+        controller's).
     """
 
     camera: Viewpoint
@@ -256,6 +260,7 @@ class Step:
     move: Move
     error_deg: float
     moved: bool
+    surveying: bool = False
 
 
 @dataclass
@@ -450,7 +455,8 @@ def run_episode(
     tau : float or (3,) float
         Stop when |move| < tau degrees on every axis (one value, or one per axis).
     max_steps : int
-        At most this many answers (and moves).
+        At most this many answers (and moves) after the survey: an episode takes at most
+        ``max_steps + survey − 1`` answers (``max_steps`` without a survey).
     symmetry : int
         Template symmetry order (for the controller and
         :attr:`Episode.symmetric_error_deg`).
@@ -462,13 +468,17 @@ def run_episode(
         controller's consensus of where the camera started rests on views from all
         sides, not on the first one or two (0 = no survey).  The survey's frames are
         steps like any other (they count towards the step count), its moves are the
-        circle's; the last survey frame's move is the controller's.  ``max_steps``
-        counts the moves after the survey.
+        circle's (:attr:`Step.surveying`); the last survey frame's move is the
+        controller's.  Survey frames are never warm-started from the previous frame's
+        estimate: each is estimated from scratch, so that one confused frame cannot carry
+        its confusion around the circle.
     keep_frames : bool
         Keep every frame (and the final view) for a strip picture.
     """
     if survey < 0 or survey == 1:
         raise ValueError(f"survey must be 0 or at least 2 frames, got {survey}")
+    if survey and max_steps < 1:
+        raise ValueError("a survey needs max_steps >= 1 (the move after it)")
     taus = (tau, tau, tau) if isinstance(tau, int | float) else tuple(tau)
     ctl = Controller(controller, symmetry)
     pos = start
@@ -480,22 +490,23 @@ def run_episode(
         rgb, box = camera.frame(pos)
         if keep_frames:
             frames.append(rgb)
-        ans = localizer(rgb, box, predicted)
+        surveying = index < survey - 1
+        ans = localizer(rgb, box, None if index < survey else predicted)
         odometry = (
             float(wrap_angle(pos.azimuth - start.azimuth)),
             pos.elevation - start.elevation,
             float(wrap_angle(pos.tilt - start.tilt)),
         )
         move = ctl.move(ans, odometry)
-        if index < survey - 1:
+        if surveying:
             move = (360.0 / survey, 0.0, 0.0)
         goal = reference or ans.reference
         err = geodesic_error_deg(pos, goal)
-        if index >= survey - 1 and all(abs(d) < t for d, t in zip(move, taus, strict=True)):
+        if not surveying and all(abs(d) < t for d, t in zip(move, taus, strict=True)):
             steps.append(Step(pos, ans, move, err, moved=False))
             converged = True
             break
-        steps.append(Step(pos, ans, move, err, moved=True))
+        steps.append(Step(pos, ans, move, err, moved=True, surveying=surveying))
         new = move_camera(pos, move)
         # Where the camera should now be by its own account (used to warm-start).
         predicted = move_camera(ans.frame, _displacement(pos, new))
@@ -612,7 +623,8 @@ def simulate_with_service(
     start : Viewpoint, optional
         The camera's starting viewpoint (drawn like PASCAL3D+ from ``seed`` when None).
     controller, survey
-        How the camera moves (:func:`run_episode`).
+        How the camera moves (:func:`run_episode`); unlike there, a survey of
+        :data:`DEFAULT_SURVEY` frames is the default here, as in the CLI.
     backgrounds : paths
         Background photo files or folders (a plain gradient when empty).
     """

@@ -329,7 +329,12 @@ def test_mirror_aligns_the_mirrored_photo_too_and_keeps_the_more_confident(
             float(wrap_angle(a.rendered_at.azimuth + a.delta[0])), abs=1e-6
         )
     assert res.viewpoint == res.trajectory[-1].updated
-    assert res.timings.render_ms >= 0 and res.timings.total_ms >= res.timings.render_ms
+    # The relayed steps are the winner's, as returned (mirrored back exactly once).
+    assert (seen[3:] if mirror_wins else seen[:3]) == list(res.trajectory)
+    # Timings add up over both runs.
+    t = res.timings
+    assert t.render_ms == pytest.approx(sum(s.timings.render_ms for s in seen))
+    assert t.total_ms >= t.render_ms + t.inference_ms
 
 
 def test_mirror_of_a_start_is_mirrored_and_the_mirrored_run_sees_the_mirrored_crop() -> None:
@@ -345,8 +350,15 @@ def test_mirror_of_a_start_is_mirrored_and_the_mirrored_run_sees_the_mirrored_cr
     # The mirrored run sees the same object crop, mirrored.
     first, second = runner.photos
     np.testing.assert_array_equal(second, first[:, :, ::-1])
-    # Features that do not keep their crop cannot be mirrored.
+    # The mirrored features map photo pixels to the mirrored crop's pixels.
     aligner = Aligner(runner)
+    pf = aligner.photo_features(sided, Box(10, 5, 70, 80))
+    pfm = aligner.mirrored_features(pf)
+    for x, y in [(10.0, 5.0), (40.0, 42.5), (69.0, 79.0)]:
+        u, v = pf.matrix @ [x, y, 1.0]
+        assert pfm.matrix @ [x, y, 1.0] == pytest.approx([159.0 - u, v])
+    assert pfm.shape == pf.shape
+    # Features that do not keep their crop cannot be mirrored.
     pf = aligner.photo_features(sided)
     pf.crop = None
     with pytest.raises(ValueError, match="crop"):

@@ -122,8 +122,17 @@ def test_survey_circles_the_object_and_outvotes_a_flipped_frame() -> None:
             return Answer(relative_delta(est, ref, 1), est, ref)
         return oracle(frame, box, predicted)
 
-    ep = run_episode(cam, flipped_first, start, ref, tau=1.0, max_steps=3, survey=4)  # type: ignore[arg-type]
+    predictions: list[Viewpoint | None] = []
+
+    def remember(frame: np.ndarray, box: Box, predicted: Viewpoint | None) -> Answer:
+        predictions.append(predicted)
+        return flipped_first(frame, box, predicted)
+
+    ep = run_episode(cam, remember, start, ref, tau=1.0, max_steps=3, survey=4)  # type: ignore[arg-type]
     azimuths = [s.camera.azimuth for s in ep.steps[:4]]
+    assert [s.surveying for s in ep.steps] == [True, True, True, False, False]
+    # Survey frames are estimated from scratch; the first frame after it may warm-start.
+    assert predictions[:4] == [None] * 4 and predictions[4] is not None
     assert azimuths == pytest.approx([100.0, -170.0, -80.0, 10.0])
     assert all(s.camera.elevation == 5.0 for s in ep.steps[:4])
     # Three of four survey frames agree on where the camera started: the flip is outvoted.
@@ -134,16 +143,19 @@ def test_survey_circles_the_object_and_outvotes_a_flipped_frame() -> None:
     assert ep.error_deg == pytest.approx(180.0, abs=1e-3)
     with pytest.raises(ValueError, match="survey"):
         run_episode(cam, oracle, start, ref, survey=1)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="max_steps"):
+        run_episode(cam, oracle, start, ref, survey=4, max_steps=0)  # type: ignore[arg-type]
 
 
 def test_category_seeds_and_strategy_labels() -> None:
     # A category's episodes are the same whether or not the others run beside it.
-    seeds = [category_seed(11, c) for c in CATEGORIES]
-    assert seeds == [1100, 1101, 1102, 1103] and category_seed(11, "bed") == seeds[3]
+    assert [category_seed(11, c) for c in CATEGORIES] == [1100, 1101, 1102, 1103]
     assert strategy_label("fused", 0) == "fused"
     assert strategy_label("gated", 12) == "gated/survey12"
     a = build_parser().parse_args(["localize", "--survey", "0", "--survey", "12"])
     assert a.survey == [0, 12] and a.mirror == "none" and a.threads is None
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["localize", "--survey", "1"])
 
 
 def test_move_camera_wraps_and_limits_elevation() -> None:
