@@ -63,7 +63,7 @@ class Probe:
     """Networks, templates and one template renderer per category."""
 
     def __init__(self, models: Path, templates: Path) -> None:
-        self.nets = NetworkSet(models, threads=1)  # as the server: deterministic
+        self.nets = NetworkSet(models, threads=1)  # as the server
         self.al = Aligner(self.nets, bins_from_manifest(self.nets.manifest.raw))
         self.registry = TemplateRegistry.load(templates)
         self.renderers: dict[str, TemplateRenderer] = {}

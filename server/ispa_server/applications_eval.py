@@ -99,8 +99,8 @@ def load_setup(a: argparse.Namespace) -> Setup:
     """Networks, templates, options and backgrounds from the command line."""
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
     settings = ServerSettings(models_dir=a.models, templates_dir=a.templates, metrics_port=None)
-    # The server's threads unless told otherwise (one per network: also deterministic,
-    # where onnxruntime's default of one per core varies a few estimates from run to run).
+    # The server's threads unless told otherwise (one per network; onnxruntime's default
+    # of one per core also made more estimates vary from run to run).
     threads = a.threads if a.threads is not None else settings.inference_threads
     nets = NetworkSet(a.models, threads=threads or None)
     defaults = default_options(settings)
