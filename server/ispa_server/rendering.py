@@ -349,6 +349,7 @@ class TemplateRenderer:
         self._renderer = pyrender.OffscreenRenderer(self.size, self.size)
         self._patch_platform()
         self._set_multisample(self.multisample)
+        self._draw_in_order()
         self.set_light(light or LightConfig())
         self.set_object(obj)
         self.warmup_seconds = 0.0
@@ -379,6 +380,30 @@ class TemplateRenderer:
         platform.make_uncurrent = make_uncurrent
         platform.delete_context = delete_context
         make_uncurrent()
+
+    def _draw_in_order(self) -> None:
+        """Draw the object's meshes in the order they were added, whatever the process.
+
+        pyrender draws equally distant meshes (ours all sit at the origin) in the order of
+        a ``set`` of nodes, i.e. of their memory addresses, which differs from process to
+        process; where two meshes' faces are coplanar the first drawn wins the depth test,
+        so the same frame came out different in the odd pixel from run to run.  This
+        renderer's instance gets pyrender's ordering (solid before transparent, far to
+        near) with ties broken by the order of :meth:`set_object`.
+        """
+        inner = self._renderer._renderer
+
+        def sorted_mesh_nodes(scene: Any) -> list[Any]:
+            order = {n: i for i, n in enumerate(self._object.nodes)}
+            cam = scene.get_pose(scene.main_camera_node)[:3, 3]
+
+            def key(n: Any) -> tuple[bool, float, int]:
+                far = float(np.linalg.norm(scene.get_pose(n)[:3, 3] - cam))
+                return (bool(n.mesh.is_transparent), -far, order.get(n, len(order)))
+
+            return sorted(scene.mesh_nodes, key=key)
+
+        inner._sorted_mesh_nodes = sorted_mesh_nodes
 
     def _set_multisample(self, samples: int) -> None:
         """Make the framebuffer pyrender creates on the first frame ``samples``× multisampled.

@@ -359,3 +359,30 @@ def test_bench_viewpoints_are_deterministic_and_pascal_like() -> None:
     assert a == b
     assert len({vp.azimuth for vp in a}) == 50
     assert all(0.0 <= vp.elevation <= 40.0 and abs(vp.tilt) <= 10.0 for vp in a)
+
+
+def _coplanar_scene(colors: list[tuple[int, int, int]]) -> trimesh.Scene:
+    """Identical unit boxes, one per colour, added in that order (every face coplanar)."""
+    scene = trimesh.Scene()
+    for i, c in enumerate(colors):
+        box = trimesh.creation.box(extents=(0.5, 0.5, 0.5))
+        box.visual.face_colors = [*c, 255]
+        scene.add_geometry(box, geom_name=f"box{i:02d}")
+    return scene
+
+
+def test_meshes_are_drawn_in_the_order_they_were_added() -> None:
+    # pyrender orders equally distant meshes by a set of nodes (memory addresses, so
+    # different in every process); coplanar faces then came out differently between
+    # runs. The renderer draws them in insertion order: the first added wins every tie.
+    red, green = (255, 0, 0), (0, 255, 0)
+    for first, second in [(red, green), (green, red)]:
+        with TemplateRenderer(_coplanar_scene([first, second]), 64, warmup=False) as r:
+            centre = r.render(Viewpoint(20.0, 15.0, 0.0, 3.0)).rgb[28:36, 28:36]
+            lead = int(np.argmax(first))
+            assert (centre[..., lead] > centre[..., 1 - lead]).all()
+    # With many meshes, a set's order is almost surely not the insertion order.
+    colors = [(i * 8, 255 - i * 8, 0) for i in range(30)]
+    with TemplateRenderer(_coplanar_scene(colors), 32, warmup=False) as r:
+        inner = r._renderer._renderer
+        assert inner._sorted_mesh_nodes(r._scene) == r._object.nodes
