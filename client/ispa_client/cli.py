@@ -28,7 +28,7 @@ import enum
 import json
 import os
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -189,7 +189,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sim.add_argument(
         "--survey",
-        type=_survey,
+        type=survey_frames,
         default=12,
         metavar="N",
         help="first circle the object: N frames 360/N degrees apart, so that the camera "
@@ -573,24 +573,24 @@ def _floats(n: int) -> Any:
     return parse
 
 
-def _at_least_one(text: str) -> int:
-    try:
-        n = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError("expected a whole number") from None
-    if n < 1:
-        raise argparse.ArgumentTypeError("expected at least 1")
-    return n
+def _whole_number(ok: Callable[[int], bool], expected: str) -> Callable[[str], int]:
+    """An argparse type: a whole number for which ``ok`` holds."""
+
+    def parse(text: str) -> int:
+        try:
+            n = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError("expected a whole number") from None
+        if not ok(n):
+            raise argparse.ArgumentTypeError(f"expected {expected}")
+        return n
+
+    return parse
 
 
-def _survey(text: str) -> int:
-    try:
-        n = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError("expected a whole number of frames") from None
-    if n < 0 or n == 1:
-        raise argparse.ArgumentTypeError("expected 0 (no survey) or at least 2 frames")
-    return n
+_at_least_one = _whole_number(lambda n: n >= 1, "at least 1")
+survey_frames = _whole_number(lambda n: n == 0 or n >= 2, "0 (no survey) or at least 2 frames")
+"""``--survey``'s type (also ``ispa_server.applications_eval``'s): 0 or at least 2."""
 
 
 def _tau(text: str) -> tuple[float, ...]:

@@ -39,6 +39,7 @@ from typing import Any
 import numpy as np
 import trimesh
 
+from ispa_client.cli import survey_frames
 from ispa_server.aligner import Aligner, AlignOptions
 from ispa_server.app import bins_from_manifest, default_options
 from ispa_server.evaluate import PHOTO_DISTANCE, PHOTO_SIZE, randomize_untextured
@@ -177,17 +178,6 @@ def category_seed(seed: int, category: str) -> int:
     categories are measured in the same run (``--category``)."""
     order = list(CATEGORIES)
     return seed * 100 + (order.index(category) if category in order else len(order))
-
-
-def survey_size(text: str) -> int:
-    """``--survey``'s value: 0 or at least 2 frames."""
-    try:
-        n = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError("expected a whole number of frames") from None
-    if n < 0 or n == 1:
-        raise argparse.ArgumentTypeError("expected 0 (no survey) or at least 2 frames")
-    return n
 
 
 def strategy_label(controller: str, survey: int) -> str:
@@ -521,7 +511,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-steps", type=int, default=DEFAULT_STEPS)
     p.add_argument("--controller", action="append", choices=CONTROLLERS, help="default fused")
     p.add_argument(
-        "--survey", action="append", type=survey_size,
+        "--survey", action="append", type=survey_frames,
         help="frames taken around the object before heading for the reference "
         f"(repeatable, each run on the same episodes; default {DEFAULT_SURVEY}, 0 = none)",
     )  # fmt: skip
