@@ -24,7 +24,7 @@ import argparse
 import logging
 import os
 import zlib
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -39,7 +39,7 @@ from ispa_server.geometry import Viewpoint
 from ispa_server.meshes import to_scene
 from ispa_server.preprocess import normalize, prepare_render
 from ispa_server.rendering import PYRENDER_MULTISAMPLE, TEMPLATE_MULTISAMPLE, TemplateRenderer
-from ispa_server.synthesis import load_backgrounds, nocs_grid, synthesize
+from ispa_server.synthesis import Augment, load_backgrounds, nocs_grid, synthesize
 from ispa_server.templates import Template, TemplateRegistry
 
 log = logging.getLogger(__name__)
@@ -47,10 +47,15 @@ log = logging.getLogger(__name__)
 GRID_AZ_STEP = 2.5
 GRID_ELEVATIONS = tuple(float(e) for e in range(-10, 70, 5))  # 16 values
 PHOTO_RENDER_SIZE = 256
-PHOTO_DISTANCE = 3.0
 TEMPLATE_RENDER_SIZE = 192
-PHOTOS_PER_CATEGORY = {"chair": 6000, "sofa": 6000, "diningtable": 6000, "bed": 3000}
-"""Synthetic photos per category; beds have 10 training instances and the heaviest meshes."""
+PHOTO_DISTANCES = (2.4, 3.8)
+"""Training photos are taken from a random distance in this range (perspective variety)."""
+PHOTOS_PER_CATEGORY = {"chair": 8000, "sofa": 8000, "diningtable": 6000, "bed": 6000}
+"""Synthetic photos per category (tables: a 180°-symmetric template, fewer distinct views)."""
+SHAPE_VARIANTS = 4
+"""Photos of one instance are split over this many anisotropically scaled copies."""
+SHAPE_SCALE_SIGMA = 0.15
+"""Width, depth and height are scaled independently by exp(N(0, σ)), clipped to [0.7, 1.4]."""
 
 
 def default_backgrounds() -> list[Path]:
@@ -82,12 +87,31 @@ def grid_viewpoints() -> list[Viewpoint]:
 
 @dataclass
 class CacheConfig:
-    """What to cache for one category."""
+    """What to cache for one category.
+
+    ``backgrounds`` and ``textures`` add photo folders to the built-in training
+    backgrounds and enable texture painting (training only: see :class:`Augment`);
+    ``shape_variants`` scaled copies of every instance share its photos.
+    """
 
     category: str
     photos: int
     seed: int
     batch: int = 64
+    backgrounds: tuple[Path, ...] = ()
+    textures: tuple[Path, ...] = ()
+    shape_variants: int = SHAPE_VARIANTS
+
+
+def scaled_variant(scene: Any, rng: np.random.Generator) -> Any:
+    """Scale width (x), depth (y) and height (z) independently, then re-normalize."""
+    from ispa_server.meshes import normalize_scene
+
+    s = np.clip(np.exp(rng.normal(0.0, SHAPE_SCALE_SIGMA, 3)), 0.7, 1.4)
+    t = np.diag([*s, 1.0])
+    for g in scene.geometry.values():
+        g.apply_transform(t)
+    return normalize_scene(scene)
 
 
 class TrunkRunner:
@@ -158,27 +182,39 @@ def grid_multisample(cache: Mapping[str, Any]) -> int:
     return int(cache.get("grid_multisample", PYRENDER_MULTISAMPLE))
 
 
+def training_entries(index_paths: Sequence[Path], category: str) -> list[tuple[Path, Any]]:
+    """(mesh path, index entry) of every training instance of a category, over all indexes."""
+    out = []
+    for index_path in index_paths:
+        for e in read_index(index_path):
+            if e.category == category and e.split == "train":
+                out.append((index_path.parent / e.path, e))
+    return out
+
+
 def build_photos(
-    cfg: CacheConfig, index_path: Path, template: Template, trunk: TrunkRunner
+    cfg: CacheConfig, index_paths: Sequence[Path], template: Template, trunk: TrunkRunner
 ) -> dict[str, np.ndarray]:
     """Synthetic photos of the category's training instances, featurized."""
     import trimesh
 
     rng = np.random.default_rng(cfg.seed)
-    entries = [
-        e for e in read_index(index_path) if e.category == cfg.category and e.split == "train"
-    ]
+    entries = training_entries(index_paths, cfg.category)
     if not entries:
         raise RuntimeError(f"no training instances for {cfg.category}")
-    backgrounds = load_backgrounds(default_backgrounds())
+    backgrounds = load_backgrounds([*default_backgrounds(), *cfg.backgrounds])
+    augment = Augment(textures=load_backgrounds(cfg.textures) if cfg.textures else ())
     r = TemplateRenderer(template, PHOTO_RENDER_SIZE)
-    per = int(np.ceil(cfg.photos / len(entries)))
+    variants = max(1, cfg.shape_variants)
+    per = int(np.ceil(cfg.photos / len(entries) / variants)) * variants
     feats, vps, nocs, mask, inst, pending = [], [], [], [], [], []
     bar = tqdm(total=per * len(entries), desc=f"{cfg.category} photos", unit="img", mininterval=5)
-    for i, e in enumerate(entries):
-        r.set_object(to_scene(trimesh.load(str(index_path.parent / e.path), process=False)))
-        for _ in range(per):
-            ph = synthesize(rng, r, backgrounds, synthesize_vp(rng))
+    for i, (path, _e) in enumerate(entries):
+        for k in range(per):
+            if k % (per // variants) == 0:
+                scene = to_scene(trimesh.load(str(path), process=False))
+                r.set_object(scene if k == 0 else scaled_variant(scene, rng))
+            ph = synthesize(rng, r, backgrounds, synthesize_vp(rng), augment=augment)
             pending.append(normalize(ph.crop))
             vps.append(ph.viewpoint.angles().astype(np.float32))
             nocs.append(ph.nocs)
@@ -198,14 +234,14 @@ def build_photos(
         "photo_nocs": np.stack(nocs).astype(np.float16),
         "photo_mask": np.stack(mask).astype(np.float16),
         "photo_instance": np.asarray(inst),
-        "instances": np.asarray([e.id for e in entries]),
+        "instances": np.asarray([e.id for _, e in entries]),
         "seed": np.asarray(cfg.seed),
     }
 
 
 def build_category(
     cfg: CacheConfig,
-    index_path: Path,
+    index_path: Sequence[Path],
     templates: TemplateRegistry,
     out: Path,
     grid_only: bool = False,
@@ -232,11 +268,11 @@ def build_category(
 
 
 def synthesize_vp(rng: np.random.Generator) -> Viewpoint:
-    """A training-photo viewpoint at the photo distance."""
+    """A training-photo viewpoint at a random distance in :data:`PHOTO_DISTANCES`."""
     from ispa_server.synthesis import sample_viewpoint
 
     v = sample_viewpoint(rng)
-    return Viewpoint(v.azimuth, v.elevation, v.tilt, PHOTO_DISTANCE)
+    return Viewpoint(v.azimuth, v.elevation, v.tilt, float(rng.uniform(*PHOTO_DISTANCES)))
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -245,7 +281,19 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--category", action="append", required=True)
     ap.add_argument("--photos", type=int, default=None, help="default: PHOTOS_PER_CATEGORY")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--index", type=Path, default=Path("data/sweethome3d/index.json"))
+    ap.add_argument(
+        "--index", type=Path, action="append", default=None,
+        help="dataset index (repeatable; default: data/sweethome3d and, if present, data/generated)",
+    )  # fmt: skip
+    ap.add_argument(
+        "--backgrounds", type=Path, action="append", default=[],
+        help="extra background photo folder for training photos (repeatable)",
+    )  # fmt: skip
+    ap.add_argument(
+        "--textures", type=Path, action="append", default=[],
+        help="surface texture photo folder painted over objects (repeatable)",
+    )  # fmt: skip
+    ap.add_argument("--shape-variants", type=int, default=SHAPE_VARIANTS)
     ap.add_argument("--templates", type=Path, default=Path("templates"))
     ap.add_argument("--cache", type=Path, default=Path("data/cache/features"))
     ap.add_argument("--threads", type=int, default=1)
@@ -255,6 +303,10 @@ def main(argv: list[str] | None = None) -> None:
     torch.set_num_threads(args.threads)
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
     reg = TemplateRegistry.load(args.templates)
+    if args.index is None:
+        args.index = [Path("data/sweethome3d/index.json")]
+        if Path("data/generated/index.json").exists():
+            args.index.append(Path("data/generated/index.json"))
     for c in args.category:
         path = args.cache / f"{c}.npz"
         grid_only = args.grid_only
@@ -270,6 +322,9 @@ def main(argv: list[str] | None = None) -> None:
             category=c,
             photos=args.photos or PHOTOS_PER_CATEGORY.get(c, 6000),
             seed=args.seed * 1000 + zlib.crc32(c.encode()) % 1000,
+            backgrounds=tuple(args.backgrounds),
+            textures=tuple(args.textures),
+            shape_variants=args.shape_variants,
         )
         p = build_category(cfg, args.index, reg, args.cache, grid_only)
         log.info("wrote %s", p)

@@ -10,6 +10,9 @@ Two sources:
   ``sweethome3d_split.json`` so held-out instances never leak into training.
 * ``ispa-import folder DIR --category chair --up z --front=-y`` converts any folder of
   OBJ/PLY/GLB/OFF meshes (users' own CAD models) the same way.
+* ``ispa-import generated DIR`` imports procedurally generated training meshes laid out as
+  ``DIR/<category>/*.ply`` (what ``ispa_export.generate`` writes: +z up, front −y) as
+  *training* instances; they never enter the held-out split.
 """
 
 from __future__ import annotations
@@ -241,6 +244,37 @@ def import_folder(src: Path, out: Path, category: str, up: str, front: str) -> l
     return index
 
 
+GENERATED_LICENCE = "procedural output of Infinigen (BSD-3-Clause, Princeton University)"
+
+
+def import_generated(src: Path, out: Path) -> list[IndexEntry]:
+    """Convert ``src/<category>/*.{ply,obj,glb}`` (front −y, +z up) into training instances.
+
+    Skips meshes already converted, so re-running after more were generated only adds
+    the new ones.
+    """
+    exts = {".obj", ".ply", ".glb"}
+    (out / "meshes").mkdir(parents=True, exist_ok=True)
+    index = []
+    files = sorted(p for p in src.glob("*/*") if p.suffix.lower() in exts)
+    for p in tqdm(files, desc="import", unit="mesh"):
+        category = p.parent.name
+        mid = f"generated/{category}/{p.stem}"
+        rel = f"meshes/{category}__{p.stem}.glb"
+        if not (out / rel).exists():
+            try:
+                scene = load_canonical(p, up="z", front="-y")
+            except ValueError as exc:
+                log.warning("skipping %s: %s", p, exc)
+                continue
+            (out / rel).write_bytes(scene.export(file_type="glb"))
+        index.append(IndexEntry(mid, category, "train", rel, f"{p.parent.name}/{p.name}", GENERATED_LICENCE))
+    if not index:
+        raise FileNotFoundError(f"no meshes under {src}/<category>/")
+    write_index(out, index, {"source": str(src), "frame": "+z up, front -y, unit diagonal"})
+    return index
+
+
 def write_index(out: Path, entries: list[IndexEntry], meta: dict[str, str]) -> None:
     """Write ``index.json`` (entries plus metadata) under ``out``."""
     out.mkdir(parents=True, exist_ok=True)
@@ -267,10 +301,15 @@ def main(argv: list[str] | None = None) -> None:
     b.add_argument("--category", required=True)
     b.add_argument("--up", default="z")
     b.add_argument("--front", default="-y")
+    g = sub.add_parser("generated", help="import generated training meshes (DIR/<category>/*.ply)")
+    g.add_argument("src", type=Path)
+    g.add_argument("--out", type=Path, default=Path("data/generated"))
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     if args.cmd == "sweethome3d":
         idx = import_sweethome3d(args.out, args.cache)
+    elif args.cmd == "generated":
+        idx = import_generated(args.src, args.out)
     else:
         idx = import_folder(args.src, args.out, args.category, args.up, args.front)
     counts: dict[str, int] = {}

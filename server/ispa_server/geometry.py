@@ -6,8 +6,9 @@ Conventions (PASCAL3D+, see DESIGN.md):
 * A viewpoint is (azimuth θ, elevation φ, tilt ψ) in degrees plus a distance d.
   The camera centre is ``d·(cos φ sin θ, −cos φ cos θ, sin φ)``, looking at the
   origin; θ = 0, φ = 0 sees the front.  Tilt is the in-plane rotation.
-* The world-to-camera rotation is ``R = Rz(−ψ)·Rx(−(90°−φ))·Rz(−θ)``.  The camera
-  frame is OpenGL's: x right, y up, the camera looks down −z.
+* The world-to-camera rotation is ``R = Rz(ψ)·Rx(−(90°−φ))·Rz(−θ)``, PASCAL3D+'s
+  ``project_3d.m``: a positive tilt turns the object counter-clockwise on screen.
+  The camera frame is OpenGL's: x right, y up, the camera looks down −z.
 * Azimuth and tilt are wrapped to (−180, 180].
 """
 
@@ -112,10 +113,11 @@ def rotation_matrix(vp: Viewpoint) -> np.ndarray:
     Returns
     -------
     (3, 3) float64
-        ``R = Rz(−ψ)·Rx(−(90°−φ))·Rz(−θ)``.
+        ``R = Rz(ψ)·Rx(−(90°−φ))·Rz(−θ)``: PASCAL3D+'s convention, a positive tilt
+        turns the object counter-clockwise on screen.
     """
     th, ph, ps = np.deg2rad([vp.azimuth, vp.elevation, vp.tilt])
-    return _rz(-ps) @ _rx(-(np.pi / 2 - ph)) @ _rz(-th)
+    return _rz(ps) @ _rx(-(np.pi / 2 - ph)) @ _rz(-th)
 
 
 def viewpoint_from_rotation(rot: np.ndarray, distance: float = DEFAULT_DISTANCE) -> Viewpoint:
@@ -140,15 +142,15 @@ def viewpoint_from_rotation(rot: np.ndarray, distance: float = DEFAULT_DISTANCE)
     c = r[2]
     elevation = np.degrees(np.arcsin(np.clip(c[2], -1.0, 1.0)))
     if np.hypot(c[0], c[1]) < 1e-9:
-        # Gimbal lock: R = Rz(−ψ)·Rx(0 or π)·Rz(−θ) depends on θ ± ψ only.
+        # Gimbal lock: R = Rz(ψ)·Rx(0 or π)·Rz(−θ) depends on θ ± ψ only.
         tilt = 0.0
         azimuth = np.degrees(np.arctan2(r[0, 1], r[0, 0]))
     else:
         azimuth = np.degrees(np.arctan2(c[0], -c[1]))
-        # Row 3 of R fixes θ and φ; the first column of Rz(−ψ)ᵀ·R gives ψ.
+        # Row 3 of R fixes θ and φ; the first column of R·baseᵀ = Rz(ψ) gives ψ.
         base = _rx(-(np.pi / 2 - np.radians(elevation))) @ _rz(-np.radians(azimuth))
         rz = r @ base.T
-        tilt = np.degrees(np.arctan2(rz[0, 1], rz[0, 0]))
+        tilt = np.degrees(np.arctan2(rz[1, 0], rz[0, 0]))
     return Viewpoint(azimuth, elevation, tilt, distance).wrapped()
 
 

@@ -101,6 +101,75 @@ def jitter_box(rng: np.random.Generator, box: Box, amount: float = 0.07) -> Box:
     return Box(cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2)
 
 
+@dataclass(frozen=True)
+class Augment:
+    """Training-only appearance randomization on top of :func:`synthesize`'s defaults.
+
+    Evaluation never passes one, so the held-out protocol stays what it was.
+
+    Attributes
+    ----------
+    textures : list of (H, W, 3) uint8
+        Surface photos painted over the object (image space, modulated by its shading).
+    texture : float
+        Probability of painting a texture over the object.
+    jpeg : float
+        Probability of a JPEG round trip at quality 30–90.
+    truncation : float
+        Probability of cutting 10–30 % off one side of the crop box (the object runs out
+        of the crop, as in real photos).
+    """
+
+    textures: Sequence[np.ndarray] = ()
+    texture: float = 0.5
+    jpeg: float = 0.5
+    truncation: float = 0.15
+
+
+def texture_object(
+    rng: np.random.Generator, rgb: np.ndarray, alpha: np.ndarray, textures: Sequence[np.ndarray]
+) -> np.ndarray:
+    """Paint a random texture patch over the object, keeping the render's shading."""
+    size = rgb.shape[0]
+    obj = alpha > 0
+    if not obj.any() or not textures:
+        return rgb
+    tex = background_patch(rng, textures, size)
+    if rng.random() < 0.5:
+        # Rotate the pattern so grain is not always axis-aligned on screen.
+        m = cv2.getRotationMatrix2D((size / 2, size / 2), rng.uniform(0, 180), rng.uniform(1.0, 1.5))
+        tex = cv2.warpAffine(tex, m, (size, size), borderMode=cv2.BORDER_REFLECT)
+    shade = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY).astype(np.float32)
+    shade = shade / max(float(np.percentile(shade[obj], 90)), 1.0)
+    out = np.clip(tex.astype(np.float32) * shade[..., None] * rng.uniform(0.8, 1.2), 0, 255)
+    return np.where(obj[..., None], out.astype(np.uint8), rgb)
+
+
+def truncate_box(rng: np.random.Generator, box: Box) -> Box:
+    """Cut 10–30 % off one side of a box."""
+    f = rng.uniform(0.1, 0.3)
+    x0, y0, x1, y1 = box.x0, box.y0, box.x1, box.y1
+    side = int(rng.integers(4))
+    if side == 0:
+        x0 += f * box.width
+    elif side == 1:
+        x1 -= f * box.width
+    elif side == 2:
+        y0 += f * box.height
+    else:
+        y1 -= f * box.height
+    return Box(x0, y0, x1, y1)
+
+
+def jpeg_roundtrip(rng: np.random.Generator, img: np.ndarray) -> np.ndarray:
+    """Encode and decode as JPEG at a random quality (30–90)."""
+    q = int(rng.integers(30, 91))
+    ok, buf = cv2.imencode(".jpg", img[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, q])
+    if not ok:
+        return img
+    return cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1].copy()
+
+
 @dataclass
 class SyntheticPhoto:
     """A synthetic photo, already cropped to the network input.
@@ -153,6 +222,7 @@ def synthesize(
     *,
     occlusion: float = 0.25,
     randomize: bool = True,
+    augment: Augment | None = None,
 ) -> SyntheticPhoto:
     """Render the renderer's current object as a photo: lit, textured, composited, cropped.
 
@@ -170,11 +240,16 @@ def synthesize(
         Probability of pasting an occluding patch over part of the object.
     randomize : bool
         Randomize lighting and colours (False renders with the default light).
+    augment : Augment, optional
+        Training-only extras: textures, JPEG, truncated crops.
     """
     vp = vp or sample_viewpoint(rng)
     renderer.set_light(sample_light(rng) if randomize else LightConfig())
     r = renderer.render(vp)
-    rgb = jitter_colors(rng, r.rgb, r.alpha) if randomize else r.rgb
+    if augment is not None and augment.textures and rng.random() < augment.texture:
+        rgb = texture_object(rng, r.rgb, r.alpha, augment.textures)
+    else:
+        rgb = jitter_colors(rng, r.rgb, r.alpha) if randomize else r.rgb
     size = renderer.size
     bg = background_patch(rng, backgrounds, size)
     a = r.alpha[..., None]
@@ -192,7 +267,11 @@ def synthesize(
     if randomize:
         noise = rng.normal(0, rng.uniform(0, 6), photo.shape)
         photo = np.clip(photo + noise, 0, 255).astype(np.uint8)
+    if augment is not None and rng.random() < augment.jpeg:
+        photo = jpeg_roundtrip(rng, photo)
     box = jitter_box(rng, tight)
+    if augment is not None and rng.random() < augment.truncation:
+        box = truncate_box(rng, box)
     m = square_crop_matrix(box)
     crop = warp(photo, m)
     nocs, mask = nocs_grid(r.depth, vp, m)

@@ -380,9 +380,11 @@ def test_another_seed_gives_other_weights(
     assert any(not torch.equal(a[k], b[k]) for k in a)
 
 
-def test_synthesize_vp_is_at_the_photo_distance() -> None:
-    v = D.synthesize_vp(np.random.default_rng(0))
-    assert isinstance(v, Viewpoint) and v.distance == D.PHOTO_DISTANCE
+def test_synthesize_vp_spans_the_photo_distances() -> None:
+    rng = np.random.default_rng(0)
+    d = np.array([D.synthesize_vp(rng).distance for _ in range(200)])
+    lo, hi = D.PHOTO_DISTANCES
+    assert d.min() >= lo and d.max() <= hi and d.max() - d.min() > 0.8 * (hi - lo)
 
 
 def test_a_category_with_one_instance_can_be_validated(tmp_path: Path) -> None:
@@ -429,9 +431,9 @@ def test_build_photos_on_one_tiny_mesh(tmp_path: Path, monkeypatch: pytest.Monke
         return np.ones((len(x), 112, 10, 10), np.float16)
 
     registry = TemplateRegistry.load(Path(__file__).resolve().parents[2] / "templates")
-    cfg = D.CacheConfig(category="chair", photos=4, seed=3, batch=3)
+    cfg = D.CacheConfig(category="chair", photos=4, seed=3, batch=3, shape_variants=1)
     try:
-        out = D.build_photos(cfg, tmp_path / "index.json", registry.for_category("chair"), trunk)  # type: ignore[arg-type]
+        out = D.build_photos(cfg, [tmp_path / "index.json"], registry.for_category("chair"), trunk)  # type: ignore[arg-type]
     except RendererUnavailable as exc:
         pytest.skip(f"no offscreen OpenGL: {exc}")
     assert [len(b) for b in batches] == [3, 1]
@@ -453,7 +455,7 @@ def test_build_photos_on_one_tiny_mesh(tmp_path: Path, monkeypatch: pytest.Monke
     with pytest.raises(RuntimeError, match="no training instances"):
         D.build_photos(
             D.CacheConfig(category="bed", photos=4, seed=0),
-            tmp_path / "index.json",
+            [tmp_path / "index.json"],
             registry.for_category("bed"),
             trunk,  # type: ignore[arg-type]
         )
@@ -484,3 +486,37 @@ def test_coarse_labels_and_the_aligners_coarse_decoding_agree() -> None:
             (vp, p), *_ = aligner.coarse(pf, 1)  # type: ignore[arg-type]
             assert abs(float(wrap_angle(vp.azimuth - az))) <= 11.25 + 1e-6
             assert abs(vp.elevation - el) < 10.0
+
+
+def test_training_entries_span_every_index_and_only_the_training_split(tmp_path: Path) -> None:
+    for name, ids in (("a", ["x", "y"]), ("b", ["z"])):
+        (tmp_path / name).mkdir()
+        entries = [
+            {"id": i, "category": "chair", "split": "train", "path": f"meshes/{i}.glb",
+             "source": "s", "licence": "l"}
+            for i in ids
+        ] + [{"id": f"{name}-test", "category": "chair", "split": "test", "path": "t.glb",
+              "source": "s", "licence": "l"}]  # fmt: skip
+        (tmp_path / name / "index.json").write_text(json.dumps({"entries": entries}))
+    got = D.training_entries([tmp_path / "a" / "index.json", tmp_path / "b" / "index.json"], "chair")
+    assert [e.id for _, e in got] == ["x", "y", "z"]
+    assert got[2][0] == tmp_path / "b" / "meshes" / "z.glb"
+    assert D.training_entries([tmp_path / "a" / "index.json"], "sofa") == []
+
+
+def test_scaled_variant_changes_proportions_and_stays_unit_diagonal() -> None:
+    import trimesh
+
+    rng = np.random.default_rng(4)
+    ratios = []
+    for _ in range(20):
+        scene = trimesh.Scene(trimesh.creation.box(extents=(0.6, 0.5, 0.8)))
+        lo, hi = D.scaled_variant(scene, rng).bounds
+        ext = hi - lo
+        assert np.linalg.norm(ext) == pytest.approx(1.0)
+        assert np.allclose((lo + hi) / 2, 0.0, atol=1e-9)
+        ratios.append(ext / ext[2])
+    r = np.array(ratios)
+    base = np.array([0.6, 0.5, 0.8]) / 0.8
+    assert np.abs(r - base).max() > 0.05  # proportions do change
+    assert np.all(r[:, :2] / base[:2] >= 0.7 / 1.4 - 1e-9) and np.all(r[:, :2] / base[:2] <= 1.4 / 0.7 + 1e-9)
