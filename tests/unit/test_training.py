@@ -25,7 +25,6 @@ from ispa_server.geometry import (  # noqa: E402
     AZIMUTH_BINS,
     ELEVATION_BINS,
     TILT_BINS,
-    Viewpoint,
     wrap_angle,
 )
 
