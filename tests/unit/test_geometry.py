@@ -473,3 +473,52 @@ def test_coarse_bins_classes_and_centres_agree() -> None:
     assert el.tolist() == [0, 1, 5, 6]  # outside the edges: the first or last band
     centres = np.array([b.azimuth_center(i) for i in range(b.azimuth_bins)])
     assert b.classes(centres, np.zeros(b.azimuth_bins))[0].tolist() == list(range(b.azimuth_bins))
+
+
+def _pascal_project_3d(
+    x3d: np.ndarray, az: float, el: float, theta: float, d: float, f: float
+) -> np.ndarray:
+    """PASCAL3D+'s ``project_3d.m`` transcribed (viewport 1, principal point 0), image y down."""
+    a, e, th = np.radians([az, el, theta])
+    c = d * np.array([np.cos(e) * np.sin(a), -np.cos(e) * np.cos(a), np.sin(e)])
+    a, e = -a, -(np.pi / 2 - e)
+    rz = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    rx = np.array([[1, 0, 0], [0, np.cos(e), -np.sin(e)], [0, np.sin(e), np.cos(e)]])
+    r = rx @ rz
+    p = np.diag([f, f, -1.0]) @ np.hstack([r, -(r @ c)[:, None]])
+    x = p @ np.vstack([x3d.T, np.ones(len(x3d))])
+    x = x[:2] / x[2]
+    r2d = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
+    x = (r2d @ x).T
+    x[:, 1] *= -1
+    return x
+
+
+def _our_projection(x3d: np.ndarray, vp: Viewpoint, f: float) -> np.ndarray:
+    """Pinhole projection with our world-to-camera rotation (OpenGL camera), image y down."""
+    pose = camera_pose(vp)
+    cam = (x3d - pose[:3, 3]) @ pose[:3, :3]
+    z = -cam[:, 2]
+    return np.stack([f * cam[:, 0] / z, -f * cam[:, 1] / z], axis=1)
+
+
+@PROPERTY
+@given(
+    st.floats(-180, 180), st.floats(-30, 70), st.floats(-40, 40).filter(lambda t: abs(t) > 2),
+    st.floats(2.0, 6.0),
+)  # fmt: skip
+def test_tilt_has_pascal3ds_sign(az: float, el: float, tilt: float, d: float) -> None:
+    pts = np.random.default_rng(0).uniform(-0.5, 0.5, (20, 3))
+    ours = _our_projection(pts, Viewpoint(az, el, tilt, d), 100.0)
+    assert np.allclose(ours, _pascal_project_3d(pts, az, el, tilt, d, 100.0), atol=1e-6)
+    # The old convention, Rz(−ψ), is PASCAL3D+'s with the opposite tilt: not ours any more.
+    assert not np.allclose(ours, _pascal_project_3d(pts, az, el, -tilt, d, 100.0), atol=1e-3)
+
+
+def test_positive_tilt_turns_the_image_counter_clockwise() -> None:
+    # A point to the right of the centre moves up (image y decreases) under a positive tilt.
+    p = np.array([[0.3, 0.0, 0.0]])  # +x is to the right in the front view
+    u0 = _our_projection(p, Viewpoint(0.0, 0.0, 0.0, 3.0), 100.0)[0]
+    u1 = _our_projection(p, Viewpoint(0.0, 0.0, 20.0, 3.0), 100.0)[0]
+    assert u0[0] > 0 and abs(u0[1]) < 1e-9
+    assert u1[1] < -1.0  # up on screen
