@@ -6,7 +6,7 @@ export PYOPENGL_PLATFORM ?= egl
 APT_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6 libopengl0 libgl1 mate-backgrounds nginx
 PROTO := proto/ispa/pose/v1/pose.proto
 
-.PHONY: help setup apt venv serve test test-full grpcurl lint typecheck proto proto-check data templates \
+.PHONY: help setup apt venv serve test test-full grpcurl lint typecheck proto proto-check data sweethome3d generated templates \
         cache train export eval eval-apps bench bench-render test-container clean
 
 help: ## List the targets
@@ -53,15 +53,41 @@ test: setup proto-check lint typecheck grpcurl ## The test command: lint, types,
 test-full: setup ## Every test, including the long load/soak/fault runs
 	$(VENV)/bin/pytest -q
 
-data: venv ## Import Sweet Home 3D furniture into data/sweethome3d (canonical frame, fixed split)
+sweethome3d: data/sweethome3d/index.json ## Import Sweet Home 3D furniture into data/sweethome3d (templates + held-out split; ~1 min)
+
+data/sweethome3d/index.json: | venv
 	$(VENV)/bin/ispa-import sweethome3d --out data/sweethome3d --cache data/cache
 
-templates: data ## Rebuild the committed template store from the import
+INFINIGEN_VENV ?= .venv-infinigen
+# category:Factory:first-last seeds; two processes, split by category (see tools/infinigen/generate.py)
+GENERATED_A := chair:ChairFactory:0-59 chair:OfficeChairFactory:0-24 chair:BarChairFactory:0-24 \
+               diningtable:TableDiningFactory:0-119
+GENERATED_B := sofa:SofaFactory:0-89 sofa:ArmChairFactory:0-29 bed:BedFrameFactory:0-99 bed:BedFactory:0-19
+
+$(INFINIGEN_VENV)/.installed:
+	/usr/bin/python3.11 -m venv $(INFINIGEN_VENV)
+	$(INFINIGEN_VENV)/bin/pip install -q bpy==4.2.0
+	$(INFINIGEN_VENV)/bin/pip install -q infinigen==1.15.5
+	touch $@
+
+generated: venv $(INFINIGEN_VENV)/.installed ## Generate procedural training furniture with Infinigen (hours on 2 cores; resumable) into data/generated
+	$(INFINIGEN_VENV)/bin/python tools/infinigen/generate.py data/generated-raw $(GENERATED_A) > data/generated-a.log 2>&1 & \
+	$(INFINIGEN_VENV)/bin/python tools/infinigen/generate.py data/generated-raw $(GENERATED_B) > data/generated-b.log 2>&1 & wait
+	$(VENV)/bin/ispa-import generated data/generated-raw --out data/generated
+
+data: sweethome3d generated ## All training and evaluation meshes: Sweet Home 3D import + generated furniture
+
+templates: sweethome3d ## Rebuild the committed template store from the import
 	$(PY) -m ispa_export.make_templates --index data/sweethome3d/index.json --out templates
 
+# Training-only photo folders (backgrounds, surface textures), used when present; never shipped.
+TRAIN_BACKGROUNDS ?= $(wildcard ../shared/backgrounds-indoor)
+TRAIN_TEXTURES ?= $(wildcard ../shared/textures)
+CACHE_ARGS := $(addprefix --backgrounds ,$(TRAIN_BACKGROUNDS)) $(addprefix --textures ,$(TRAIN_TEXTURES))
+
 cache: data ## Render and featurize the training data (two processes, one per core)
-	$(PY) -m ispa_export.dataset --category chair --category bed & \
-	$(PY) -m ispa_export.dataset --category sofa --category diningtable & wait
+	$(PY) -m ispa_export.dataset --category chair --category bed $(CACHE_ARGS) & \
+	$(PY) -m ispa_export.dataset --category sofa --category diningtable $(CACHE_ARGS) & wait
 
 train: cache ## Train every network on the cache (resumes from runs/train/checkpoint.pt), then export
 	$(VENV)/bin/ispa-train
@@ -70,11 +96,11 @@ train: cache ## Train every network on the cache (resumes from runs/train/checkp
 export: venv ## Export the trained networks to models/ (ONNX + manifest, parity-checked)
 	$(VENV)/bin/ispa-export --checkpoint runs/train/checkpoint.pt --out models
 
-eval: data ## Evaluate the committed models on the held-out instances; writes models/evaluation.json and the model card table
+eval: sweethome3d ## Evaluate the committed models on the held-out instances; writes models/evaluation.json and the model card table
 	$(VENV)/bin/ispa-eval --index data/sweethome3d/index.json --split test --backgrounds /usr/share/backgrounds/mate/nature \
 	  --count 50 --seed 7 --json models/evaluation.json --plot docs/evaluation.png --model-card models/README.md
 
-eval-apps: data ## Measure the applications (localization, part transfer) on held-out meshes; writes build/localize.json, build/parts.json
+eval-apps: sweethome3d ## Measure the applications (localization, part transfer) on held-out meshes; writes build/localize.json, build/parts.json
 	$(PY) -m ispa_server.applications_eval localize --episodes 50 --survey 12 --survey 0 --strips build/strips --n-strips 1 --json build/localize.json & \
 	$(PY) -m ispa_server.applications_eval parts --images 50 --with-truth --json build/parts.json & wait
 

@@ -8,10 +8,17 @@ estimate (MedErr, Acc_π/6, Acc_π/8, Acc_π/12), mean iterations, the share of 
 errors (> 90°) with one and with k hypotheses, the symmetry-aware figures, and the
 direct-classification baseline on the same photos.
 
-Two sources of meshes::
+Two sources of meshes, and real photos::
 
     ispa-eval --index data/sweethome3d/index.json --split test ...
     ispa-eval --meshes DIR --category chair --up z --front=-y ...
+    ispa-eval --photos DIR          # DIR/labels.json: {file: {category, azimuth, ...}}
+
+With ``--photos`` the photos are the user's: ``labels.json`` maps a file name to
+``{"category", "azimuth", "elevation", "tilt", "box": [x0, y0, x1, y1]}`` (degrees in
+PASCAL3D+'s convention; ``tilt`` and ``box`` optional, no box = the whole photo; keys
+starting with ``_`` are ignored). The report and table are the synthetic evaluation's;
+``--misses DIR`` writes a picture of every photo whose final error exceeds 30°.
 """
 
 from __future__ import annotations
@@ -32,6 +39,7 @@ from ispa_server.aligner import Aligner, AlignOptions, softmax
 from ispa_server.geometry import Viewpoint, acc_at, geodesic_error_deg, med_err, symmetric_error_deg
 from ispa_server.meshes import load_canonical, to_scene
 from ispa_server.networks import NetworkSet
+from ispa_server.preprocess import Box
 from ispa_server.rendering import TemplateRenderer
 from ispa_server.synthesis import load_backgrounds, sample_viewpoint, synthesize
 from ispa_server.templates import TemplateRegistry
@@ -112,6 +120,96 @@ class DirectBaseline:
         ).wrapped()
 
 
+MISS_DEG = 30.0
+NOT_CATEGORIES = ("mean", "config", "pooled")
+"""Report keys that are not categories."""
+
+
+@dataclass(frozen=True)
+class LabelledPhoto:
+    """A real photo with its labelled viewpoint."""
+
+    name: str
+    category: str
+    image: np.ndarray  # (H, W, 3) uint8 RGB
+    truth: Viewpoint
+    box: Box | None
+
+
+def read_labelled_photos(folder: Path, categories: list[str] | None = None) -> list[LabelledPhoto]:
+    """Read ``folder/labels.json`` and its photos (see the module docstring for the format).
+
+    Raises
+    ------
+    ValueError
+        On a label without category/azimuth/elevation, a malformed box or a missing photo.
+    """
+    import cv2
+
+    labels = json.loads((folder / "labels.json").read_text())
+    out = []
+    for name, lab in sorted(labels.items()):
+        if name.startswith("_"):
+            continue
+        if not isinstance(lab, dict) or not {"category", "azimuth", "elevation"} <= set(lab):
+            raise ValueError(f"{name}: a label needs category, azimuth and elevation")
+        if categories and lab["category"] not in categories:
+            continue
+        img = cv2.imread(str(folder / name), cv2.IMREAD_COLOR)
+        if img is None:
+            raise ValueError(f"{name}: not found or not an image in {folder}")
+        box = None
+        if lab.get("box") is not None:
+            b = [float(x) for x in lab["box"]]
+            if len(b) != 4 or b[2] <= b[0] or b[3] <= b[1]:
+                raise ValueError(f"{name}: box must be [x0, y0, x1, y1] with x1 > x0, y1 > y0")
+            box = Box(*b)
+        truth = Viewpoint(
+            float(lab["azimuth"]), float(lab["elevation"]), float(lab.get("tilt", 0.0))
+        ).wrapped()
+        out.append(
+            LabelledPhoto(
+                name, str(lab["category"]), cv2.cvtColor(img, cv2.COLOR_BGR2RGB), truth, box
+            )
+        )
+    if not out:
+        raise ValueError(f"no labelled photos in {folder / 'labels.json'}")
+    return out
+
+
+def write_miss(path: Path, ph: LabelledPhoto, out: Outcome, tr: TemplateRenderer) -> None:
+    """The photo beside the template at the labelled and at the estimated viewpoint."""
+    import cv2
+
+    h = 240
+    img = ph.image
+    if ph.box is not None:
+        b = ph.box
+        img = img[max(int(b.y0), 0) : int(b.y1), max(int(b.x0), 0) : int(b.x1)]
+    img = cv2.resize(img, (max(1, round(img.shape[1] * h / img.shape[0])), h))
+    panels = [img]
+    for vp, label in ((out.truth, "label"), (out.final, "estimate")):
+        r = tr.render(vp)
+        panel = cv2.resize(r.rgb, (h, h))
+        text = f"{label} {vp.azimuth:.0f}/{vp.elevation:.0f}/{vp.tilt:.0f}"
+        cv2.putText(panel, text, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+        panels.append(panel)
+    err = geodesic_error_deg(out.final, out.truth)
+    strip = np.hstack(panels)
+    cv2.putText(
+        strip,
+        f"{ph.name}: {err:.0f} deg off",
+        (6, h - 8),
+        cv2.FONT_HERSHEY_SIMPLEX,
+        0.5,
+        (255, 255, 0),
+        1,
+        cv2.LINE_AA,
+    )
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(path), strip[..., ::-1])
+
+
 @dataclass
 class Evaluation:
     """Runs the protocol over a set of meshes per category."""
@@ -164,6 +262,41 @@ class Evaluation:
         finally:
             tr.close()
             pr.close()
+
+    def run_photos(self, photos: list[LabelledPhoto], misses: Path | None = None) -> None:
+        """Evaluate labelled real photos (one template renderer per category)."""
+        by_cat: dict[str, list[LabelledPhoto]] = {}
+        for ph in photos:
+            by_cat.setdefault(ph.category, []).append(ph)
+        for category, group in sorted(by_cat.items()):
+            template = self.templates.for_category(category)
+            tr = TemplateRenderer(template, TEMPLATE_SIZE, multisample=self.template_multisample)
+            try:
+                for ph in group:
+                    t0 = time.perf_counter()
+                    pf = self.aligner.photo_features(ph.image, ph.box)
+                    res = self.aligner.align_features(tr, pf, self.options)
+                    ms = (time.perf_counter() - t0) * 1000
+                    steps = res.trajectory
+                    out = Outcome(
+                        category=category,
+                        mesh=ph.name,
+                        truth=ph.truth,
+                        coarse=self.aligner.coarse(pf, 1)[0][0],
+                        first=steps[0].updated,
+                        final=res.viewpoint,
+                        final_k1=res.alternatives[0][0] if res.alternatives else res.viewpoint,
+                        per_iteration=[s.updated for s in steps],
+                        iterations=res.iterations,
+                        ms=ms,
+                    )
+                    if self.direct is not None:
+                        out.direct = self.direct.predict(pf.features)
+                    self.outcomes.append(out)
+                    if misses is not None and geodesic_error_deg(out.final, out.truth) > MISS_DEG:
+                        write_miss(misses / f"{Path(ph.name).stem}.png", ph, out, tr)
+            finally:
+                tr.close()
 
     def report(self, max_iterations: int) -> dict[str, Any]:
         """The JSON report: per category and averaged over categories."""
@@ -232,6 +365,16 @@ class Evaluation:
         rep["mean"] = mean
         return rep
 
+    def pooled(self) -> dict[str, Any]:
+        """Final (and direct) metrics over every photo, not averaged per category."""
+        final = [geodesic_error_deg(o.final, o.truth) for o in self.outcomes]
+        out: dict[str, Any] = {"count": len(final), "final": metrics(final)}
+        if self.outcomes and all(o.direct is not None for o in self.outcomes):
+            out["direct"] = metrics(
+                [geodesic_error_deg(o.direct, o.truth) for o in self.outcomes if o.direct]
+            )
+        return out
+
     def accuracy_curve(self, category: str) -> tuple[np.ndarray, np.ndarray]:
         """Acc_θ for θ in 0..90° of the final estimates of one category."""
         os_ = [o for o in self.outcomes if o.category == category]
@@ -247,7 +390,7 @@ def plot(ev: Evaluation, rep: dict[str, Any], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    cats = [c for c in rep if c not in ("mean", "config")]
+    cats = [c for c in rep if c not in NOT_CATEGORIES]
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 4))
     for c in cats:
         th, acc = ev.accuracy_curve(c)
@@ -267,7 +410,7 @@ def plot(ev: Evaluation, rep: dict[str, Any], path: Path) -> None:
 
 def model_card_table(rep: dict[str, Any]) -> str:
     """Markdown table of a report."""
-    cats = [c for c in rep if c not in ("mean", "config")]
+    cats = [c for c in rep if c not in NOT_CATEGORIES]
     rows = [
         "| category | n | coarse MedErr | iter-1 MedErr | final MedErr | final Acc π/6 | Acc π/8 | Acc π/12 | gross >90° (k=1 → k) | symmetric final MedErr | direct MedErr | direct Acc π/6 | mean iters |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
@@ -305,13 +448,17 @@ def main(argv: list[str] | None = None) -> None:
     src = ap.add_mutually_exclusive_group(required=True)
     src.add_argument("--index", type=Path, help="dataset index.json (uses --split)")
     src.add_argument("--meshes", type=Path, help="folder of OBJ/PLY/GLB/OFF meshes of one category")
+    src.add_argument("--photos", type=Path, help="folder of real photos with labels.json")
+    ap.add_argument(
+        "--misses", type=Path, help="with --photos: write a picture of every miss (> 30°) here"
+    )
     ap.add_argument("--split", default="test")
     ap.add_argument(
         "--category", action="append", help="category (repeatable; required with --meshes)"
     )
     ap.add_argument("--up", default="z")
     ap.add_argument("--front", default="-y")
-    ap.add_argument("--backgrounds", type=Path, action="append", required=True)
+    ap.add_argument("--backgrounds", type=Path, action="append", help="required unless --photos")
     ap.add_argument("--count", type=int, default=50, help="photos per category")
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--models", type=Path, default=Path("models"))
@@ -329,6 +476,13 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--plot", type=Path)
     ap.add_argument("--model-card", type=Path)
     a = ap.parse_args(argv)
+    if a.photos is None and not a.backgrounds:
+        ap.error("--backgrounds is required with --index or --meshes")
+    if a.photos is not None:
+        try:
+            photos = read_labelled_photos(a.photos, a.category)
+        except (OSError, ValueError) as exc:
+            ap.error(str(exc))
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
     nets = NetworkSet(a.models, threads=a.threads)
@@ -338,14 +492,16 @@ def main(argv: list[str] | None = None) -> None:
     ev = Evaluation(
         aligner=Aligner(nets),
         templates=TemplateRegistry.load(a.templates),
-        backgrounds=load_backgrounds(a.backgrounds),
+        backgrounds=load_backgrounds(a.backgrounds) if a.photos is None else [],
         options=opts,
         direct=DirectBaseline(a.models, a.threads) if a.method in ("direct", "both") else None,
         template_multisample=a.template_multisample,
     )
     rng = np.random.default_rng(a.seed)
     groups: dict[str, list[tuple[str, trimesh.Scene]]] = {}
-    if a.index is not None:
+    if a.photos is not None:
+        ev.run_photos(photos, a.misses)
+    elif a.index is not None:
         from ispa_export.importer import read_index  # light: json + dataclasses only
 
         for e in read_index(a.index):
@@ -359,13 +515,14 @@ def main(argv: list[str] | None = None) -> None:
         for p in sorted(x for x in a.meshes.rglob("*") if x.suffix.lower() in exts):
             scene = load_canonical(p, up=a.up, front=a.front)
             groups.setdefault(a.category[0], []).append((p.name, randomize_untextured(scene, rng)))
-    if not groups:
+    if not groups and a.photos is None:
         ap.error("no meshes found")
     for k, (cat, meshes) in enumerate(sorted(groups.items())):
         t0 = time.perf_counter()
         ev.run_category(cat, meshes, a.count, a.seed * 100 + k)
         log.info("%s: %d photos in %.0f s", cat, a.count, time.perf_counter() - t0)
     rep = ev.report(a.max_iterations)
+    rep["pooled"] = ev.pooled()
     if a.method == "direct":
         for r in rep.values():
             if "direct" in r:
@@ -376,8 +533,8 @@ def main(argv: list[str] | None = None) -> None:
         "max_iterations": a.max_iterations,
         "tau_deg": a.tau,
         "hypotheses": a.hypotheses,
-        "backgrounds": [str(b) for b in a.backgrounds],
-        "source": str(a.index or a.meshes),
+        "backgrounds": [str(b) for b in a.backgrounds or []],
+        "source": str(a.index or a.meshes or a.photos),
         "split": a.split,
         "template_multisample": a.template_multisample,
     }
@@ -387,10 +544,16 @@ def main(argv: list[str] | None = None) -> None:
         a.json.write_text(text)
     if a.plot:
         plot(ev, rep, a.plot)
-    if a.model_card:
+    if a.model_card and a.photos is None:
         cmd = "make eval"
         write_model_card(a.model_card, rep, cmd)
-    log.info("\n%s", model_card_table(rep))
+    p = rep["pooled"]
+    log.info(
+        "\n%s\npooled over %d photos: final MedErr %.1f°, Acc π/6 %.2f%s",
+        model_card_table(rep), p["count"], p["final"]["med_err_deg"], p["final"]["acc_pi_6"],
+        f"; direct MedErr {p['direct']['med_err_deg']:.1f}°, Acc π/6 {p['direct']['acc_pi_6']:.2f}"
+        if "direct" in p else "",
+    )  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -1,0 +1,109 @@
+"""``ispa-eval --photos``: real-photo evaluation on photos the test makes.
+
+The photos are renders of the committed chair and sofa templates over a flat
+background (what the networks should find easily) with labels.json entries written by
+the test: the correct label, a label turned by 180° (must be a miss, with a picture),
+an explicit box, and ignored ``_`` keys.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from conftest import MODELS, TEMPLATES
+
+from ispa_server.evaluate import main, read_labelled_photos
+from ispa_server.geometry import Viewpoint
+from ispa_server.rendering import RendererUnavailable, TemplateRenderer
+from ispa_server.templates import TemplateRegistry
+
+
+def _render(category: str, vp: Viewpoint, size: int = 320) -> np.ndarray:
+    template = TemplateRegistry.load(TEMPLATES).for_category(category)
+    try:
+        r = TemplateRenderer(template, size)
+    except RendererUnavailable as exc:
+        pytest.skip(f"no offscreen OpenGL: {exc}")
+    try:
+        res = r.render(Viewpoint(vp.azimuth, vp.elevation, vp.tilt, 2.6))
+    finally:
+        r.close()
+    a = res.alpha[..., None]
+    return (res.rgb * a + np.array([200, 190, 170]) * (1 - a)).astype(np.uint8)
+
+
+@pytest.fixture(scope="module")
+def photo_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    d = tmp_path_factory.mktemp("photos")
+    chair = _render("chair", Viewpoint(35.0, 15.0, 0.0))
+    sofa = _render("sofa", Viewpoint(-40.0, 20.0, 0.0))
+    wide = np.full((320, 480, 3), (200, 190, 170), np.uint8)
+    wide[:, 100:420] = chair
+    for name, img in (("chair.png", chair), ("sofa.jpg", sofa), ("wide.png", wide)):
+        cv2.imwrite(str(d / name), img[..., ::-1])
+    labels = {
+        "_note": "ignored",
+        "chair.png": {"category": "chair", "azimuth": 35, "elevation": 15, "tilt": 0},
+        "sofa.jpg": {"category": "sofa", "azimuth": 140, "elevation": 20},  # truth −40: a flip
+        "wide.png": {
+            "category": "chair",
+            "azimuth": 35,
+            "elevation": 15,
+            "box": [100, 0, 420, 320],
+        },
+    }
+    (d / "labels.json").write_text(json.dumps(labels))
+    return d
+
+
+def test_photos_report_counts_errors_and_pictures_the_misses(
+    photo_dir: Path, tmp_path: Path
+) -> None:
+    out = tmp_path / "real.json"
+    misses = tmp_path / "misses"
+    main(["--photos", str(photo_dir), "--models", str(MODELS), "--templates", str(TEMPLATES),
+          "--json", str(out), "--misses", str(misses), "--threads", "1"])  # fmt: skip
+    rep = json.loads(out.read_text())
+    assert rep["chair"]["count"] == 2 and rep["sofa"]["count"] == 1
+    assert rep["pooled"]["count"] == 3
+    assert rep["config"]["source"] == str(photo_dir)
+    # The correctly labelled renders are found; the flipped label is a miss.
+    assert rep["chair"]["final"]["acc_pi_6"] == 1.0
+    assert rep["sofa"]["final"]["med_err_deg"] > 90.0
+    assert sorted(p.name for p in misses.iterdir()) == ["sofa.png"]
+    strip = cv2.imread(str(misses / "sofa.png"))
+    assert strip is not None and strip.shape[1] > strip.shape[0]
+
+
+def test_labels_are_validated(tmp_path: Path) -> None:
+    cv2.imwrite(str(tmp_path / "a.png"), np.zeros((32, 32, 3), np.uint8))
+    (tmp_path / "labels.json").write_text(
+        json.dumps({"a.png": {"category": "chair", "azimuth": 3}})
+    )
+    with pytest.raises(ValueError, match="elevation"):
+        read_labelled_photos(tmp_path)
+    lab = {"a.png": {"category": "chair", "azimuth": 3, "elevation": 4, "box": [5, 5, 2, 9]}}
+    (tmp_path / "labels.json").write_text(json.dumps(lab))
+    with pytest.raises(ValueError, match="box"):
+        read_labelled_photos(tmp_path)
+    (tmp_path / "labels.json").write_text(
+        json.dumps({"b.png": {"category": "chair", "azimuth": 3, "elevation": 4}})
+    )
+    with pytest.raises(ValueError, match="b.png"):
+        read_labelled_photos(tmp_path)
+    with pytest.raises(SystemExit):  # the CLI turns a bad label into a usage error
+        main(["--photos", str(tmp_path)])
+    (tmp_path / "labels.json").write_text(json.dumps({"_only": "a note"}))
+    with pytest.raises(ValueError, match="no labelled photos"):
+        read_labelled_photos(tmp_path)
+
+
+def test_categories_filter_and_tilt_default(photo_dir: Path) -> None:
+    got = read_labelled_photos(photo_dir, ["sofa"])
+    assert [p.name for p in got] == ["sofa.jpg"]
+    assert got[0].truth == Viewpoint(140.0, 20.0, 0.0) and got[0].box is None
+    assert got[0].image.shape == (320, 320, 3)
