@@ -102,7 +102,9 @@ def main() -> None:
         for category, factory, seed, name in todo:
             t0 = time.time()
             try:
-                reason = gen.make(category, factory, seed, a.out / category / f"{name}.ply", a.max_faces)
+                reason = gen.make(
+                    category, factory, seed, a.out / category / f"{name}.ply", a.max_faces
+                )
             except Exception as exc:  # noqa: BLE001 - a broken seed must not stop the batch
                 traceback.print_exc()
                 reason = f"generation failed: {exc!r}"
@@ -133,7 +135,9 @@ class Generator:
         init.configure_blender()
         self.gin = gin
 
-    def make(self, category: str, factory: str, seed: int, path: Path, max_faces: int) -> str | None:
+    def make(
+        self, category: str, factory: str, seed: int, path: Path, max_faces: int
+    ) -> str | None:
         import bmesh
         import bpy
         import numpy as np
