@@ -137,7 +137,9 @@ def texture_object(
     tex = background_patch(rng, textures, size)
     if rng.random() < 0.5:
         # Rotate the pattern so grain is not always axis-aligned on screen.
-        m = cv2.getRotationMatrix2D((size / 2, size / 2), rng.uniform(0, 180), rng.uniform(1.0, 1.5))
+        m = cv2.getRotationMatrix2D(
+            (size / 2, size / 2), rng.uniform(0, 180), rng.uniform(1.0, 1.5)
+        )
         tex = cv2.warpAffine(tex, m, (size, size), borderMode=cv2.BORDER_REFLECT)
     shade = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY).astype(np.float32)
     shade = shade / max(float(np.percentile(shade[obj], 90)), 1.0)
