@@ -11,7 +11,9 @@
   stereo pair (I_b, I_b').
 * :class:`PoseEstimator` (CNN_R) — inception module on S, masked by the template's α,
   concatenated with processed F_a, F_b and CNN_D's output; μ-law classification heads
-  for Δθ, Δφ, Δψ plus the auxiliary absolute azimuth of I_a.
+  for Δθ, Δφ, Δψ plus the auxiliary absolute azimuth of I_a, and an *aligned* logit (is
+  the render within ~15° of the photo's viewpoint?) that scores competing hypotheses,
+  trained with hard negatives at 90° and 180° (MegaPose's coarse scorer in spirit).
 * :class:`CoarseClassifier` (CNN_G) — absolute azimuth (16 classes) and elevation from
   the trunk features of I_a: the starting point of the refinement.
 * :class:`DirectClassifier` — the RenderForCNN-style baseline: absolute azimuth,
@@ -161,6 +163,7 @@ class PoseEstimator(nn.Module):
         self.el = nn.Linear(512, el_bins)
         self.tilt = nn.Linear(512, tilt_bins)
         self.aux = nn.Linear(512, aux_bins)
+        self.aligned = nn.Linear(512, 1)
 
     def forward(
         self,
@@ -168,11 +171,12 @@ class PoseEstimator(nn.Module):
         desc_b: torch.Tensor,
         alpha_b: torch.Tensor,
         disp_feat: torch.Tensor,
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(Δazimuth, Δelevation, Δtilt, absolute azimuth) logits and the aligned logit (N, 1)."""
         s = self.inception(correlation(desc_a, desc_b)) * alpha_b
         x = torch.cat([s, self.proc_a(desc_a), self.proc_b(desc_b), disp_feat], dim=1)
         h = self.fc(self.body(x))
-        return self.az(h), self.el(h), self.tilt(h), self.aux(h)
+        return self.az(h), self.el(h), self.tilt(h), self.aux(h), self.aligned(h)
 
 
 class _GlobalClassifier(nn.Module):

@@ -76,7 +76,7 @@ def specs(heads: Heads) -> dict[str, tuple[nn.Module, dict[str, tuple[int, ...]]
                 "alpha_b": (1, g, g),
                 "disparity_features": (32, g, g),
             },
-            ["d_azimuth", "d_elevation", "d_tilt", "azimuth"],
+            ["d_azimuth", "d_elevation", "d_tilt", "azimuth", "aligned"],
         ),
         "direct": (
             _Direct(heads.direct),

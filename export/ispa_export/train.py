@@ -7,7 +7,10 @@ pairs drawn on the fly from the feature cache of :mod:`ispa_export.dataset`:
   with correspondences from canonical object coordinates, plus the pose loss through
   the correlation layer);
 * CNN_D and CNN_R (geometric-structure-aware soft-label cross-entropy on the μ-law
-  bins: L_az + 0.5·L_el + 0.5·L_tilt + 0.5·L_aux);
+  bins: L_az + 0.5·L_el + 0.5·L_tilt + 0.5·L_aux) and CNN_R's aligned/not-aligned
+  output (binary cross-entropy; aligned = geodesic distance between the two views below
+  ``aligned_deg``), with a share of hard-negative pairs whose I_b is turned 90° or 180°
+  from the photo;
 * CNN_G (16 azimuth + 7 elevation classes) and, as the baseline, the direct
   classifier (360/90/60 one-degree classes) on the same photo features.
 
@@ -45,6 +48,8 @@ from ispa_server.geometry import (
     COARSE_BINS,
     ELEVATION_BINS,
     TILT_BINS,
+    Viewpoint,
+    geodesic_error_deg,
     soft_class_labels,
     wrap_angle,
 )
@@ -78,6 +83,10 @@ class TrainConfig:
     seed: int = 0
     threads: int = 2
     sigma_delta: float = 3.0
+    hard_negatives: float = 0.2
+    """Share of pairs whose template view is turned ±90° or 180° (± 10°) from the photo."""
+    aligned_weight: float = 0.5
+    aligned_deg: float = 15.0
     history: list[dict[str, float]] = field(default_factory=list)
 
 
@@ -97,6 +106,7 @@ class PairSource:
     """In-memory feature cache and the pair sampler."""
 
     def __init__(self, cfg: TrainConfig) -> None:
+        self.hard_negatives = cfg.hard_negatives
         self.cats = []
         for c in cfg.categories:
             z = np.load(Path(cfg.cache) / f"{c}.npz")
@@ -133,9 +143,18 @@ class PairSource:
         """MSAA samples of the template renders trained on (recorded in the manifest)."""
 
     def sample(
-        self, rng: np.random.Generator, batch: int, split: str = "train"
+        self,
+        rng: np.random.Generator,
+        batch: int,
+        split: str = "train",
+        fixed_daz: float | None = None,
     ) -> dict[str, torch.Tensor]:
-        """A batch of pairs with all labels."""
+        """A batch of pairs with all labels.
+
+        With ``fixed_daz`` every template view is the grid view nearest to the photo's
+        viewpoint turned by that azimuth, at the photo's elevation (no hard negatives):
+        two calls with equally seeded generators pair the same photos.
+        """
         ci = rng.integers(len(self.cats), size=batch)
         parts: dict[str, list] = {}
         for c in np.unique(ci):
@@ -146,6 +165,13 @@ class PairSource:
             va = cat["photo_vp"][a]
             d_az = AZIMUTH_BINS.expand(rng.uniform(-1, 1, n))
             d_el = ELEVATION_BINS.expand(rng.uniform(-1, 1, n))
+            if fixed_daz is not None:
+                d_az, d_el = np.full(n, -fixed_daz), np.zeros(n)
+            elif self.hard_negatives > 0:
+                hard = rng.random(n) < self.hard_negatives
+                turn = rng.choice([180.0, 90.0, -90.0], size=n) + rng.uniform(-10, 10, n)
+                d_az = np.where(hard, wrap_angle(turn), d_az)
+                d_el = np.where(hard, rng.uniform(-5, 5, n), d_el)
             az_b = np.asarray(wrap_angle(va[:, 0] - d_az))
             el_b = np.clip(va[:, 1] - d_el, GRID_EL[0], GRID_EL[-1])
             ia = np.round((az_b - GRID_AZ[0]) / 2.5).astype(int) % len(GRID_AZ)
@@ -166,6 +192,7 @@ class PairSource:
                 "mask_b": cat["grid_mask"][g],
                 "delta": torch.from_numpy(delta),
                 "va": torch.from_numpy(va),
+                "vb": torch.from_numpy(vb),
             }
             for k, v in t.items():
                 parts.setdefault(k, []).append(v)
@@ -173,10 +200,17 @@ class PairSource:
         return out
 
 
-def labels(b: dict[str, torch.Tensor], sigma: float) -> dict[str, torch.Tensor]:
-    """Soft labels of every head for a batch."""
+def labels(
+    b: dict[str, torch.Tensor], sigma: float, aligned_deg: float = 15.0
+) -> dict[str, torch.Tensor]:
+    """Soft labels of every head for a batch (``aligned``: 1 where the views are close)."""
     d = b["delta"].numpy()
     va = b["va"].numpy()
+    vb = np.stack([va[:, 0] - d[:, 0], va[:, 1] - d[:, 1], np.zeros(len(d))], 1)  # untilted
+    close = [
+        geodesic_error_deg(Viewpoint(*x), Viewpoint(*y)) < aligned_deg
+        for x, y in zip(va, vb, strict=True)
+    ]
     az_a = np.asarray(wrap_angle(va[:, 0]))
     c_az, c_el = COARSE_BINS.classes(az_a, va[:, 1])
     lab = {
@@ -208,6 +242,7 @@ def labels(b: dict[str, torch.Tensor], sigma: float) -> dict[str, torch.Tensor]:
             3.0,
         ),
     }
+    lab["aligned"] = np.asarray(close, dtype=np.float32)[:, None]
     return {k: torch.from_numpy(v) for k, v in lab.items()}
 
 
@@ -221,10 +256,11 @@ def forward(
         fa, fb = drop(fa, cfg.feature_dropout), drop(fb, cfg.feature_dropout)
     da, db = heads.descriptor(fa), heads.descriptor(fb)
     dfeat = heads.disparity(b["disp_b"])
-    az, el, tilt, aux = heads.pose(da, db, b["alpha_b"], dfeat)
+    az, el, tilt, aux, aligned = heads.pose(da, db, b["alpha_b"], dfeat)
     ce = N.soft_cross_entropy
     pose = ce(az, lab["d_az"]) + 0.5 * ce(el, lab["d_el"]) + 0.5 * ce(tilt, lab["d_tilt"])
     pose = pose + 0.5 * ce(aux, lab["aux"])
+    scorer = nn.functional.binary_cross_entropy_with_logits(aligned, lab["aligned"].float())
     k = max(1, len(da) // 4)  # a quarter of the batch is plenty of location pairs
     con = N.contrastive_loss(
         da[:k], db[:k], b["nocs_a"][:k], b["nocs_b"][:k], b["mask_a"][:k], b["mask_b"][:k]
@@ -233,9 +269,12 @@ def forward(
     coarse = ce(c_az, lab["c_az"]) + 0.5 * ce(c_el, lab["c_el"])
     x_az, x_el, x_tilt = heads.direct(fa)
     direct = ce(x_az, lab["x_az"]) + 0.5 * ce(x_el, lab["x_el"]) + 0.5 * ce(x_tilt, lab["x_tilt"])
-    total = pose + cfg.contrastive_weight * con + coarse + direct
-    outs = {"az": az, "el": el, "tilt": tilt, "c_az": c_az, "x_az": x_az}
-    return total, {"pose": pose, "contrastive": con, "coarse": coarse, "direct": direct, **outs}
+    total = pose + cfg.contrastive_weight * con + coarse + direct + cfg.aligned_weight * scorer
+    outs = {"az": az, "el": el, "tilt": tilt, "c_az": c_az, "x_az": x_az, "aligned": aligned}
+    return total, {
+        "pose": pose, "contrastive": con, "coarse": coarse, "direct": direct, "scorer": scorer,
+        **outs,
+    }  # fmt: skip
 
 
 @torch.no_grad()
@@ -259,8 +298,25 @@ def validate(heads: Heads, src: PairSource, cfg: TrainConfig) -> dict[str, float
         coarse_ok.append(np.abs(np.asarray(wrap_angle(-180 + 22.5 * (c + 0.5) - az_a))) < 22.5)
         x = o["x_az"].argmax(1).numpy()
         direct_err.append(np.abs(np.asarray(wrap_angle(-180 + x + 0.5 - az_a))))
+    # Scorer: aligned/not-aligned accuracy, and how often the view at the photo's azimuth
+    # outscores the same photo's view turned by 180° (a front/back flip) and by 90°.
+    agree, flip_ok, quarter_ok = [], [], []
+    for i in range(4):
+        b = src.sample(np.random.default_rng(777 + i), 128, "val")
+        lab = labels(b, cfg.sigma_delta, cfg.aligned_deg)
+        _, o = forward(heads, b, lab, cfg)
+        agree.append(((o["aligned"] > 0).float() == lab["aligned"]).numpy().ravel())
+        s = {}
+        for d in (0.0, 180.0, 90.0):
+            bb = src.sample(np.random.default_rng(999 + i), 128, "val", fixed_daz=d)
+            s[d] = forward(heads, bb, labels(bb, cfg.sigma_delta), cfg)[1]["aligned"].numpy()
+        flip_ok.append((s[0.0] > s[180.0]).ravel())
+        quarter_ok.append((s[0.0] > s[90.0]).ravel())
     heads.train()
     return {
+        "val_scorer_acc": float(np.mean(np.concatenate(agree))),
+        "val_scorer_beats_flip": float(np.mean(np.concatenate(flip_ok))),
+        "val_scorer_beats_quarter": float(np.mean(np.concatenate(quarter_ok))),
         "val_daz_med": float(np.median(np.concatenate(errs))),
         "val_daz_med_small": float(np.median(np.concatenate(small))),
         "val_coarse_acc": float(np.mean(np.concatenate(coarse_ok))),
@@ -338,7 +394,7 @@ def train(cfg: TrainConfig) -> Path:
         for g in opt.param_groups:
             g["lr"] = lr_at(step, cfg)
         b = src.sample(rng, cfg.batch)
-        lab = labels(b, cfg.sigma_delta)
+        lab = labels(b, cfg.sigma_delta, cfg.aligned_deg)
         loss, parts = forward(heads, b, lab, cfg)
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -356,7 +412,10 @@ def train(cfg: TrainConfig) -> Path:
                 **v,
             }
             rec.update(
-                {k: float(parts[k].item()) for k in ("pose", "contrastive", "coarse", "direct")}
+                {
+                    k: float(parts[k].item())
+                    for k in ("pose", "contrastive", "coarse", "direct", "scorer")
+                }
             )
             cfg.history.append(rec)
             logf.write(json.dumps(rec) + "\n")

@@ -71,9 +71,10 @@ def test_disparity_net_shape() -> None:
 
 def test_pose_estimator_shapes() -> None:
     m = N.PoseEstimator(AZIMUTH_BINS.n, ELEVATION_BINS.n, TILT_BINS.n)
-    az, el, tilt, aux = m(
+    az, el, tilt, aux, aligned = m(
         unit_descriptors(0), unit_descriptors(1), torch.rand(B, 1, G, G), torch.rand(B, 32, G, G)
     )
+    assert aligned.shape == (B, 1)
     assert az.shape == (B, AZIMUTH_BINS.n)
     assert el.shape == (B, ELEVATION_BINS.n)
     assert tilt.shape == (B, TILT_BINS.n)
@@ -207,7 +208,7 @@ def _one_step(seed: int) -> tuple[float, float, list[torch.Tensor]]:
     t_el = torch.from_numpy(ELEVATION_BINS.soft_labels([-5.0, 0.0, 3.0, 10.0]))
 
     def loss() -> torch.Tensor:
-        az, el, _, _ = pose(head(fa), head(fb), alpha, disp(disparity))
+        az, el, _, _, _ = pose(head(fa), head(fb), alpha, disp(disparity))
         return N.soft_cross_entropy(az, t_az) + 0.5 * N.soft_cross_entropy(el, t_el)
 
     opt = torch.optim.SGD(mods.parameters(), lr=0.05)

@@ -25,6 +25,8 @@ from ispa_server.geometry import (  # noqa: E402
     AZIMUTH_BINS,
     ELEVATION_BINS,
     TILT_BINS,
+    Viewpoint,
+    geodesic_error_deg,
     wrap_angle,
 )
 
@@ -158,7 +160,7 @@ def test_pairs_carry_consistent_labels(source: T.PairSource) -> None:
 
 
 def test_the_grid_view_is_the_nearest_to_the_perturbed_viewpoint(cache: Path) -> None:
-    src = T.PairSource(T.TrainConfig(categories=("chair",), cache=str(cache)))
+    src = T.PairSource(T.TrainConfig(categories=("chair",), cache=str(cache), hard_negatives=0.0))
     cat = src.cats[0]
     b = src.sample(np.random.default_rng(7), 48)
     # Replay the draws of sample() to recover the perturbation Δ it used.
@@ -179,6 +181,28 @@ def test_the_grid_view_is_the_nearest_to_the_perturbed_viewpoint(cache: Path) ->
         nearest = int(np.argmin(gap_az + 1000 * gap_el))  # nearest elevation row first
         assert ie[k] * N_AZ + ia[k] == nearest
         assert gap_az[nearest] <= 1.25 + 1e-6 and gap_el[nearest] <= 2.5 + 1e-6
+
+
+def test_hard_negatives_turn_the_template_and_are_labelled_not_aligned(cache: Path) -> None:
+    src = T.PairSource(T.TrainConfig(categories=("chair",), cache=str(cache), hard_negatives=1.0))
+    b = src.sample(np.random.default_rng(3), 64)
+    d = b["delta"].numpy()
+    off = np.min([np.abs(np.asarray(wrap_angle(d[:, 0] - t))) for t in (180.0, 90.0, -90.0)], 0)
+    assert np.all(off <= 10.0 + 1.25 + 1e-4)
+    assert {int(round(x / 90.0)) % 4 for x in d[:, 0]} == {1, 2, 3}  # all three turns occur
+    lab = T.labels(b, 3.0, 15.0)
+    assert lab["aligned"].shape == (64, 1) and float(lab["aligned"].sum()) == 0.0
+    # The same photos at their own azimuth: aligned unless elevation/tilt say otherwise.
+    same = src.sample(np.random.default_rng(3), 64, fixed_daz=0.0)
+    near = T.labels(same, 3.0, 15.0)["aligned"].numpy().ravel()
+    gap = [
+        geodesic_error_deg(Viewpoint(*x), Viewpoint(*y))
+        for x, y in zip(same["va"].numpy(), same["vb"].numpy(), strict=True)
+    ]
+    assert np.array_equal(near, (np.array(gap) < 15.0).astype(np.float32))
+    assert near.mean() > 0.5
+    turned = src.sample(np.random.default_rng(3), 64, fixed_daz=180.0)
+    assert np.allclose(np.abs(turned["delta"][:, 0].numpy()), 180.0, atol=1.25 + 1e-4)
 
 
 def test_validation_split_holds_only_the_last_instances(source: T.PairSource) -> None:
@@ -233,6 +257,7 @@ def test_labels_are_distributions_peaking_at_the_true_class() -> None:
         "delta": torch.tensor(delta, dtype=torch.float32),
     }
     lab = T.labels(b, 3.0)
+    assert lab.pop("aligned").shape == (4, 1)
     sizes = {
         "d_az": AZIMUTH_BINS.n,
         "d_el": ELEVATION_BINS.n,
@@ -305,9 +330,15 @@ class SmallBatches:
         self.src = src
         self.splits: list[str] = []
 
-    def sample(self, rng: np.random.Generator, batch: int, split: str = "train") -> dict:
+    def sample(
+        self,
+        rng: np.random.Generator,
+        batch: int,
+        split: str = "train",
+        fixed_daz: float | None = None,
+    ) -> dict:
         self.splits.append(split)
-        return self.src.sample(rng, 8, split)
+        return self.src.sample(rng, 8, split, fixed_daz)
 
 
 def test_validate_reports_finite_pair_metrics(source: T.PairSource) -> None:
@@ -316,9 +347,13 @@ def test_validate_reports_finite_pair_metrics(source: T.PairSource) -> None:
     small = SmallBatches(source)
     v = T.validate(heads, small, T.TrainConfig())  # type: ignore[arg-type]
     assert small.splits and set(small.splits) == {"val"}
-    assert set(v) == {"val_daz_med", "val_daz_med_small", "val_coarse_acc", "val_direct_az_med"}
+    assert set(v) == {
+        "val_daz_med", "val_daz_med_small", "val_coarse_acc", "val_direct_az_med",
+        "val_scorer_acc", "val_scorer_beats_flip", "val_scorer_beats_quarter",
+    }  # fmt: skip
     assert 0 <= v["val_daz_med"] <= 180 and 0 <= v["val_direct_az_med"] <= 180
     assert 0 <= v["val_coarse_acc"] <= 1
+    assert all(0 <= v[k] <= 1 for k in v if k.startswith("val_scorer"))
     assert heads.training  # back in training mode
 
 
