@@ -23,19 +23,20 @@ $(VENV)/.installed: pyproject.toml
 	$(PY) -m pip install -q -e '.[dev]'
 	touch $@
 
-venv: $(VENV)/.installed ## Create the virtual environment with every extra (dev = server + train + tools)
+venv: $(VENV)/.installed ## Create the virtual environment with every extra (dev = server + train + lab + tools)
 
 setup: apt venv ## apt packages + virtual environment
 
 serve: setup ## Set up, then start the server on :50051 (metrics on :9464) with the shipped models and templates
 	$(VENV)/bin/ispa-server
 
-lint: venv ## ruff (lint + format check)
+lint: venv ## ruff (lint + format check) and the import contracts (pyproject.toml [tool.importlinter])
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
+	$(VENV)/bin/lint-imports
 
 typecheck: venv ## mypy on the packages
-	$(VENV)/bin/mypy client/ispa_client server/ispa_server export/ispa_export
+	$(VENV)/bin/mypy client/ispa_client server/ispa_server export/ispa_export lab/ispa_lab
 
 proto: venv ## Regenerate the gRPC stubs from proto/
 	$(PY) -m grpc_tools.protoc -Iproto --python_out=client --pyi_out=client --grpc_python_out=client $(PROTO)
@@ -75,8 +76,8 @@ eval: data ## Evaluate the committed models on the held-out instances; writes mo
 	  --count 50 --seed 7 --json models/evaluation.json --plot docs/evaluation.png --model-card models/README.md
 
 eval-apps: data ## Measure the applications (localization, part transfer) on held-out meshes; writes build/localize.json, build/parts.json
-	$(PY) -m ispa_server.applications_eval localize --episodes 50 --survey 12 --survey 0 --strips build/strips --n-strips 1 --json build/localize.json & \
-	$(PY) -m ispa_server.applications_eval parts --images 50 --with-truth --json build/parts.json & wait
+	$(PY) -m ispa_lab.applications_eval localize --episodes 50 --survey 12 --survey 0 --strips build/strips --n-strips 1 --json build/localize.json & \
+	$(PY) -m ispa_lab.applications_eval parts --images 50 --with-truth --json build/parts.json & wait
 
 bench-render: venv ## Render benchmark: per-frame time at 128² and 224², creation and warm-up
 	$(VENV)/bin/ispa-bench-render

@@ -55,8 +55,9 @@ LABEL org.opencontainers.image.title="ispa dependencies"
 
 # --- build: the ispa packages alone, in an otherwise empty venv at the same path ------
 # (so the console scripts' shebang is /opt/ispa/bin/python3); small, so a code change
-# rebuilds small layers. export/ (training, torch) is not in the build context: only
-# ispa_client and ispa_server are installed, without dependencies (deps has them).
+# rebuilds small layers. export/ (training, torch) and lab/ (evaluation, benchmarks,
+# matplotlib) are not in the build context: only ispa_client and ispa_server are
+# installed, without dependencies (deps has them; the server extra has no matplotlib).
 FROM venv AS build
 RUN --mount=type=cache,target=/root/.cache/pip \
     --mount=type=secret,id=ca \

@@ -3,7 +3,7 @@
 The localization bar (final error within 15° in 80 % of episodes) is bounded by how
 often a single image's estimate is within 15° (the reference image is estimated once).
 This script measures, on the held-out photos the bench uses
-(:func:`ispa_server.heldout.heldout_photos`: held-out meshes drawn as ``ispa-eval`` draws
+(:func:`ispa_lab.heldout.heldout_photos`: held-out meshes drawn as ``ispa-eval`` draws
 them, MATE nature backgrounds, seed 7), whether cheap test-time strategies raise that share:
 
 ``base``        the server's loop: CNN_G top-1 start, 5 iterations, τ 1°
@@ -32,10 +32,10 @@ from pathlib import Path
 
 import numpy as np
 
+from ispa_lab.evaluate import TEMPLATE_SIZE, DirectBaseline
+from ispa_lab.heldout import CATEGORIES, heldout_photos
 from ispa_server.aligner import Aligner, AlignOptions, AlignResult
-from ispa_server.evaluate import TEMPLATE_SIZE, DirectBaseline
 from ispa_server.geometry import Viewpoint, geodesic_error_deg, symmetric_error_deg, wrap_angle
-from ispa_server.heldout import CATEGORIES, heldout_photos
 from ispa_server.networks import NetworkSet
 from ispa_server.preprocess import Box
 from ispa_server.rendering import TemplateRenderer

@@ -37,25 +37,26 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
+from ispa_client.localization import fuse_estimates
+from ispa_export.synthesis import load_backgrounds, sample_viewpoint
+from ispa_lab.evaluate import TEMPLATE_SIZE, randomize_untextured
+from ispa_lab.heldout import CATEGORIES, heldout_photos, split_meshes
+from ispa_lab.localization import FRAME_SIZE, CameraSimulator
 from ispa_server.aligner import (
     Aligner,
     AlignOptions,
 )
 from ispa_server.app import bins_from_manifest
-from ispa_server.evaluate import TEMPLATE_SIZE, randomize_untextured
 from ispa_server.geometry import (
     Viewpoint,
     relative_delta,
     symmetric_error_deg,
     wrap_angle,
 )
-from ispa_server.heldout import CATEGORIES, heldout_photos, split_meshes
-from ispa_server.localization import FRAME_SIZE, CameraSimulator, fuse_estimates
 from ispa_server.meshes import to_scene
 from ispa_server.networks import NetworkSet
-from ispa_server.preprocess import prepare_render
+from ispa_server.preprocess import Box, prepare_render
 from ispa_server.rendering import TemplateRenderer
-from ispa_server.synthesis import load_backgrounds, sample_viewpoint
 from ispa_server.templates import Template, TemplateRegistry
 
 
@@ -156,7 +157,7 @@ def pairs(p: Probe, a: argparse.Namespace) -> None:
         def shoot(scene: trimesh.Scene, vp: Viewpoint, seed: int):  # type: ignore[no-untyped-def]
             photo_r.set_object(scene)
             rgb, box = CameraSimulator(photo_r, bgs, seed).frame(vp)
-            return p.al.photo_features(rgb, box)
+            return p.al.photo_features(rgb, Box(*box))
 
         for cat in CATEGORIES:
             t, tr = p.template(cat)

@@ -10,8 +10,9 @@
     ispa parts IMAGE --category chair --out labels.png [--overlay OUT.png] [--json]
 
 ``localize --simulate`` plays the camera itself: it renders MESH from the camera's
-viewpoint, asks the server how to move, moves, and repeats. It runs server-side code
-(rendering), so it needs the server extra installed next to the client.
+viewpoint, asks the server how to move, moves, and repeats. The simulated camera
+(rendering) is the lab's (``ispa_lab.localization``), found through the
+``ispa.simulators`` entry point, so it needs the lab extra installed next to the client.
 
 The server is ``--server`` or ``$ISPA_SERVER`` (default localhost:50051), the
 bearer token ``--token`` or ``$ISPA_TOKEN``. Human-readable output by default
@@ -326,9 +327,22 @@ def _localize(client: PoseClient, args: argparse.Namespace) -> int:
     return 0
 
 
-_SIMULATE_NEEDS = (
-    "--simulate runs the renderer: install the server extra (pip install 'ispa[server]')"
-)
+_SIMULATE_NEEDS = "--simulate runs the renderer: install the lab extra (pip install 'ispa[lab]')"
+SIMULATORS = "ispa.simulators"
+"""Entry-point group of the simulated camera (``localize``); the lab registers it, so the
+client never imports the lab (or the server) itself."""
+
+
+def _load_simulator() -> Callable[..., Any]:
+    """The ``localize`` simulator plugged in by the lab; ImportError when it is missing."""
+    from importlib.metadata import entry_points
+
+    found = list(entry_points(group=SIMULATORS, name="localize"))
+    if not found:
+        raise ImportError(f"no {SIMULATORS!r} entry point named 'localize'")
+    return found[0].load()  # type: ignore[no-any-return]
+
+
 _DEFAULT_BACKGROUNDS = "/usr/share/backgrounds/mate/nature"
 
 
@@ -337,9 +351,7 @@ def _simulate(client: PoseClient, args: argparse.Namespace) -> int:
         _err("ispa: error: localize --simulate needs --mesh MESH and --reference IMAGE only")
         return 2
     try:
-        # Server-side code, imported only here so that the client install stays light.
-        from ispa_server.geometry import Viewpoint as ServerViewpoint
-        from ispa_server.localization import simulate_with_service
+        simulate_with_service = _load_simulator()
     except ImportError as exc:
         _fail(f"{_SIMULATE_NEEDS} ({exc})")
         return 1
@@ -357,7 +369,7 @@ def _simulate(client: PoseClient, args: argparse.Namespace) -> int:
             args.mesh,
             reference,
             reference_box=args.reference_box,
-            start=ServerViewpoint(*args.start) if args.start else None,
+            start=Viewpoint(*args.start) if args.start else None,
             tau=args.tau or 5.0,
             max_steps=args.steps,
             controller=args.controller,
@@ -590,7 +602,7 @@ def _whole_number(ok: Callable[[int], bool], expected: str) -> Callable[[str], i
 
 _at_least_one = _whole_number(lambda n: n >= 1, "at least 1")
 survey_frames = _whole_number(lambda n: n == 0 or n >= 2, "0 (no survey) or at least 2 frames")
-"""``--survey``'s type (also ``ispa_server.applications_eval``'s): 0 or at least 2."""
+"""``--survey``'s type (also ``ispa_lab.applications_eval``'s): 0 or at least 2."""
 
 
 def _tau(text: str) -> tuple[float, ...]:

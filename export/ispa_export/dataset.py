@@ -35,11 +35,11 @@ from tqdm import tqdm
 
 from ispa_export.importer import read_index
 from ispa_export.networks import Trunk
+from ispa_export.synthesis import Augment, load_backgrounds, nocs_grid, synthesize
 from ispa_server.geometry import Viewpoint
 from ispa_server.meshes import to_scene
 from ispa_server.preprocess import normalize, prepare_render
 from ispa_server.rendering import PYRENDER_MULTISAMPLE, TEMPLATE_MULTISAMPLE, TemplateRenderer
-from ispa_server.synthesis import Augment, load_backgrounds, nocs_grid, synthesize
 from ispa_server.templates import Template, TemplateRegistry
 
 log = logging.getLogger(__name__)
@@ -269,7 +269,7 @@ def build_category(
 
 def synthesize_vp(rng: np.random.Generator) -> Viewpoint:
     """A training-photo viewpoint at a random distance in :data:`PHOTO_DISTANCES`."""
-    from ispa_server.synthesis import sample_viewpoint
+    from ispa_export.synthesis import sample_viewpoint
 
     v = sample_viewpoint(rng)
     return Viewpoint(v.azimuth, v.elevation, v.tilt, float(rng.uniform(*PHOTO_DISTANCES)))

@@ -268,7 +268,9 @@ def import_generated(src: Path, out: Path) -> list[IndexEntry]:
                 log.warning("skipping %s: %s", p, exc)
                 continue
             (out / rel).write_bytes(scene.export(file_type="glb"))
-        index.append(IndexEntry(mid, category, "train", rel, f"{p.parent.name}/{p.name}", GENERATED_LICENCE))
+        index.append(
+            IndexEntry(mid, category, "train", rel, f"{p.parent.name}/{p.name}", GENERATED_LICENCE)
+        )
     if not index:
         raise FileNotFoundError(f"no meshes under {src}/<category>/")
     write_index(out, index, {"source": str(src), "frame": "+z up, front -y, unit diagonal"})

@@ -181,10 +181,11 @@ def geodesic_error_deg(a: Viewpoint | np.ndarray, b: Viewpoint | np.ndarray) -> 
     Parameters
     ----------
     a, b : Viewpoint or (3, 3) float
-        Viewpoints or world-to-camera rotations.
+        Viewpoints (anything with azimuth, elevation and tilt, such as the client's
+        ``Viewpoint``) or world-to-camera rotations.
     """
-    ra = rotation_matrix(a) if isinstance(a, Viewpoint) else np.asarray(a, dtype=np.float64)
-    rb = rotation_matrix(b) if isinstance(b, Viewpoint) else np.asarray(b, dtype=np.float64)
+    ra = np.asarray(a, dtype=np.float64) if isinstance(a, np.ndarray) else rotation_matrix(a)
+    rb = np.asarray(b, dtype=np.float64) if isinstance(b, np.ndarray) else rotation_matrix(b)
     cos = (np.trace(ra.T @ rb) - 1.0) / 2.0
     return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
 

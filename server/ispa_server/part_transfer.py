@@ -15,7 +15,7 @@ the transfer can be measured.
 
 Everything happens in the 160² crop frame of the photo and is mapped back to the
 photo's pixels at the end.  ``TransferSettings`` holds the knobs; its defaults are the
-values chosen by measurement (``python -m ispa_server.applications_eval parts``).
+values chosen by measurement (``python -m ispa_lab.applications_eval parts``).
 """
 
 from __future__ import annotations

@@ -174,7 +174,7 @@ def _heldout_index() -> tuple[Path, list[dict[str, Any]]]:
 def _backgrounds() -> list[np.ndarray]:
     import skimage
 
-    from ispa_server.synthesis import load_backgrounds
+    from ispa_export.synthesis import load_backgrounds
 
     return load_backgrounds([Path(skimage.__file__).parent / "data"])
 
@@ -185,10 +185,10 @@ def render_heldout(
     """Render a test-split mesh of ``category`` at a viewpoint, composited over a photo."""
     import trimesh
 
+    from ispa_export.synthesis import synthesize
     from ispa_server.geometry import Viewpoint
     from ispa_server.meshes import to_scene
     from ispa_server.rendering import TemplateRenderer
-    from ispa_server.synthesis import synthesize
 
     root, entries = _heldout_index()
     entry = [e for e in entries if e["category"] == category][index]

@@ -3,7 +3,7 @@
 Small on purpose (one or two held-out images, one or two iterations per alignment):
 these pin the contracts — label maps in the image's pixel frame with the template's
 part names, the camera moving by exactly the service's answers, the CLI's pictures.
-Accuracy is measured by ``python -m ispa_server.applications_eval`` (docs/applications.md).
+Accuracy is measured by ``python -m ispa_lab.applications_eval`` (docs/applications.md).
 """
 
 from __future__ import annotations
@@ -23,20 +23,16 @@ from PIL import Image
 
 from ispa.pose.v1 import pose_pb2, pose_pb2_grpc
 from ispa_client import PoseClient, Viewpoint
+from ispa_client.angles import geodesic_error_deg, relative_delta
 from ispa_client.cli import main as cli_main
+from ispa_client.localization import ServiceLocalizer, move_camera, run_episode
+from ispa_export.synthesis import synthesize
+from ispa_lab.localization import CameraSimulator
 from ispa_server.geometry import Viewpoint as ServerViewpoint
-from ispa_server.geometry import geodesic_error_deg, relative_delta
-from ispa_server.localization import (
-    CameraSimulator,
-    ServiceLocalizer,
-    move_camera,
-    run_episode,
-)
 from ispa_server.meshes import merged_mesh, to_scene
 from ispa_server.parts import label_faces
 from ispa_server.preprocess import BOX_MARGIN
 from ispa_server.rendering import TemplateRenderer
-from ispa_server.synthesis import synthesize
 
 SKIMAGE_DATA = Path(skimage.__file__).parent / "data"
 """Background photos of the tests (the same as conftest's)."""
@@ -152,7 +148,7 @@ def test_simulated_camera_moves_by_the_service_answers(server: RunningServer) ->
     root, entries = _heldout_index()
     cam_entry = [e for e in entries if e["category"] == "chair"][0]
     scene = to_scene(trimesh.load(str(root / cam_entry["path"]), process=False))  # type: ignore[arg-type]
-    start = ServerViewpoint(60.0, 10.0, 0.0, 3.0)
+    start = Viewpoint(60.0, 10.0, 0.0, 3.0)
     with (
         PoseClient(server.target, timeout=60) as client,
         client.session("chair", max_iterations=2) as s,
@@ -168,7 +164,7 @@ def test_simulated_camera_moves_by_the_service_answers(server: RunningServer) ->
         # Step 0 went through EstimateRelativeViewpoint: the same request gives the same answer.
         frame0, box0 = camera.frame(start)
         rel = s.relative_viewpoint(
-            frame0, png(ref.rgb), frame_box=(box0.x0, box0.y0, box0.x1, box0.y1),
+            frame0, png(ref.rgb), frame_box=box0,
             reference_box=ref.box,
         )  # fmt: skip
     assert len(ep.steps) == 2 and not ep.converged and loc.calls == 2

@@ -13,11 +13,11 @@ import numpy as np
 import pytest
 from conftest import MODELS, TEMPLATES, HeldOutPhoto
 
+from ispa_lab.reference_loop import ReferenceLoop, flow_disparity
 from ispa_server.aligner import Aligner
 from ispa_server.geometry import Viewpoint
 from ispa_server.networks import NetworkSet
 from ispa_server.preprocess import DISPARITY_SHIFT, DISPARITY_SIZE, prepare_render
-from ispa_server.reference_loop import ReferenceLoop, flow_disparity
 from ispa_server.rendering import TemplateRenderer
 from ispa_server.templates import TemplateRegistry
 

@@ -10,7 +10,7 @@ loaded core's ``store`` is replaced by a :class:`SessionStore` whose factory wra
 each real renderer in a :class:`FaultyRenderer`, and ``core.aligner.runner`` (the
 batching layer) or the batcher's ``inner`` runner is wrapped by a runner that raises
 on demand. Process faults use ``ispa-server`` subprocesses
-(:class:`ispa_server.loadgen.ServerProcess`).
+(:class:`ispa_lab.loadgen.ServerProcess`).
 """
 
 from __future__ import annotations
@@ -35,8 +35,8 @@ from conftest import MODELS, TEMPLATES, HeldOutPhoto, RunningServer, running_ser
 from PIL import Image
 
 from ispa.pose.v1 import pose_pb2, pose_pb2_grpc
+from ispa_lab.loadgen import ServerProcess, free_port, open_channel
 from ispa_server.calls import request_id_var
-from ispa_server.loadgen import ServerProcess, free_port, open_channel
 from ispa_server.rendering import TemplateRenderer, WatchedRenderer
 from ispa_server.sessions import SessionSpec, SessionStore
 

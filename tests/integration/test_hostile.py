@@ -32,7 +32,7 @@ from hypothesis import strategies as st
 from PIL import Image
 
 from ispa.pose.v1 import pose_pb2, pose_pb2_grpc
-from ispa_server.loadgen import ServerProcess, open_channel
+from ispa_lab.loadgen import ServerProcess, open_channel
 from ispa_server.sessions import SessionOptions, SessionSpec, encode_session_id
 
 C: TypeAlias = grpc.StatusCode

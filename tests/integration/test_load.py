@@ -16,7 +16,7 @@ import pytest
 from conftest import MODELS, TEMPLATES, HeldOutPhoto
 from PIL import Image
 
-from ispa_server.loadgen import ServerProcess, align_request, soak
+from ispa_lab.loadgen import ServerProcess, align_request, soak
 
 CLIENTS = 16
 

@@ -37,7 +37,7 @@ from PIL import Image
 
 from ispa.pose.v1 import pose_pb2, pose_pb2_grpc
 from ispa_client import PoseClient, Unauthenticated
-from ispa_server.loadgen import open_channel, rss_mb
+from ispa_lab.loadgen import open_channel, rss_mb
 from ispa_server.sessions import SessionOptions, SessionSpec, encode_session_id
 from ispa_server.templates import TemplateRegistry
 

@@ -13,8 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ispa_server.aligner import AlignOptions
-from ispa_server.evaluate import (
+from ispa_lab.evaluate import (
     GROSS_DEG,
     Evaluation,
     Outcome,
@@ -22,6 +21,7 @@ from ispa_server.evaluate import (
     model_card_table,
     write_model_card,
 )
+from ispa_server.aligner import AlignOptions
 from ispa_server.geometry import Viewpoint
 
 

@@ -8,7 +8,18 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from ispa_server.applications_eval import (
+from ispa_client import Viewpoint
+from ispa_client.angles import geodesic_error_deg, relative_delta, wrap_angle
+from ispa_client.localization import (
+    Answer,
+    BoxTuple,
+    Controller,
+    ServiceLocalizer,
+    fuse_estimates,
+    move_camera,
+    run_episode,
+)
+from ispa_lab.applications_eval import (
     CATEGORIES,
     PartsScore,
     build_parser,
@@ -16,15 +27,6 @@ from ispa_server.applications_eval import (
     iou_counts,
     strategy_label,
     tuning_candidates,
-)
-from ispa_server.geometry import Viewpoint, geodesic_error_deg, relative_delta
-from ispa_server.localization import (
-    Answer,
-    Controller,
-    ServiceLocalizer,
-    fuse_estimates,
-    move_camera,
-    run_episode,
 )
 from ispa_server.part_transfer import (
     DEFAULT_SETTINGS,
@@ -34,7 +36,7 @@ from ispa_server.part_transfer import (
     region_median,
     region_vote,
 )
-from ispa_server.preprocess import INPUT_SIZE, Box
+from ispa_server.preprocess import INPUT_SIZE
 
 
 class FakeCamera:
@@ -43,9 +45,13 @@ class FakeCamera:
     def __init__(self) -> None:
         self.at: Viewpoint | None = None
 
-    def frame(self, camera: Viewpoint) -> tuple[np.ndarray, Box]:
+    def frame(self, camera: Viewpoint) -> tuple[np.ndarray, BoxTuple]:
         self.at = camera
-        return np.zeros((8, 8, 3), np.uint8), Box(0, 0, 8, 8)
+        return np.zeros((8, 8, 3), np.uint8), (0, 0, 8, 8)
+
+
+def moved(v: Viewpoint, d_azimuth: float) -> Viewpoint:
+    return Viewpoint(wrap_angle(v.azimuth + d_azimuth), v.elevation, v.tilt, v.distance)
 
 
 class OracleLocalizer:
@@ -54,9 +60,9 @@ class OracleLocalizer:
     def __init__(self, camera: FakeCamera, reference: Viewpoint, bias: float = 0.0) -> None:
         self.camera, self.reference, self.bias = camera, reference, bias
 
-    def __call__(self, frame: np.ndarray, box: Box, predicted: Viewpoint | None) -> Answer:
+    def __call__(self, frame: np.ndarray, box: BoxTuple, predicted: Viewpoint | None) -> Answer:
         assert self.camera.at is not None
-        est = self.camera.at.moved((self.bias, 0.0, 0.0))
+        est = moved(self.camera.at, self.bias)
         return Answer(relative_delta(est, self.reference, 1), est, self.reference)
 
 
@@ -75,7 +81,7 @@ def test_episode_stops_after_max_steps_and_reports_the_final_error() -> None:
     cam = FakeCamera()
     ref = Viewpoint(10.0, 20.0, 0.0, 3.0)
 
-    def stubborn(frame: np.ndarray, box: Box, predicted: Viewpoint | None) -> Answer:
+    def stubborn(frame: np.ndarray, box: BoxTuple, predicted: Viewpoint | None) -> Answer:
         return Answer((10.0, 0.0, 0.0), Viewpoint(0, 0, 0), ref)  # always "10° more"
 
     ep = run_episode(
@@ -114,17 +120,17 @@ def test_survey_circles_the_object_and_outvotes_a_flipped_frame() -> None:
     oracle = OracleLocalizer(cam, ref)
     calls = []
 
-    def flipped_first(frame: np.ndarray, box: Box, predicted: Viewpoint | None) -> Answer:
+    def flipped_first(frame: np.ndarray, box: BoxTuple, predicted: Viewpoint | None) -> Answer:
         calls.append(cam.at)
         if len(calls) == 1:  # a front/back confusion on the very first frame
             assert cam.at is not None
-            est = cam.at.moved((180.0, 0.0, 0.0))
+            est = moved(cam.at, 180.0)
             return Answer(relative_delta(est, ref, 1), est, ref)
         return oracle(frame, box, predicted)
 
     predictions: list[Viewpoint | None] = []
 
-    def remember(frame: np.ndarray, box: Box, predicted: Viewpoint | None) -> Answer:
+    def remember(frame: np.ndarray, box: BoxTuple, predicted: Viewpoint | None) -> Answer:
         predictions.append(predicted)
         return flipped_first(frame, box, predicted)
 
@@ -230,9 +236,9 @@ class FakeSession:
 def test_service_localizer_caches_the_reference_and_warm_starts() -> None:
     s = FakeSession()
     loc = ServiceLocalizer(s, b"png", (1, 2, 3, 4), symmetry=1, warm_start=True)  # type: ignore[arg-type]
-    a = loc(np.zeros((4, 4, 3), np.uint8), Box(0, 0, 4, 4), None)
+    a = loc(np.zeros((4, 4, 3), np.uint8), (0, 0, 4, 4), None)
     assert a.move == (-50.0, 5.0, 1.0) and a.reference == Viewpoint(10.0, 20.0, 0.0, 2.2)
-    b = loc(np.zeros((4, 4, 3), np.uint8), Box(0, 0, 4, 4), Viewpoint(10.0, 20.0, 0.0))
+    b = loc(np.zeros((4, 4, 3), np.uint8), (0, 0, 4, 4), Viewpoint(10.0, 20.0, 0.0))
     assert [c[0] for c in s.calls] == ["relative", "align"] and loc.calls == 2
     start = s.calls[1][1]
     assert (start.azimuth, start.elevation, start.tilt) == (10.0, 20.0, 0.0)  # type: ignore[attr-defined]
@@ -240,7 +246,7 @@ def test_service_localizer_caches_the_reference_and_warm_starts() -> None:
 
     stateless = ServiceLocalizer(FakeSession(), b"png", None, 1, cache_reference=False)  # type: ignore[arg-type]
     for _ in range(2):
-        stateless(np.zeros((4, 4, 3), np.uint8), Box(0, 0, 4, 4), Viewpoint(0, 0, 0))
+        stateless(np.zeros((4, 4, 3), np.uint8), (0, 0, 4, 4), Viewpoint(0, 0, 0))
     assert [c[0] for c in stateless.session.calls] == ["relative", "relative"]  # type: ignore[attr-defined]
 
 

@@ -13,6 +13,7 @@ import cv2
 import numpy as np
 import pytest
 
+from ispa_export.synthesis import jitter_box, nocs_grid, sample_viewpoint, synthesize
 from ispa_server.geometry import Viewpoint
 from ispa_server.preprocess import (
     BOX_MARGIN,
@@ -29,7 +30,6 @@ from ispa_server.preprocess import (
     warp,
 )
 from ispa_server.rendering import backproject, project
-from ispa_server.synthesis import jitter_box, nocs_grid, sample_viewpoint, synthesize
 
 REPO = Path(__file__).resolve().parents[2]
 SIZE = 96

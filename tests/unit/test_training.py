@@ -497,7 +497,9 @@ def test_training_entries_span_every_index_and_only_the_training_split(tmp_path:
         ] + [{"id": f"{name}-test", "category": "chair", "split": "test", "path": "t.glb",
               "source": "s", "licence": "l"}]  # fmt: skip
         (tmp_path / name / "index.json").write_text(json.dumps({"entries": entries}))
-    got = D.training_entries([tmp_path / "a" / "index.json", tmp_path / "b" / "index.json"], "chair")
+    got = D.training_entries(
+        [tmp_path / "a" / "index.json", tmp_path / "b" / "index.json"], "chair"
+    )
     assert [e.id for _, e in got] == ["x", "y", "z"]
     assert got[2][0] == tmp_path / "b" / "meshes" / "z.glb"
     assert D.training_entries([tmp_path / "a" / "index.json"], "sofa") == []
@@ -518,4 +520,6 @@ def test_scaled_variant_changes_proportions_and_stays_unit_diagonal() -> None:
     r = np.array(ratios)
     base = np.array([0.6, 0.5, 0.8]) / 0.8
     assert np.abs(r - base).max() > 0.05  # proportions do change
-    assert np.all(r[:, :2] / base[:2] >= 0.7 / 1.4 - 1e-9) and np.all(r[:, :2] / base[:2] <= 1.4 / 0.7 + 1e-9)
+    assert np.all(r[:, :2] / base[:2] >= 0.7 / 1.4 - 1e-9) and np.all(
+        r[:, :2] / base[:2] <= 1.4 / 0.7 + 1e-9
+    )

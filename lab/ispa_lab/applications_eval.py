@@ -5,10 +5,10 @@ default session options (the template rendered at the default ``image_size``) on
 held-out meshes (the dataset index's test split) over background photos not used in
 training; no gRPC is involved, so the figures are the service's without transport::
 
-    python -m ispa_server.applications_eval localize --episodes 50 --json build/localize.json
-    python -m ispa_server.applications_eval parts --images 50 --json build/parts.json
+    python -m ispa_lab.applications_eval localize --episodes 50 --json build/localize.json
+    python -m ispa_lab.applications_eval parts --images 50 --json build/parts.json
 
-``localize``: per category, ``--episodes`` episodes of :mod:`ispa_server.localization`.
+``localize``: per category, ``--episodes`` episodes of :mod:`ispa_client.localization` (simulated by :mod:`ispa_lab.localization`).
 Each pairs two *different* test instances: the reference image shows one of them at a
 PASCAL3D+-like viewpoint, the camera looks at the other and starts at an independent
 such viewpoint.  Reported: the median final error (geodesic, camera's final viewpoint
@@ -39,32 +39,37 @@ from typing import Any
 import numpy as np
 import trimesh
 
+from ispa_client import Viewpoint as ClientViewpoint
 from ispa_client.cli import survey_frames
-from ispa_server.aligner import Aligner, AlignOptions
-from ispa_server.app import bins_from_manifest, default_options
-from ispa_server.evaluate import PHOTO_DISTANCE, PHOTO_SIZE, randomize_untextured
-from ispa_server.geometry import Viewpoint, geodesic_error_deg
-from ispa_server.localization import (
+from ispa_client.localization import (
     CONTROLLERS,
     DEFAULT_STEPS,
     DEFAULT_SURVEY,
     DEFAULT_TAU,
+    run_episode,
+)
+from ispa_export.synthesis import load_backgrounds, sample_viewpoint, synthesize
+from ispa_lab.evaluate import PHOTO_DISTANCE, PHOTO_SIZE, randomize_untextured
+from ispa_lab.localization import (
     CameraSimulator,
     CoreLocalizer,
     clip_box,
-    run_episode,
     strip_image,
+    to_client,
+    to_server,
 )
+from ispa_server.aligner import Aligner, AlignOptions
+from ispa_server.app import bins_from_manifest, default_options
+from ispa_server.geometry import Viewpoint, geodesic_error_deg
 from ispa_server.meshes import merged_mesh, to_scene
 from ispa_server.networks import NetworkSet
 from ispa_server.part_transfer import DEFAULT_SETTINGS, TransferSettings, transfer_parts
 from ispa_server.parts import label_faces
 from ispa_server.rendering import TemplateRenderer
 from ispa_server.settings import ServerSettings
-from ispa_server.synthesis import load_backgrounds, sample_viewpoint, synthesize
 from ispa_server.templates import TemplateRegistry
 
-log = logging.getLogger("ispa_server.applications_eval")
+log = logging.getLogger("ispa_lab.applications_eval")
 
 CATEGORIES = ("chair", "sofa", "diningtable", "bed")
 SUCCESS_DEG = 15.0
@@ -161,7 +166,7 @@ def instance_error_deg(final: Viewpoint, reference: Viewpoint, orders: Sequence[
     return min(geodesic_error_deg(final.moved((d, 0.0, 0.0)), reference) for d in sorted(offsets))
 
 
-def _vp(v: Viewpoint) -> list[float]:
+def _vp(v: Viewpoint | ClientViewpoint) -> list[float]:
     return [round(float(x), 2) for x in (v.azimuth, v.elevation, v.tilt)]
 
 
@@ -240,7 +245,7 @@ def localize_category(
                 loc.alignments = 0
                 keep = strips is not None and e < n_strips
                 ep = run_episode(
-                    camera, loc, start, reference, tau=tau, max_steps=max_steps,
+                    camera, loc, to_client(start), to_client(reference), tau=tau, max_steps=max_steps,
                     symmetry=template.symmetry, controller=mode, survey=survey,
                     keep_frames=keep,
                 )  # fmt: skip
@@ -250,6 +255,7 @@ def localize_category(
                     strips.mkdir(parents=True, exist_ok=True)
                     name = f"{category}-{e:03d}-{label.replace('/', '-')}.png"
                     Image.fromarray(strip_image(ref_rgb, ep)).save(strips / name)
+                final = to_server(ep.final)
                 out.append(
                     {
                         "category": category,
@@ -260,14 +266,18 @@ def localize_category(
                         "reference": _vp(reference),
                         "reference_estimate": _vp(loc.reference),
                         "reference_estimate_error_deg": round(
-                            geodesic_error_deg(loc.reference, reference), 2
+                            geodesic_error_deg(to_server(loc.reference), reference), 2
                         ),
                         "start": _vp(start),
-                        "final": _vp(ep.final),
+                        "final": _vp(final),
                         "start_error_deg": round(geodesic_error_deg(start, reference), 2),
                         "error_by_step_deg": [round(s.error_deg, 2) for s in ep.steps],
                         "frame_estimate_error_deg": [
-                            round(geodesic_error_deg(s.answer.frame, s.camera), 2) for s in ep.steps
+                            round(
+                                geodesic_error_deg(to_server(s.answer.frame), to_server(s.camera)),
+                                2,
+                            )
+                            for s in ep.steps
                         ],
                         "overruled": [
                             s.move != s.answer.move and not s.surveying for s in ep.steps
@@ -276,7 +286,7 @@ def localize_category(
                         "symmetric_final_error_deg": round(ep.symmetric_error_deg, 2),
                         "instance_symmetry": [orders[i], orders[j]],
                         "instance_final_error_deg": round(
-                            instance_error_deg(ep.final, reference, (orders[i], orders[j])), 2
+                            instance_error_deg(final, reference, (orders[i], orders[j])), 2
                         ),
                         "steps": len(ep.steps),
                         "converged": ep.converged,
@@ -503,7 +513,7 @@ def build_parser() -> argparse.ArgumentParser:
     common.add_argument("--max-iterations", type=int, default=None, help="default: server's")
     common.add_argument("--hypotheses", type=int, default=None, help="default: server's")
     common.add_argument("--json", type=Path)
-    ap = argparse.ArgumentParser(prog="python -m ispa_server.applications_eval")
+    ap = argparse.ArgumentParser(prog="python -m ispa_lab.applications_eval")
     sub = ap.add_subparsers(dest="command", required=True)
     p = sub.add_parser("localize", parents=[common], help="active viewpoint localization")
     p.add_argument("--episodes", type=int, default=50, help="per category")

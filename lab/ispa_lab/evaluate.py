@@ -28,12 +28,12 @@ from typing import Any
 import numpy as np
 import trimesh
 
+from ispa_export.synthesis import load_backgrounds, sample_viewpoint, synthesize
 from ispa_server.aligner import Aligner, AlignOptions, softmax
 from ispa_server.geometry import Viewpoint, acc_at, geodesic_error_deg, med_err, symmetric_error_deg
 from ispa_server.meshes import load_canonical, to_scene
 from ispa_server.networks import NetworkSet
 from ispa_server.rendering import TemplateRenderer
-from ispa_server.synthesis import load_backgrounds, sample_viewpoint, synthesize
 from ispa_server.templates import TemplateRegistry
 
 log = logging.getLogger(__name__)

@@ -1,4 +1,4 @@
-"""Active viewpoint localization, simulated (section 5 of the paper).
+"""Active viewpoint localization, camera side (section 5 of the paper).
 
 A camera looks at an object; a reference image shows *another* instance of the same
 category from the viewpoint the camera should reach.  Every step the camera sends its
@@ -9,19 +9,15 @@ every component of the answer is below τ (the camera is where it should be) or 
 ``max_steps`` answers.  Optionally the camera first *surveys* the object, taking frames
 all around it before heading for the reference (``survey`` in :func:`run_episode`).
 
-:class:`CameraSimulator` plays the camera: it renders a mesh from the camera's current
-viewpoint as a synthetic photo (:func:`~ispa_server.synthesis.synthesize`, with one seed
-per episode, so the light, colours and background stay put while the camera moves, as
-they would in a room).  Who answers is a :class:`Localizer`:
-
-* :class:`CoreLocalizer` — the server's aligner in-process (what the measurement in
-  :mod:`ispa_server.applications_eval` uses: no transport, same numbers);
-* :class:`ServiceLocalizer` — a running server, through the client SDK (what
-  ``ispa localize --simulate`` uses).
+A :class:`Camera` takes the frames (a real one, or the lab's simulator,
+``ispa_lab.localization.CameraSimulator``, which renders a mesh as a synthetic photo).
+Who answers is a :class:`Localizer`: :class:`ServiceLocalizer` asks a running server
+through this SDK (what ``ispa localize`` uses); the lab's ``CoreLocalizer`` runs the
+server's aligner in-process (its measurements: no transport, same numbers).
 
 Both estimate the reference's viewpoint once per episode and cache it (the reference
 does not change), and compute the move exactly as ``EstimateRelativeViewpoint`` does
-(:func:`ispa_server.geometry.relative_delta`, azimuth modulo 360°/n for templates with
+(:func:`ispa_client.angles.relative_delta`, azimuth modulo 360°/n for templates with
 n-fold symmetry).  Every frame is aligned from scratch (coarse classifier first), like
 the reference, so that the two are estimated alike; ``warm_start=True`` starts a frame's
 alignment from where the camera should now be instead (not measured with the final
@@ -34,37 +30,31 @@ knows the camera's own motion and fuses the estimates of all frames so far.
 
 from __future__ import annotations
 
-import io
 from collections.abc import Sequence
-from dataclasses import dataclass, field, replace
-from pathlib import Path
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Protocol
 
-import cv2
 import numpy as np
 
-from ispa_server.aligner import Aligner, AlignOptions
-from ispa_server.geometry import (
-    Viewpoint,
+from ispa_client.angles import (
+    Move,
     geodesic_error_deg,
     relative_delta,
     symmetric_error_deg,
     wrap_angle,
+    wrap_period,
 )
-from ispa_server.preprocess import Box
-from ispa_server.rendering import TemplateRenderer
-from ispa_server.synthesis import synthesize
+from ispa_client.types import Viewpoint
 
 if TYPE_CHECKING:
-    from ispa_client import Session as ClientSession
+    from ispa_client.client import Session as ClientSession
 
-CAMERA_DISTANCE = 3.0
-"""Camera distance of the simulated frames, template diagonals (as ``ispa-eval``)."""
-FRAME_SIZE = 256
-"""Side of the simulated frames, pixels."""
+BoxTuple = tuple[float, float, float, float]
+"""An object box (x0, y0, x1, y1) in a frame's pixels."""
+
 ELEVATION_LIMITS = (-10.0, 65.0)
 """The simulated camera stays within these elevations, degrees: the templates are only
-rendered there (:data:`ispa_server.aligner.RENDER_ELEVATION_RANGE`), so the service
+rendered there (``ispa_server.aligner.RENDER_ELEVATION_RANGE``), so the service
 cannot tell elevations outside, and without a limit an underestimated high elevation
 sends the camera ever higher."""
 DEFAULT_TAU = 5.0
@@ -77,7 +67,17 @@ reference (:func:`run_episode`; chosen by measurement, docs/applications.md)."""
 INLIER_DEG = 25.0
 """Two azimuth estimates within this many degrees agree (:func:`fuse_estimates`)."""
 
-Move = tuple[float, float, float]
+
+class Camera(Protocol):
+    """Takes the frames of an episode (a real camera, or the lab's simulator)."""
+
+    def frame(self, camera: Viewpoint) -> tuple[np.ndarray, BoxTuple]:
+        """The frame taken from viewpoint ``camera`` and the object's box in it.
+
+        A real camera ignores ``camera`` (it is wherever it has moved to); a simulated
+        one renders from there.
+        """
+        ...
 
 
 @dataclass(frozen=True)
@@ -102,62 +102,9 @@ class Answer:
 class Localizer(Protocol):
     """Answers "how must the camera move?" for one frame of an episode."""
 
-    def __call__(self, frame: np.ndarray, box: Box, predicted: Viewpoint | None) -> Answer:
+    def __call__(self, frame: np.ndarray, box: BoxTuple, predicted: Viewpoint | None) -> Answer:
         """``predicted`` is where the camera should be after the last move (None at first)."""
         ...
-
-
-class CoreLocalizer:
-    """The server's aligner, in-process, against one template renderer.
-
-    Parameters
-    ----------
-    aligner : Aligner
-    renderer : TemplateRenderer
-        The category template's renderer (used by this thread only).
-    reference : (H, W, 3) uint8
-        The reference image.
-    reference_box : Box or None
-        Object box in ``reference``; None = the whole image.
-    options : AlignOptions
-        Alignment options of every image (the server's session defaults).
-    symmetry : int
-        The template's symmetry order (see :func:`relative_delta`).
-    warm_start : bool
-        Start the frame's alignment from the predicted viewpoint after the first move.
-    reference_options : AlignOptions, optional
-        Options of the reference's (single) alignment; ``options`` when None.
-    """
-
-    def __init__(
-        self,
-        aligner: Aligner,
-        renderer: TemplateRenderer,
-        reference: np.ndarray,
-        reference_box: Box | None,
-        options: AlignOptions,
-        symmetry: int,
-        *,
-        warm_start: bool = False,
-        reference_options: AlignOptions | None = None,
-    ) -> None:
-        self.aligner = aligner
-        self.renderer = renderer
-        self.options = options
-        self.symmetry = symmetry
-        self.warm_start = warm_start
-        ref_opts = reference_options or options
-        self.reference = aligner.align(renderer, reference, reference_box, ref_opts).viewpoint
-        self.alignments = 1
-
-    def __call__(self, frame: np.ndarray, box: Box, predicted: Viewpoint | None) -> Answer:
-        """Align the frame (from ``predicted`` when warm-starting) and compare."""
-        start = predicted if self.warm_start else None
-        est = self.aligner.align(
-            self.renderer, frame, box, replace(self.options, start=start)
-        ).viewpoint
-        self.alignments += 1
-        return Answer(relative_delta(est, self.reference, self.symmetry), est, self.reference)
 
 
 class ServiceLocalizer:
@@ -199,11 +146,9 @@ class ServiceLocalizer:
         self.reference: Viewpoint | None = None
         self.calls = 0
 
-    def __call__(self, frame: np.ndarray, box: Box, predicted: Viewpoint | None) -> Answer:
+    def __call__(self, frame: np.ndarray, box: BoxTuple, predicted: Viewpoint | None) -> Answer:
         """Ask the server about one frame."""
-        from ispa_client import Viewpoint as ClientViewpoint
-
-        fbox = (box.x0, box.y0, box.x1, box.y1)
+        fbox = (float(box[0]), float(box[1]), float(box[2]), float(box[3]))
         self.calls += 1
         if self.reference is None or not self.cache_reference:
             rel = self.session.relative_viewpoint(
@@ -214,13 +159,13 @@ class ServiceLocalizer:
             return Answer((d.azimuth, d.elevation, d.tilt), _from_client(rel.frame), self.reference)
         start = None
         if self.warm_start and predicted is not None:
-            start = ClientViewpoint(predicted.azimuth, predicted.elevation, predicted.tilt)
+            start = Viewpoint(predicted.azimuth, predicted.elevation, predicted.tilt)
         est = _from_client(self.session.align(frame, fbox, start=start).viewpoint)
         return Answer(relative_delta(est, self.reference, self.symmetry), est, self.reference)
 
 
-def _from_client(v: object) -> Viewpoint:
-    return Viewpoint(v.azimuth, v.elevation, v.tilt, v.distance)  # type: ignore[attr-defined]
+def _from_client(v: Viewpoint) -> Viewpoint:
+    return Viewpoint(v.azimuth, v.elevation, v.tilt, v.distance)
 
 
 def move_camera(camera: Viewpoint, move: Move) -> Viewpoint:
@@ -296,44 +241,6 @@ class Episode:
     frames: list[np.ndarray] = field(default_factory=list)
 
 
-@dataclass
-class CameraSimulator:
-    """Renders a mesh from wherever the simulated camera is.
-
-    Parameters
-    ----------
-    renderer : TemplateRenderer
-        A :data:`FRAME_SIZE`² renderer showing the camera's object (``set_object``).
-    backgrounds : list of (H, W, 3) uint8
-        Background photos.
-    seed : int
-        Light, colours, background and box jitter of every frame (fixed per episode).
-    """
-
-    renderer: TemplateRenderer
-    backgrounds: Sequence[np.ndarray]
-    seed: int
-
-    def frame(self, camera: Viewpoint) -> tuple[np.ndarray, Box]:
-        """The camera's frame at ``camera`` and the object's (detector-like) box in it."""
-        v = Viewpoint(camera.azimuth, camera.elevation, camera.tilt, CAMERA_DISTANCE)
-        photo = synthesize(
-            np.random.default_rng(self.seed), self.renderer, self.backgrounds, v, occlusion=0.0
-        )
-        return photo.full, clip_box(photo.box, photo.full.shape)
-
-
-def clip_box(b: Box, shape: tuple[int, ...]) -> Box:
-    """The box limited to the image (the server refuses boxes outside it)."""
-    h, w = shape[:2]
-    return Box(max(0.0, b.x0), max(0.0, b.y0), min(float(w), b.x1), min(float(h), b.y1))
-
-
-def _wrap_period(deg: np.ndarray | float, period: float) -> np.ndarray:
-    """Angles wrapped to [−period/2, period/2)."""
-    return (np.asarray(deg, dtype=np.float64) + period / 2) % period - period / 2
-
-
 def fuse_estimates(
     starts: Sequence[Move], period: float = 360.0, inlier_deg: float = INLIER_DEG
 ) -> tuple[Move, np.ndarray]:
@@ -356,7 +263,7 @@ def fuse_estimates(
     inliers : (n,) bool
     """
     a = np.asarray(starts, dtype=np.float64).reshape(-1, 3)
-    d = _wrap_period(a[:, 0][None, :] - a[:, 0][:, None], period)  # d[i, j] = a_j − a_i
+    d = wrap_period(a[:, 0][None, :] - a[:, 0][:, None], period)  # d[i, j] = a_j − a_i
     support = (np.abs(d) < inlier_deg).sum(axis=1)
     best = int(len(a) - 1 - np.argmax(support[::-1]))  # most support, latest on ties
     inl = np.abs(d[best]) < inlier_deg
@@ -428,7 +335,7 @@ class Controller:
 
 
 def run_episode(
-    camera: CameraSimulator,
+    camera: Camera,
     localizer: Localizer,
     start: Viewpoint,
     reference: Viewpoint | None,
@@ -444,7 +351,7 @@ def run_episode(
 
     Parameters
     ----------
-    camera : CameraSimulator
+    camera : Camera
     localizer : Localizer
     start : Viewpoint
         The camera's true starting viewpoint.
@@ -532,118 +439,3 @@ def _displacement(a: Viewpoint, b: Viewpoint) -> Move:
         b.elevation - a.elevation,
         float(wrap_angle(b.tilt - a.tilt)),
     )
-
-
-def strip_image(
-    reference: np.ndarray, episode: Episode, tile: int = 160, captions: bool = True
-) -> np.ndarray:
-    """A strip picture: the reference, then the camera's view at every step.
-
-    Returns
-    -------
-    (tile + 20, (1 + n)·tile, 3) uint8, captions (viewpoint, move) under each tile.
-    """
-    tiles = [reference] + list(episode.frames)
-    labels = ["reference"]
-    for i, s in enumerate(episode.steps):
-        c, m = s.camera, s.move
-        text = f"{i}: {c.azimuth:.0f}/{c.elevation:.0f}/{c.tilt:.0f}"
-        if s.moved:
-            text += f" -> {m[0]:+.0f},{m[1]:+.0f},{m[2]:+.0f}"
-        labels.append(text)
-    if len(labels) < len(tiles):
-        f = episode.final
-        labels.append(f"end: {f.azimuth:.0f}/{f.elevation:.0f}/{f.tilt:.0f}")
-    pad = 20 if captions else 0
-    out = np.zeros((tile + pad, tile * len(tiles), 3), np.uint8)
-    for i, (img, text) in enumerate(zip(tiles, labels, strict=True)):
-        h, w = img.shape[:2]
-        s = tile / max(h, w)
-        small = cv2.resize(img, (max(1, round(w * s)), max(1, round(h * s))))
-        y, x = (tile - small.shape[0]) // 2, i * tile + (tile - small.shape[1]) // 2
-        out[y : y + small.shape[0], x : x + small.shape[1]] = small
-        if captions:
-            cv2.putText(
-                out, text, (i * tile + 3, tile + 14), cv2.FONT_HERSHEY_SIMPLEX, 0.33,
-                (255, 255, 255), 1, cv2.LINE_AA,
-            )  # fmt: skip
-    return out
-
-
-@dataclass
-class Simulation:
-    """A simulated episode against a running server (``ispa localize --simulate``).
-
-    Attributes
-    ----------
-    episode : Episode
-    reference : (H, W, 3) uint8
-        The reference image as decoded.
-    strip : (h, w, 3) uint8
-        Reference, then the camera's view at every step and at the end.
-    calls : int
-        RPCs sent (EstimateRelativeViewpoint once, then one Align per step).
-    """
-
-    episode: Episode
-    reference: np.ndarray
-    strip: np.ndarray
-    calls: int
-
-
-def simulate_with_service(
-    session: ClientSession,
-    symmetry: int,
-    mesh: str | Path,
-    reference: bytes,
-    *,
-    reference_box: tuple[float, float, float, float] | None = None,
-    start: Viewpoint | None = None,
-    tau: float | Move = DEFAULT_TAU,
-    max_steps: int = DEFAULT_STEPS,
-    controller: str = "fused",
-    survey: int = DEFAULT_SURVEY,
-    backgrounds: Sequence[str | Path] = (),
-    seed: int = 0,
-    up: str = "z",
-    front: str = "-y",
-) -> Simulation:
-    """Play the camera around ``mesh`` until the server says its view matches ``reference``.
-
-    Parameters
-    ----------
-    session : ispa_client.Session
-        Open session on the mesh's category template.
-    symmetry : int
-        That template's ``symmetry_order``.
-    mesh : path
-        The object the camera looks at (OBJ/PLY/GLB/...), ``up``/``front`` its frame.
-    reference : bytes
-        The reference image file (JPEG/PNG/WebP), sent as is.
-    start : Viewpoint, optional
-        The camera's starting viewpoint (drawn like PASCAL3D+ from ``seed`` when None).
-    controller, survey
-        How the camera moves (:func:`run_episode`); unlike there, a survey of
-        :data:`DEFAULT_SURVEY` frames is the default here, as in the CLI.
-    backgrounds : paths
-        Background photo files or folders (a plain gradient when empty).
-    """
-    from PIL import Image
-
-    from ispa_server.meshes import load_canonical
-    from ispa_server.synthesis import load_backgrounds, sample_viewpoint
-
-    rng = np.random.default_rng(seed)
-    start = start or sample_viewpoint(rng)
-    with Image.open(io.BytesIO(reference)) as im:
-        ref_rgb = np.asarray(im.convert("RGB"))
-    bgs = load_backgrounds(list(backgrounds)) if backgrounds else []
-    scene = load_canonical(mesh, up=up, front=front)
-    loc = ServiceLocalizer(session, reference, reference_box, symmetry)
-    with TemplateRenderer(scene, FRAME_SIZE) as r:
-        camera = CameraSimulator(r, bgs, int(rng.integers(0, 2**31)))
-        ep = run_episode(
-            camera, loc, start, None, tau=tau, max_steps=max_steps, symmetry=symmetry,
-            controller=controller, survey=survey, keep_frames=True,
-        )  # fmt: skip
-    return Simulation(ep, ref_rgb, strip_image(ref_rgb, ep), loc.calls)

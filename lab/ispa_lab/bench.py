@@ -21,7 +21,7 @@ of medians taken in the same run:
     estimate of :attr:`LoadResult.throughput`; the CPU seconds the server and the
     clients spend per alignment give ``concurrency_gain_bound``, what two cores allow.
 ``reference``
-    :class:`~ispa_server.reference_loop.ReferenceLoop` (the released pipeline's shape)
+    :class:`~ispa_lab.reference_loop.ReferenceLoop` (the released pipeline's shape)
     against ours with default settings on the same held-out photos:
     ``reference_speedup`` (median time per alignment, theirs ÷ ours) and both MedErr.
 ``memory``
@@ -31,7 +31,7 @@ of medians taken in the same run:
     16 clients for a bounded time; ``soak_rss_growth_ratio`` = server RSS at the end
     ÷ RSS after the warm-up, both under load.
 
-Held-out photos are :func:`~ispa_server.heldout.heldout_photos` of the test split
+Held-out photos are :func:`~ispa_lab.heldout.heldout_photos` of the test split
 over background photos never used in training.
 
 Example::
@@ -55,12 +55,8 @@ from typing import Any
 
 import numpy as np
 
-from ispa_server.aligner import Aligner, AlignOptions
-from ispa_server.app import bins_from_manifest
-from ispa_server.geometry import geodesic_error_deg, med_err
-from ispa_server.heldout import HeldOutPhoto, heldout_photos
-from ispa_server.images import decode_encoded
-from ispa_server.loadgen import (
+from ispa_lab.heldout import HeldOutPhoto, heldout_photos
+from ispa_lab.loadgen import (
     ServerProcess,
     align_request,
     cpu_seconds,
@@ -69,6 +65,11 @@ from ispa_server.loadgen import (
     soak,
     tree_cpu_seconds,
 )
+from ispa_lab.reference_loop import ReferenceLoop
+from ispa_server.aligner import Aligner, AlignOptions
+from ispa_server.app import bins_from_manifest
+from ispa_server.geometry import geodesic_error_deg, med_err
+from ispa_server.images import decode_encoded
 from ispa_server.networks import NetworkSet, Runner
 from ispa_server.preprocess import (
     Box,
@@ -79,12 +80,11 @@ from ispa_server.preprocess import (
     square_crop_matrix,
     warp,
 )
-from ispa_server.reference_loop import ReferenceLoop
 from ispa_server.rendering import TemplateRenderer
 from ispa_server.settings import ServerSettings
 from ispa_server.templates import TemplateRegistry
 
-log = logging.getLogger("ispa_server.bench")
+log = logging.getLogger("ispa_lab.bench")
 
 SECTIONS = ("latency", "throughput", "reference", "memory", "soak")
 ITERATION_COUNTS = (1, 3, 5, 10)
@@ -353,7 +353,7 @@ def _breakdown(runs: list[tuple[Any, float, list]], renderer: TemplateRenderer, 
 
 def _prep_split(renderer: TemplateRenderer, frames: int = 20) -> tuple[float, float]:
     """Median ms of (crop + normalize + α grid) and of the exact disparity map."""
-    from ispa_server.bench_render import bench_viewpoints
+    from ispa_lab.bench_render import bench_viewpoints
 
     crop, dmap = [], []
     for vp in bench_viewpoints(frames, seed=1):

@@ -1,6 +1,6 @@
 """Held-out test photos for benchmarks: synthetic renders of meshes never trained on.
 
-The photos are drawn exactly as ``ispa-eval`` draws them (:mod:`ispa_server.evaluate`):
+The photos are drawn exactly as ``ispa-eval`` draws them (:mod:`ispa_lab.evaluate`):
 a test-split mesh of the dataset index, a PASCAL3D+-like viewpoint, random light and
 colours, composited over a background photo, with a jittered object box. The box is
 clipped to the image so that the server accepts it.
@@ -24,12 +24,12 @@ import numpy as np
 import trimesh
 from PIL import Image
 
-from ispa_server.evaluate import PHOTO_DISTANCE, PHOTO_SIZE, randomize_untextured
+from ispa_export.synthesis import load_backgrounds, sample_viewpoint, synthesize
+from ispa_lab.evaluate import PHOTO_DISTANCE, PHOTO_SIZE, randomize_untextured
 from ispa_server.geometry import Viewpoint
 from ispa_server.meshes import to_scene
 from ispa_server.preprocess import Box
 from ispa_server.rendering import TemplateRenderer
-from ispa_server.synthesis import load_backgrounds, sample_viewpoint, synthesize
 
 CATEGORIES = ("chair", "sofa", "diningtable", "bed")
 

@@ -137,7 +137,9 @@ def texture_object(
     tex = background_patch(rng, textures, size)
     if rng.random() < 0.5:
         # Rotate the pattern so grain is not always axis-aligned on screen.
-        m = cv2.getRotationMatrix2D((size / 2, size / 2), rng.uniform(0, 180), rng.uniform(1.0, 1.5))
+        m = cv2.getRotationMatrix2D(
+            (size / 2, size / 2), rng.uniform(0, 180), rng.uniform(1.0, 1.5)
+        )
         tex = cv2.warpAffine(tex, m, (size, size), borderMode=cv2.BORDER_REFLECT)
     shade = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY).astype(np.float32)
     shade = shade / max(float(np.percentile(shade[obj], 90)), 1.0)
@@ -167,7 +169,8 @@ def jpeg_roundtrip(rng: np.random.Generator, img: np.ndarray) -> np.ndarray:
     ok, buf = cv2.imencode(".jpg", img[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, q])
     if not ok:
         return img
-    return cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1].copy()
+    out = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+    return img if out is None else out[..., ::-1].copy()
 
 
 @dataclass
