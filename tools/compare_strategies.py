@@ -36,7 +36,7 @@ from ispa_lab.evaluate import TEMPLATE_SIZE, DirectBaseline
 from ispa_lab.heldout import CATEGORIES, heldout_photos
 from ispa_server.aligner import Aligner, AlignOptions, AlignResult
 from ispa_server.geometry import Viewpoint, geodesic_error_deg, symmetric_error_deg, wrap_angle
-from ispa_server.networks import NetworkSet
+from ispa_server.model_set import ModelSet
 from ispa_server.preprocess import Box
 from ispa_server.rendering import TemplateRenderer
 from ispa_server.templates import TemplateRegistry
@@ -101,8 +101,8 @@ def main() -> None:
     ap.add_argument("--json", type=Path)
     a = ap.parse_args()
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
-    nets = NetworkSet(a.models)
-    al = Aligner(nets)
+    models = ModelSet.load(a.models)
+    al = models.aligner()
     direct = DirectBaseline(a.models, None)
     registry = TemplateRegistry.load(a.templates)
     t0 = time.perf_counter()
@@ -114,9 +114,7 @@ def main() -> None:
         for p in photos:
             template = registry.for_category(p.category)
             if p.category not in renderers:
-                renderers[p.category] = TemplateRenderer(
-                    template, TEMPLATE_SIZE, multisample=nets.manifest.template_multisample
-                )
+                renderers[p.category] = models.template_renderer(template, TEMPLATE_SIZE)
             tr = renderers[p.category]
             for name, est in strategies(al, direct, tr, p.rgb, p.box).items():
                 if template.symmetry > 1:

@@ -43,10 +43,8 @@ from ispa_lab.evaluate import TEMPLATE_SIZE, randomize_untextured
 from ispa_lab.heldout import CATEGORIES, heldout_photos, split_meshes
 from ispa_lab.localization import FRAME_SIZE, CameraSimulator
 from ispa_server.aligner import (
-    Aligner,
     AlignOptions,
 )
-from ispa_server.app import bins_from_manifest
 from ispa_server.geometry import (
     Viewpoint,
     relative_delta,
@@ -54,7 +52,7 @@ from ispa_server.geometry import (
     wrap_angle,
 )
 from ispa_server.meshes import to_scene
-from ispa_server.networks import NetworkSet
+from ispa_server.model_set import ModelSet
 from ispa_server.preprocess import Box, prepare_render
 from ispa_server.rendering import TemplateRenderer
 from ispa_server.templates import Template, TemplateRegistry
@@ -64,16 +62,15 @@ class Probe:
     """Networks, templates and one template renderer per category."""
 
     def __init__(self, models: Path, templates: Path) -> None:
-        self.nets = NetworkSet(models, threads=1)  # as the server
-        self.al = Aligner(self.nets, bins_from_manifest(self.nets.manifest.raw))
+        self.models = ModelSet.load(models, threads=1)  # as the server
+        self.al = self.models.aligner()
         self.registry = TemplateRegistry.load(templates)
         self.renderers: dict[str, TemplateRenderer] = {}
 
     def template(self, category: str) -> tuple[Template, TemplateRenderer]:
         t = self.registry.for_category(category)
         if category not in self.renderers:
-            ms = self.nets.manifest.template_multisample
-            self.renderers[category] = TemplateRenderer(t, TEMPLATE_SIZE, multisample=ms)
+            self.renderers[category] = self.models.template_renderer(t, TEMPLATE_SIZE)
         return t, self.renderers[category]
 
     def close(self) -> None:
@@ -88,7 +85,7 @@ class Probe:
         """α and CNN_D features of the template rendered at ``vp`` (the template's slot)."""
         at, r = self.al.render_template(renderer, vp)
         prep = prepare_render(r.rgb, r.alpha, r.depth, at)
-        d = self.nets.run("disparity", {"disparity": prep.disparity[None]})
+        d = self.models.networks.run("disparity", {"disparity": prep.disparity[None]})
         return prep.alpha[None], d["disparity_features"]
 
 

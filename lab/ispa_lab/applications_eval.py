@@ -59,13 +59,13 @@ from ispa_lab.localization import (
     to_server,
 )
 from ispa_server.aligner import Aligner, AlignOptions
-from ispa_server.app import bins_from_manifest, default_options
 from ispa_server.geometry import Viewpoint, geodesic_error_deg
 from ispa_server.meshes import merged_mesh, to_scene
-from ispa_server.networks import NetworkSet
+from ispa_server.model_set import ModelSet
 from ispa_server.part_transfer import DEFAULT_SETTINGS, TransferSettings, transfer_parts
 from ispa_server.parts import label_faces
 from ispa_server.rendering import TemplateRenderer
+from ispa_server.sessions import default_options
 from ispa_server.settings import ServerSettings
 from ispa_server.templates import TemplateRegistry
 
@@ -79,15 +79,16 @@ SUCCESS_DEG = 15.0
 class Setup:
     """What both measurements share."""
 
-    aligner: Aligner
+    models: ModelSet
     registry: TemplateRegistry
     options: AlignOptions
     image_size: int
     backgrounds: list[np.ndarray]
     index: Path
     trained: bool
-    template_multisample: int
-    """MSAA samples of template renders (the models' ``template_render.multisample``)."""
+
+    def __post_init__(self) -> None:
+        self.aligner: Aligner = self.models.aligner()
 
     def meshes(self, category: str, split: str, rng: np.random.Generator) -> list[Any]:
         """(id, scene) of one category's meshes of a split, untextured ones coloured."""
@@ -108,7 +109,7 @@ def load_setup(a: argparse.Namespace) -> Setup:
     # The server's threads unless told otherwise (one per network; onnxruntime's default
     # of one per core also made more estimates vary from run to run).
     threads = a.threads if a.threads is not None else settings.inference_threads
-    nets = NetworkSet(a.models, threads=threads or None)
+    models = ModelSet.load(a.models, threads=threads or None)
     defaults = default_options(settings)
     options = AlignOptions(
         tau=defaults.tau,
@@ -116,14 +117,13 @@ def load_setup(a: argparse.Namespace) -> Setup:
         hypotheses=a.hypotheses or defaults.coarse_hypotheses,
     )
     return Setup(
-        aligner=Aligner(nets, bins_from_manifest(nets.manifest.raw)),
+        models=models,
         registry=TemplateRegistry.load(a.templates),
         options=options,
         image_size=defaults.image_size,
         backgrounds=load_backgrounds(a.backgrounds),
         index=a.index,
-        trained=bool(nets.manifest.raw.get("training", {}).get("trained", False)),
-        template_multisample=nets.manifest.template_multisample,
+        trained=bool(models.manifest.raw.get("training", {}).get("trained", False)),
     )
 
 
@@ -218,7 +218,7 @@ def localize_category(
     orders = [rotational_symmetry(scene) for _, scene in meshes]
     out: list[dict[str, Any]] = []
     with (
-        TemplateRenderer(template, setup.image_size, multisample=setup.template_multisample) as tr,
+        setup.models.template_renderer(template, setup.image_size) as tr,
         TemplateRenderer(meshes[0][1], PHOTO_SIZE) as ref_r,
         TemplateRenderer(meshes[0][1], PHOTO_SIZE) as cam_r,
     ):
@@ -399,7 +399,7 @@ def parts_category(
     align_err: list[float] = []
     t0 = time.perf_counter()
     with (
-        TemplateRenderer(template, setup.image_size, multisample=setup.template_multisample) as tr,
+        setup.models.template_renderer(template, setup.image_size) as tr,
         TemplateRenderer(meshes[0][1], PHOTO_SIZE) as pr,
     ):
         for k in range(images):

@@ -66,11 +66,11 @@ from ispa_lab.loadgen import (
     tree_cpu_seconds,
 )
 from ispa_lab.reference_loop import ReferenceLoop
-from ispa_server.aligner import Aligner, AlignOptions
-from ispa_server.app import bins_from_manifest
+from ispa_server.aligner import AlignOptions
 from ispa_server.geometry import geodesic_error_deg, med_err
 from ispa_server.images import decode_encoded
-from ispa_server.networks import NetworkSet, Runner
+from ispa_server.model_set import ModelSet
+from ispa_server.networks import Runner
 from ispa_server.preprocess import (
     Box,
     cell_mask,
@@ -219,12 +219,10 @@ def bench_latency(cfg: BenchConfig, photos: list[HeldOutPhoto]) -> dict[str, Any
     trials = cfg.sizes.latency_trials
     registry = TemplateRegistry.load(cfg.templates)
     template = registry.for_category(cfg.category)
-    networks = NetworkSet(cfg.models, threads=SERVER_THREADS)
-    timed = TimedRunner(networks)
-    aligner = Aligner(timed, bins_from_manifest(networks.manifest.raw))
-    renderer = TemplateRenderer(
-        template, DEFAULT_SIZE, multisample=networks.manifest.template_multisample
-    )
+    models = ModelSet.load(cfg.models, threads=SERVER_THREADS)
+    timed = TimedRunner(models.networks)
+    aligner = models.aligner(timed)
+    renderer = models.template_renderer(template, DEFAULT_SIZE)
     chairs = [p for p in photos if p.category == cfg.category] or photos
 
     inproc_cpu: list[float] = []
@@ -431,8 +429,8 @@ def bench_throughput(cfg: BenchConfig, photos: list[HeldOutPhoto]) -> dict[str, 
 def bench_reference(cfg: BenchConfig, photos: list[HeldOutPhoto]) -> dict[str, Any]:
     """Time and MedErr of the reference loop and of ours on the same held-out photos."""
     registry = TemplateRegistry.load(cfg.templates)
-    nets = NetworkSet(cfg.models, threads=SERVER_THREADS)
-    aligner = Aligner(nets, bins_from_manifest(nets.manifest.raw))
+    models = ModelSet.load(cfg.models, threads=SERVER_THREADS)
+    aligner = models.aligner()
     reference = ReferenceLoop(aligner)
     rng = np.random.default_rng(cfg.seed)
     renderers: dict[str, TemplateRenderer] = {}
@@ -440,10 +438,8 @@ def bench_reference(cfg: BenchConfig, photos: list[HeldOutPhoto]) -> dict[str, A
     try:
         for i, p in enumerate(photos):
             if p.category not in renderers:
-                renderers[p.category] = TemplateRenderer(
-                    registry.for_category(p.category),
-                    DEFAULT_SIZE,
-                    multisample=nets.manifest.template_multisample,
+                renderers[p.category] = models.template_renderer(
+                    registry.for_category(p.category), DEFAULT_SIZE
                 )
             r = renderers[p.category]
             if i == 0:  # warm both paths once

@@ -17,6 +17,7 @@ Two sources of meshes::
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import logging
 import os
@@ -32,7 +33,7 @@ from ispa_export.synthesis import load_backgrounds, sample_viewpoint, synthesize
 from ispa_server.aligner import Aligner, AlignOptions, softmax
 from ispa_server.geometry import Viewpoint, acc_at, geodesic_error_deg, med_err, symmetric_error_deg
 from ispa_server.meshes import load_canonical, to_scene
-from ispa_server.networks import NetworkSet
+from ispa_server.model_set import ModelSet
 from ispa_server.rendering import TemplateRenderer
 from ispa_server.templates import TemplateRegistry
 
@@ -116,13 +117,19 @@ class DirectBaseline:
 class Evaluation:
     """Runs the protocol over a set of meshes per category."""
 
-    aligner: Aligner
+    models: ModelSet
     templates: TemplateRegistry
     backgrounds: list[np.ndarray]
     options: AlignOptions
     direct: DirectBaseline | None = None
     template_multisample: int | None = None
+    """Override of the manifest's template MSAA (``--template-multisample``); None = as trained."""
     outcomes: list[Outcome] = field(default_factory=list)
+
+    @functools.cached_property
+    def aligner(self) -> Aligner:
+        """The server's aligner with the models' bins."""
+        return self.models.aligner()
 
     def run_category(
         self, category: str, meshes: list[tuple[str, trimesh.Scene]], count: int, seed: int
@@ -130,7 +137,9 @@ class Evaluation:
         """Evaluate ``count`` photos of ``meshes`` (cycled) for one category."""
         rng = np.random.default_rng(seed)
         template = self.templates.for_category(category)
-        tr = TemplateRenderer(template, TEMPLATE_SIZE, multisample=self.template_multisample)
+        tr = self.models.template_renderer(
+            template, TEMPLATE_SIZE, multisample=self.template_multisample
+        )
         pr = TemplateRenderer(meshes[0][1], PHOTO_SIZE)
         try:
             for i in range(count):
@@ -331,12 +340,12 @@ def main(argv: list[str] | None = None) -> None:
     a = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
-    nets = NetworkSet(a.models, threads=a.threads)
+    models = ModelSet.load(a.models, threads=a.threads)
     if a.template_multisample is None:  # render templates as the networks saw them
-        a.template_multisample = nets.manifest.template_multisample
+        a.template_multisample = models.template_multisample
     opts = AlignOptions(tau=(a.tau,) * 3, max_iterations=a.max_iterations, hypotheses=a.hypotheses)
     ev = Evaluation(
-        aligner=Aligner(nets),
+        models=models,
         templates=TemplateRegistry.load(a.templates),
         backgrounds=load_backgrounds(a.backgrounds),
         options=opts,

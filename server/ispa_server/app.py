@@ -30,18 +30,23 @@ from grpc_reflection.v1alpha import reflection
 from prometheus_client import CollectorRegistry, start_http_server
 
 from ispa.pose.v1 import pose_pb2, pose_pb2_grpc
-from ispa_server.aligner import Aligner
 from ispa_server.batching import BatchingRunner
 from ispa_server.calls import CallContextInterceptor
-from ispa_server.geometry import AZIMUTH_BINS, ELEVATION_BINS, TILT_BINS, MuLawBins
 from ispa_server.heap import trim_heap
 from ispa_server.images import configure_pillow
 from ispa_server.metrics import InstrumentedRunner, ServerMetrics
-from ispa_server.networks import NetworkSet, Runner
+from ispa_server.model_set import ModelSet
+from ispa_server.networks import Runner
 from ispa_server.render_pool import RenderPool
-from ispa_server.rendering import TemplateRenderer, WatchedRenderer
+from ispa_server.rendering import WatchedRenderer
 from ispa_server.servicer import PoseCore, PoseServicer
-from ispa_server.sessions import Closeable, SessionOptions, SessionSpec, SessionStore, StoreEvents
+from ispa_server.sessions import (
+    Closeable,
+    SessionSpec,
+    SessionStore,
+    StoreEvents,
+    default_options,
+)
 from ispa_server.settings import ServerSettings
 from ispa_server.templates import TemplateRegistry
 
@@ -49,35 +54,6 @@ SERVICE_NAME = pose_pb2.DESCRIPTOR.services_by_name["PoseService"].full_name
 HEALTH_NAMES = ("", SERVICE_NAME)
 
 log = logging.getLogger("ispa_server.app")
-
-
-def bins_from_manifest(raw: dict[str, Any]) -> tuple[MuLawBins, MuLawBins, MuLawBins]:
-    """The pose head's μ-law bins as the manifest declares them (reference defaults otherwise)."""
-    spec = raw.get("bins") or {}
-
-    def one(key: str, default: MuLawBins) -> MuLawBins:
-        b = spec.get(key)
-        if not b:
-            return default
-        return MuLawBins(
-            n=int(b["n"]),
-            mu=float(b["mu"]),
-            range_deg=float(b["range_deg"]),
-            circular=default.circular,
-        )
-
-    return one("azimuth", AZIMUTH_BINS), one("elevation", ELEVATION_BINS), one("tilt", TILT_BINS)
-
-
-def default_options(settings: ServerSettings) -> SessionOptions:
-    """Session options for sessions that choose none."""
-    tau = float(settings.default_tau_deg)
-    return SessionOptions(
-        image_size=settings.default_image_size,
-        tau=(tau, tau, tau),
-        max_iterations=settings.default_max_iterations,
-        coarse_hypotheses=settings.default_coarse_hypotheses,
-    )
 
 
 class IspaServer:
@@ -170,17 +146,17 @@ class IspaServer:
         registry = TemplateRegistry.load(s.templates_dir)
         if not registry.templates:
             raise OSError(f"no templates in {s.templates_dir}")
-        networks = NetworkSet(s.models_dir, threads=s.inference_threads, verify=s.verify_models)
-        runner: Runner = InstrumentedRunner(networks, self.metrics)
+        models = ModelSet.load(s.models_dir, threads=s.inference_threads, verify=s.verify_models)
+        runner: Runner = InstrumentedRunner(models.networks, self.metrics)
         if s.batching:
             self._batcher = BatchingRunner(
                 runner, max_batch=s.max_batch, max_delay_ms=s.max_delay_ms
             )
             runner = self._batcher
-        aligner = Aligner(runner, bins_from_manifest(networks.manifest.raw))
+        aligner = models.aligner(runner)
         defaults = default_options(s)
         # Templates are rendered exactly as the networks saw them in training.
-        msaa = networks.manifest.template_multisample
+        msaa = models.template_multisample
         build: Callable[[SessionSpec], Closeable]
         if s.render_workers > 0:
             pool = RenderPool(
@@ -196,13 +172,13 @@ class IspaServer:
 
         else:
             # One warm-up proves that offscreen OpenGL works before we claim to be SERVING.
-            probe = TemplateRenderer(registry.templates[0], defaults.image_size, multisample=msaa)
+            probe = models.template_renderer(registry.templates[0], defaults.image_size)
             warmup_s = probe.warmup_seconds
             probe.close()
 
             def build(spec: SessionSpec) -> Closeable:
                 template = registry.get(spec.template_id)
-                r = TemplateRenderer(template, spec.options.image_size, multisample=msaa)
+                r = models.template_renderer(template, spec.options.image_size)
                 if s.render_timeout_s is None:
                     return r
                 return WatchedRenderer(r, s.render_timeout_s)

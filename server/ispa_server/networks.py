@@ -28,6 +28,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from ispa_server.geometry import AZIMUTH_BINS, ELEVATION_BINS, TILT_BINS, MuLawBins
 from ispa_server.rendering import PYRENDER_MULTISAMPLE
 
 NETWORK_NAMES = ("correspondence", "coarse", "disparity", "pose")
@@ -74,6 +75,28 @@ class Manifest:
     def bins(self) -> dict[str, dict[str, Any]]:
         """μ-law bin settings per head: {"azimuth": {"n", "mu", "range_deg"}, ...}."""
         return dict(self.raw["bins"])
+
+    @property
+    def pose_bins(self) -> tuple[MuLawBins, MuLawBins, MuLawBins]:
+        """The pose head's μ-law bins as declared (the reference defaults where absent)."""
+        spec = self.raw.get("bins") or {}
+
+        def one(key: str, default: MuLawBins) -> MuLawBins:
+            b = spec.get(key)
+            if not b:
+                return default
+            return MuLawBins(
+                n=int(b["n"]),
+                mu=float(b["mu"]),
+                range_deg=float(b["range_deg"]),
+                circular=default.circular,
+            )
+
+        return (
+            one("azimuth", AZIMUTH_BINS),
+            one("elevation", ELEVATION_BINS),
+            one("tilt", TILT_BINS),
+        )
 
 
 def sha256(path: Path) -> str:

@@ -38,7 +38,7 @@ from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 from ispa_server.errors import InvalidSessionId, SessionLimitReached
-from ispa_server.settings import IMAGE_SIZE_RANGE, MAX_ITERATIONS_RANGE
+from ispa_server.settings import IMAGE_SIZE_RANGE, MAX_ITERATIONS_RANGE, ServerSettings
 
 ID_VERSION = "v1"
 MAX_ID_LENGTH = 512
@@ -87,6 +87,17 @@ def option_problems(o: SessionOptions) -> list[str]:
     ):
         out.append(f"tau must be three finite angles in 0..{MAX_TAU_DEG:g} degrees")
     return out
+
+
+def default_options(settings: ServerSettings) -> SessionOptions:
+    """Session options for sessions that choose none (the server's ``ISPA_DEFAULT_*``)."""
+    tau = float(settings.default_tau_deg)
+    return SessionOptions(
+        image_size=settings.default_image_size,
+        tau=(tau, tau, tau),
+        max_iterations=settings.default_max_iterations,
+        coarse_hypotheses=settings.default_coarse_hypotheses,
+    )
 
 
 @dataclass(frozen=True)

@@ -14,9 +14,8 @@ import pytest
 from conftest import MODELS, TEMPLATES, HeldOutPhoto
 
 from ispa_lab.reference_loop import ReferenceLoop, flow_disparity
-from ispa_server.aligner import Aligner
 from ispa_server.geometry import Viewpoint
-from ispa_server.networks import NetworkSet
+from ispa_server.model_set import ModelSet
 from ispa_server.preprocess import DISPARITY_SHIFT, DISPARITY_SIZE, prepare_render
 from ispa_server.rendering import TemplateRenderer
 from ispa_server.templates import TemplateRegistry
@@ -56,7 +55,7 @@ def test_flow_disparity_has_the_exact_maps_layout_and_scale(
 def test_reference_loop_runs_its_fixed_iterations(
     renderer: TemplateRenderer, heldout_chair: HeldOutPhoto
 ) -> None:
-    aligner = Aligner(NetworkSet(MODELS, threads=1))
+    aligner = ModelSet.load(MODELS, threads=1).aligner()
     loop = ReferenceLoop(aligner, iterations=3)
     res = loop.align(renderer, heldout_chair.rgb, None, np.random.default_rng(0))
     again = loop.align(renderer, heldout_chair.rgb, None, np.random.default_rng(0))

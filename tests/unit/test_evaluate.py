@@ -93,7 +93,7 @@ def outcome(
 
 def evaluation(outcomes: list[Outcome], symmetry: dict[str, int]) -> Evaluation:
     return Evaluation(
-        aligner=None,  # type: ignore[arg-type]  # report() runs nothing
+        models=None,  # type: ignore[arg-type]  # report() runs nothing
         templates=FakeRegistry(symmetry),  # type: ignore[arg-type]
         backgrounds=[],
         options=AlignOptions(),

@@ -1,0 +1,78 @@
+"""One owner for a model set: the manifest, its networks, and what follows from them.
+
+Two facts of a model set must reach every place that serves or measures it, or the
+numbers drift apart: the pose head's μ-law bins (an aligner built with the reference
+defaults decodes a differently binned model wrongly) and the MSAA of the template
+renders the networks were trained against (``template_multisample``).  A
+:class:`ModelSet` hands out both: :meth:`ModelSet.aligner` and
+:meth:`ModelSet.template_renderer`; nothing else passes them by hand.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from ispa_server.aligner import Aligner
+from ispa_server.geometry import MuLawBins
+from ispa_server.networks import Manifest, NetworkSet, Runner
+from ispa_server.rendering import TemplateRenderer
+
+if TYPE_CHECKING:
+    from ispa_server.templates import Template
+
+
+@dataclass
+class ModelSet:
+    """A loaded model folder.
+
+    Attributes
+    ----------
+    networks : NetworkSet
+        The four ONNX networks (sha256-checked against the manifest when loaded).
+    """
+
+    networks: NetworkSet
+
+    @classmethod
+    def load(cls, root: str | Path, *, threads: int | None = None, verify: bool = True) -> ModelSet:
+        """Load ``root`` (``manifest.json`` + ONNX files); see :class:`NetworkSet`."""
+        return cls(NetworkSet(root, threads=threads, verify=verify))
+
+    @property
+    def manifest(self) -> Manifest:
+        """The folder's manifest."""
+        return self.networks.manifest
+
+    @property
+    def bins(self) -> tuple[MuLawBins, MuLawBins, MuLawBins]:
+        """Azimuth, elevation and tilt bins of the pose head, as the manifest declares."""
+        return self.manifest.pose_bins
+
+    @property
+    def template_multisample(self) -> int:
+        """MSAA samples of the template renders (as in training)."""
+        return self.manifest.template_multisample
+
+    def aligner(self, runner: Runner | None = None) -> Aligner:
+        """An aligner with the manifest's bins.
+
+        Parameters
+        ----------
+        runner : Runner, optional
+            What runs the networks (a batching or instrumented layer in front of
+            :attr:`networks`); the networks themselves when None.
+        """
+        return Aligner(runner if runner is not None else self.networks, self.bins)
+
+    def template_renderer(
+        self, template: Template, size: int, *, warmup: bool = True, multisample: int | None = None
+    ) -> TemplateRenderer:
+        """A renderer of ``template`` at ``size``², rendered as the networks saw it.
+
+        ``multisample`` overrides the manifest's MSAA, for experiments only
+        (``ispa-eval --template-multisample``); None = as trained.
+        """
+        samples = self.template_multisample if multisample is None else multisample
+        return TemplateRenderer(template, size, warmup=warmup, multisample=samples)
