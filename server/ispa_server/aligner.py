@@ -147,6 +147,22 @@ class Timings:
     inference_ms: float = 0.0
     total_ms: float = 0.0
 
+    def merged(self, *others: Timings, total_ms: float | None = None) -> Timings:
+        """Stage-by-stage sums of these timings and ``others`` (the parts of one request).
+
+        ``total_ms`` replaces the summed total when given: the parts of a request may
+        overlap or leave gaps, so its wall-clock total is measured, not added up.
+        """
+        parts = (self, *others)
+        return Timings(
+            decode_ms=sum(t.decode_ms for t in parts),
+            features_ms=sum(t.features_ms for t in parts),
+            coarse_ms=sum(t.coarse_ms for t in parts),
+            render_ms=sum(t.render_ms for t in parts),
+            inference_ms=sum(t.inference_ms for t in parts),
+            total_ms=sum(t.total_ms for t in parts) if total_ms is None else total_ms,
+        )
+
 
 @dataclass(frozen=True)
 class AlignResult:

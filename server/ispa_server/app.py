@@ -21,6 +21,7 @@ import signal
 import threading
 import time
 from collections.abc import Callable
+from contextlib import nullcontext
 from types import FrameType
 from typing import Any
 
@@ -32,6 +33,7 @@ from prometheus_client import CollectorRegistry, start_http_server
 from ispa.pose.v1 import pose_pb2, pose_pb2_grpc
 from ispa_server.batching import BatchingRunner
 from ispa_server.calls import CallContextInterceptor
+from ispa_server.core import PoseCore
 from ispa_server.heap import trim_heap
 from ispa_server.images import configure_pillow
 from ispa_server.metrics import InstrumentedRunner, ServerMetrics
@@ -39,7 +41,7 @@ from ispa_server.model_set import ModelSet
 from ispa_server.networks import Runner
 from ispa_server.render_pool import RenderPool
 from ispa_server.rendering import WatchedRenderer
-from ispa_server.servicer import PoseCore, PoseServicer
+from ispa_server.servicer import PoseServicer
 from ispa_server.sessions import (
     Closeable,
     SessionSpec,
@@ -195,7 +197,13 @@ class IspaServer:
             ),
         )
         self.core = PoseCore(
-            registry, aligner, store, defaults, self.metrics, lazy_sessions=s.lazy_sessions
+            registry,
+            aligner,
+            store,
+            defaults,
+            self.metrics,
+            lazy_sessions=s.lazy_sessions,
+            caller_scope=self._batcher.caller if self._batcher is not None else nullcontext,
         )
         self.servicer.attach(self.core)
         self._sweeper = threading.Thread(target=self._sweep, name="session-sweeper", daemon=True)

@@ -24,6 +24,9 @@ import grpc
 from ispa_server.metrics import final_code, split_method, wrap_handler
 
 REQUEST_ID_HEADER = "x-request-id"
+SESSION_HEADER = "x-ispa-session"
+"""Metadata key carrying the session id (load balancers hash it; the client SDK sends it
+with every call of a session, ``ispa_client._transport.SESSION_HEADER``)."""
 HEALTH_SERVICE = "grpc.health.v1.Health"
 _REQUEST_ID = re.compile(r"^[A-Za-z0-9._:-]{1,128}$")
 

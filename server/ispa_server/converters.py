@@ -1,4 +1,8 @@
-"""Conversion between ``ispa.pose.v1`` messages and the server's domain types.
+"""Conversion between ``ispa.pose.v1`` messages and the core's domain types.
+
+The domain types (:class:`~ispa_server.core.Photo`, :class:`~ispa_server.core.Alignment`,
+...) live in :mod:`ispa_server.core`, which knows nothing of protobuf; this module is
+the only place that maps between the two.
 
 Inbound converters validate as they go and raise the domain errors of
 :mod:`ispa_server.errors` (never status codes); outbound ones are total.  Unset
@@ -10,12 +14,12 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
 
 import numpy as np
 
 from ispa.pose.v1 import pose_pb2
-from ispa_server.aligner import AlignResult, AlignStep, Timings
+from ispa_server.aligner import AlignStep, Timings
+from ispa_server.core import Alignment, AlignOverrides, PartTransfer, Photo, RelativeResult, Tau
 from ispa_server.errors import InvalidImage, InvalidRequest
 from ispa_server.geometry import DEFAULT_DISTANCE, Viewpoint
 from ispa_server.images import decode_encoded, encode_png_u8, from_raw
@@ -23,77 +27,6 @@ from ispa_server.preprocess import Box
 from ispa_server.sessions import SessionOptions, option_problems
 from ispa_server.settings import MAX_ITERATIONS_RANGE
 from ispa_server.templates import Template
-
-Tau = tuple[float, float, float]
-
-
-@dataclass(frozen=True)
-class Photo:
-    """A decoded input image with its optional box.
-
-    Attributes
-    ----------
-    rgb : (H, W, 3) uint8
-    box : Box or None
-        Object box in the image's pixels; None = the whole image.
-    decode_ms : float
-        Time spent decoding.
-    """
-
-    rgb: np.ndarray
-    box: Box | None
-    decode_ms: float
-
-
-@dataclass(frozen=True)
-class AlignOverrides:
-    """Per-request alignment settings; None = the session's default."""
-
-    tau: Tau | None = None
-    max_iterations: int | None = None
-    start: Viewpoint | None = None
-    return_silhouette: bool = False
-
-
-@dataclass(frozen=True)
-class Alignment:
-    """What the core returns for one Align call."""
-
-    result: AlignResult
-    template_id: str
-    silhouette: np.ndarray | None = None
-
-
-@dataclass(frozen=True)
-class RelativeResult:
-    """What the core returns for one EstimateRelativeViewpoint call."""
-
-    delta: Tau
-    frame: Viewpoint
-    reference: Viewpoint
-    aligned: bool
-    timings: Timings
-
-
-@dataclass(frozen=True)
-class PartTransfer:
-    """What the core returns for one TransferParts call.
-
-    Attributes
-    ----------
-    labels : (H, W) uint8
-        0 background, i = ``part_names[i-1]``, in the input image's pixels.
-    part_names : tuple of str
-    viewpoint : Viewpoint
-        The viewpoint the labels were transferred from.
-    timings : Timings
-    """
-
-    labels: np.ndarray
-    part_names: tuple[str, ...]
-    viewpoint: Viewpoint
-    timings: Timings
-
 
 # --- inbound ---------------------------------------------------------------------------
 

@@ -1,7 +1,7 @@
-"""``ispa.pose.v1.PoseService``: the core it calls, and the thin gRPC servicer.
+"""``ispa.pose.v1.PoseService``: the thin gRPC servicer in front of the core.
 
-:class:`PoseCore` is transport-free: sessions, alignment, relative viewpoints, metrics.
-:class:`PoseServicer` methods only convert the request, call the core and convert the
+:class:`~ispa_server.core.PoseCore` (:mod:`ispa_server.core`) is transport-free:
+sessions, alignment, relative viewpoints, metrics. :class:`PoseServicer` methods only convert the request, call the core and convert the
 result; every exception leaves through :func:`ispa_server.errors.status_for` and
 ``context.abort`` (unexpected ones as INTERNAL with a generic message, logged in full).
 
@@ -24,303 +24,20 @@ import functools
 import logging
 import queue
 import threading
-import time
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager, nullcontext
-from dataclasses import replace
 from typing import Any, TypeVar
 
 import grpc
 
 from ispa.pose.v1 import pose_pb2, pose_pb2_grpc
 from ispa_server import converters as conv
-from ispa_server.aligner import Aligner, AlignmentCancelled, AlignOptions, AlignResult, AlignStep
-from ispa_server.aligner import Timings as AlignTimings
-from ispa_server.calls import metadata_value, request_id_var
-from ispa_server.errors import (
-    InvalidRequest,
-    NotReady,
-    UnknownSession,
-    status_for,
-)
-from ispa_server.geometry import Viewpoint, relative_delta
-from ispa_server.metrics import ServerMetrics
-from ispa_server.part_transfer import transfer_parts
-from ispa_server.rendering import RenderFailed
-from ispa_server.sessions import (
-    Session,
-    SessionOptions,
-    SessionSpec,
-    SessionStore,
-    decode_session_id,
-    encode_session_id,
-)
-from ispa_server.templates import Template, TemplateRegistry, UnknownTemplate
-
-SESSION_HEADER = "x-ispa-session"
-SHARED_NONCE = "category-default-00000"
-"""Nonce of the per-category sessions EstimateRelativeViewpoint uses without a session."""
+from ispa_server.aligner import AlignmentCancelled, AlignStep
+from ispa_server.calls import SESSION_HEADER, metadata_value, request_id_var
+from ispa_server.core import AlignOverrides, Photo, PoseCore
+from ispa_server.errors import InvalidRequest, NotReady, status_for
 
 log = logging.getLogger("ispa_server.servicer")
 T = TypeVar("T")
-
-
-class PoseCore:
-    """What the PoseService does, independent of gRPC.
-
-    Parameters
-    ----------
-    registry : TemplateRegistry
-    aligner : Aligner
-    store : SessionStore
-        Its factory builds a warmed renderer for a :class:`SessionSpec`.
-    defaults : SessionOptions
-        Options of sessions that do not choose their own.
-    metrics : ServerMetrics
-    lazy_sessions : bool
-        CreateSession returns the id without building the session (the first call builds
-        it; see ``ServerSettings.lazy_sessions``).
-    """
-
-    def __init__(
-        self,
-        registry: TemplateRegistry,
-        aligner: Aligner,
-        store: SessionStore,
-        defaults: SessionOptions,
-        metrics: ServerMetrics,
-        *,
-        lazy_sessions: bool = False,
-    ) -> None:
-        self.lazy_sessions = lazy_sessions
-        self.registry = registry
-        self.aligner = aligner
-        self.store = store
-        self.defaults = defaults
-        self.metrics = metrics
-
-    @contextmanager
-    def _session(self, session_id: str, *, count_rebuild: bool = True) -> Iterator[Session]:
-        """Hold a session for one call.
-
-        The thread also registers with the inference batcher, when there is one (see
-        :meth:`ispa_server.batching.BatchingRunner.caller`), and a renderer that fails
-        takes its session with it: the session is dropped from the store (its renderer
-        closed once no call uses it), so the next call with the id rebuilds a fresh one
-        instead of reusing a broken OpenGL context.
-        """
-        caller = getattr(self.aligner.runner, "caller", None)
-        with (
-            self.store.acquire(session_id, count_rebuild=count_rebuild) as session,
-            caller() if caller is not None else nullcontext(),
-        ):
-            try:
-                yield session
-            except RenderFailed:
-                log.warning("renderer of session %s failed; dropping the session", session_id)
-                self.store.discard(session)
-                raise
-
-    # --- templates and sessions --------------------------------------------------------
-
-    def templates(self, category: str = "") -> list[tuple[Template, bool]]:
-        """Templates (of ``category`` when given) with their is-default flag, sorted."""
-        defaults = {c: self.registry.for_category(c).id for c in self.registry.categories}
-        return [
-            (t, defaults[t.category] == t.id)
-            for t in sorted(self.registry.templates, key=lambda t: (t.category, t.id))
-            if not category or t.category == category
-        ]
-
-    def resolve_template(self, category: str | None, template_id: str | None) -> Template:
-        """The template named by exactly one of a category and a template id."""
-        if category:
-            return self.registry.for_category(category)
-        if template_id:
-            return self.registry.get(template_id)
-        raise InvalidRequest("set exactly one of category and template_id")
-
-    def create_session(self, template: Template, options: SessionOptions) -> str:
-        """Open a session (warming its renderer, unless sessions are lazy) and return its id."""
-        spec = SessionSpec(template.id, options)
-        if self.lazy_sessions:
-            return encode_session_id(spec)
-        return self.store.create(spec)
-
-    def close_session(self, session_id: str) -> None:
-        """Drop a session from this replica; unknown (well-formed) ids are fine."""
-        decode_session_id(session_id)
-        self.store.close(session_id)
-
-    def _session_template(self, session_id: str) -> tuple[SessionSpec, Template]:
-        spec = decode_session_id(session_id)
-        try:
-            return spec, self.registry.get(spec.template_id)
-        except UnknownTemplate:
-            raise UnknownSession(
-                f"session names template {spec.template_id!r}, which this server does not have"
-            ) from None
-
-    # --- alignment ---------------------------------------------------------------------
-
-    def align(
-        self,
-        session_id: str,
-        photo: conv.Photo,
-        overrides: conv.AlignOverrides,
-        *,
-        cancelled: Callable[[], bool],
-        on_step: Callable[[AlignStep], None] | None = None,
-    ) -> conv.Alignment:
-        """Align one photo in a session (rebuilding the session if this replica lacks it)."""
-        t0 = time.perf_counter()
-        spec, template = self._session_template(session_id)
-        with self._session(session_id) as session:
-            opts = self._options(spec.options, overrides.tau, overrides.max_iterations)
-            opts = replace(opts, start=overrides.start)
-            pf = self.aligner.photo_features(photo.rgb, photo.box)
-            result = self._run(session.renderer, pf, opts, cancelled, on_step)
-            silhouette = None
-            if overrides.return_silhouette:
-                silhouette = self.aligner.silhouette(session.renderer, result.viewpoint, pf)
-        total_ms = (time.perf_counter() - t0) * 1000 + photo.decode_ms
-        result = replace(result, timings=_request_timings(result, pf.ms, photo.decode_ms, total_ms))
-        return conv.Alignment(result=result, template_id=template.id, silhouette=silhouette)
-
-    def relative_viewpoint(
-        self,
-        session_id: str | None,
-        category: str | None,
-        frame: conv.Photo,
-        reference: conv.Photo,
-        tau: conv.Tau | None,
-        max_iterations: int | None,
-        *,
-        cancelled: Callable[[], bool],
-    ) -> conv.RelativeResult:
-        """Align both images against one template and return reference − frame."""
-        t0 = time.perf_counter()
-        shared = not session_id
-        if session_id:
-            spec, template = self._session_template(session_id)
-        elif category:
-            template = self.registry.for_category(category)
-            spec = SessionSpec(template.id, self.defaults)
-            session_id = encode_session_id(spec, SHARED_NONCE)
-        else:
-            raise InvalidRequest("set exactly one of session_id and category")
-        opts = self._options(spec.options, tau, max_iterations)
-        results: list[AlignResult] = []
-        with self._session(session_id, count_rebuild=not shared) as session:
-            for photo in (frame, reference):
-                pf = self.aligner.photo_features(photo.rgb, photo.box)
-                r = self._run(session.renderer, pf, opts, cancelled, None)
-                total_ms = r.timings.total_ms + photo.decode_ms
-                timings = _request_timings(r, pf.ms, photo.decode_ms, total_ms)
-                results.append(replace(r, timings=timings))
-        vf, vr = results[0].viewpoint, results[1].viewpoint
-        delta = relative_delta(vf, vr, template.symmetry)
-        aligned = all(abs(d) < t for d, t in zip(delta, opts.tau, strict=True))
-        timings = _sum_timings(results[0].timings, results[1].timings, t0)
-        return conv.RelativeResult(delta, vf, vr, aligned, timings)
-
-    def transfer_parts(
-        self,
-        session_id: str,
-        photo: conv.Photo,
-        viewpoint: Viewpoint | None,
-        *,
-        cancelled: Callable[[], bool],
-    ) -> conv.PartTransfer:
-        """Align (session defaults) unless ``viewpoint`` is given, then transfer part labels."""
-        t0 = time.perf_counter()
-        spec, template = self._session_template(session_id)
-        with self._session(session_id) as session:
-            pf = self.aligner.photo_features(photo.rgb, photo.box)
-            t = AlignTimings()
-            if viewpoint is None:
-                opts = self._options(spec.options, None, None)
-                aligned = self._run(session.renderer, pf, opts, cancelled, None)
-                viewpoint, t = aligned.viewpoint, aligned.timings
-            if cancelled():
-                raise AlignmentCancelled()
-            parts = transfer_parts(
-                self.aligner, session.renderer, photo.rgb, pf, viewpoint, len(template.part_names)
-            )
-        timings = AlignTimings(
-            decode_ms=photo.decode_ms,
-            features_ms=pf.ms,
-            coarse_ms=t.coarse_ms,
-            render_ms=t.render_ms + parts.render_ms,
-            inference_ms=max(t.features_ms - pf.ms, 0.0) + t.inference_ms + parts.inference_ms,
-            total_ms=(time.perf_counter() - t0) * 1000 + photo.decode_ms,
-        )
-        return conv.PartTransfer(parts.labels, template.part_names, viewpoint, timings)
-
-    def _options(
-        self, session: SessionOptions, tau: conv.Tau | None, max_iterations: int | None
-    ) -> AlignOptions:
-        opts = AlignOptions(
-            tau=tau if tau is not None else session.tau,
-            max_iterations=max_iterations if max_iterations is not None else session.max_iterations,
-            hypotheses=session.coarse_hypotheses,
-        )
-        opts.validate()
-        return opts
-
-    def _run(
-        self,
-        renderer: Any,
-        pf: Any,
-        opts: AlignOptions,
-        cancelled: Callable[[], bool],
-        on_step: Callable[[AlignStep], None] | None,
-    ) -> AlignResult:
-        m = self.metrics
-
-        def step(s: AlignStep) -> None:
-            m.iterations.inc()
-            m.render_seconds.observe(s.timings.render_ms / 1000.0)
-            if cancelled():
-                m.iterations_after_cancel.inc()
-            if on_step is not None:
-                on_step(s)
-
-        try:
-            result = self.aligner.align_features(
-                renderer, pf, opts, on_step=step, cancelled=cancelled
-            )
-        except AlignmentCancelled:
-            m.alignments_cancelled.inc()
-            raise
-        m.alignment_iterations.observe(result.iterations)
-        return result
-
-
-def _request_timings(
-    r: AlignResult, photo_ms: float, decode_ms: float, total_ms: float
-) -> AlignTimings:
-    """The aligner's timings in the proto's meaning (features = the photo's, once)."""
-    t = r.timings
-    return AlignTimings(
-        decode_ms=decode_ms,
-        features_ms=photo_ms,
-        coarse_ms=t.coarse_ms,
-        render_ms=t.render_ms,
-        inference_ms=max(t.features_ms - photo_ms, 0.0) + t.inference_ms,
-        total_ms=total_ms,
-    )
-
-
-def _sum_timings(a: AlignTimings, b: AlignTimings, t0: float) -> AlignTimings:
-    return AlignTimings(
-        decode_ms=a.decode_ms + b.decode_ms,
-        features_ms=a.features_ms + b.features_ms,
-        coarse_ms=a.coarse_ms + b.coarse_ms,
-        render_ms=a.render_ms + b.render_ms,
-        inference_ms=a.inference_ms + b.inference_ms,
-        total_ms=(time.perf_counter() - t0) * 1000 + a.decode_ms + b.decode_ms,
-    )
 
 
 # --- the gRPC servicer ----------------------------------------------------------------
@@ -490,8 +207,8 @@ _DONE = object()
 def _stream_alignment(
     core: PoseCore,
     session_id: str,
-    photo: conv.Photo,
-    overrides: conv.AlignOverrides,
+    photo: Photo,
+    overrides: AlignOverrides,
     context: grpc.ServicerContext,
 ) -> Iterator[pose_pb2.AlignStreamResponse]:
     """Run the loop on a helper thread and yield its steps as they arrive.

@@ -11,6 +11,7 @@ from ispa.pose.v1 import pose_pb2
 from ispa_server import converters as conv
 from ispa_server.aligner import AlignResult, AlignStep, StepTimings, Timings
 from ispa_server.calls import request_id_from, token_matches
+from ispa_server.core import Alignment
 from ispa_server.errors import InvalidImage, InvalidRequest
 from ispa_server.geometry import DEFAULT_DISTANCE, Viewpoint, relative_delta
 from ispa_server.main import parse_args
@@ -101,7 +102,7 @@ def _result() -> AlignResult:
 
 
 def test_align_response() -> None:
-    msg = conv.align_response(conv.Alignment(_result(), "chair-chair"))
+    msg = conv.align_response(Alignment(_result(), "chair-chair"))
     assert msg.template_id == "chair-chair" and msg.iterations == 1
     assert msg.viewpoint.azimuth == 12 and msg.viewpoint.distance == DEFAULT_DISTANCE
     assert msg.trajectory[0].delta.azimuth == 2 and msg.trajectory[0].updated.tilt == 1
