@@ -37,6 +37,7 @@ import numpy as np
 from ispa_client.client import DEFAULT_TARGET, PoseClient
 from ispa_client.errors import IspaError
 from ispa_client.images import load_rgb
+from ispa_client.localization import CONTROLLERS, DEFAULT_STEPS, DEFAULT_SURVEY, DEFAULT_TAU
 from ispa_client.types import AlignmentResult, AlignmentStep, ServingStatus, Viewpoint
 
 
@@ -143,9 +144,9 @@ def build_parser() -> argparse.ArgumentParser:
         type=_tau,
         default=None,
         metavar="a[,b,c]",
-        help="tolerance in degrees (with --simulate: stop once every |move| < tau, default 5)",
+        help=f"tolerance in degrees (with --simulate: stop once every |move| < tau, default {DEFAULT_TAU:g})",
     )
-    sim = p.add_argument_group("simulation (needs the server extra)")
+    sim = p.add_argument_group("simulation (needs the lab extra)")
     sim.add_argument(
         "--simulate", action="store_true", help="play the camera around --mesh until aligned"
     )
@@ -169,9 +170,9 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument(
         "--steps",
         type=_at_least_one,
-        default=8,
+        default=DEFAULT_STEPS,
         metavar="N",
-        help="at most N moves after the survey",
+        help=f"at most N moves after the survey (default {DEFAULT_STEPS})",
     )
     sim.add_argument(
         "--backgrounds",
@@ -182,7 +183,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sim.add_argument(
         "--controller",
-        choices=("latest", "gated", "fused"),
+        choices=CONTROLLERS,
         default="fused",
         help="fused (default): move by the consensus of every frame's estimate, carried "
         "by the camera's own motion; gated: by each answer unless it contradicts that "
@@ -191,11 +192,11 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument(
         "--survey",
         type=survey_frames,
-        default=12,
+        default=DEFAULT_SURVEY,
         metavar="N",
         help="first circle the object: N frames 360/N degrees apart, so that the camera "
-        "knows where it started from views all around (default 12; 0 = head straight "
-        "for the reference)",
+        f"knows where it started from views all around (default {DEFAULT_SURVEY}; 0 = head "
+        "straight for the reference)",
     )
     sim.add_argument("--seed", type=int, default=0)
     sim.add_argument("--strip", metavar="OUT.png", help="write the camera's view at every step")
@@ -370,7 +371,7 @@ def _simulate(client: PoseClient, args: argparse.Namespace) -> int:
             reference,
             reference_box=args.reference_box,
             start=Viewpoint(*args.start) if args.start else None,
-            tau=args.tau or 5.0,
+            tau=args.tau or DEFAULT_TAU,
             max_steps=args.steps,
             controller=args.controller,
             survey=args.survey,

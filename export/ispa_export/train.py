@@ -48,10 +48,10 @@ from ispa_server.geometry import (
     soft_class_labels,
     wrap_angle,
 )
+from ispa_server.parts import CATEGORIES
 
 log = logging.getLogger(__name__)
 
-CATEGORIES = ("chair", "sofa", "diningtable", "bed")
 GRID_AZ = np.arange(-177.5, 180.0 + 1e-9, 2.5)
 GRID_EL = np.arange(-10.0, 70.0, 5.0)
 

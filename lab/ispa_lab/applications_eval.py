@@ -63,7 +63,7 @@ from ispa_server.geometry import Viewpoint, geodesic_error_deg
 from ispa_server.meshes import merged_mesh, to_scene
 from ispa_server.model_set import ModelSet
 from ispa_server.part_transfer import DEFAULT_SETTINGS, TransferSettings, transfer_parts
-from ispa_server.parts import label_faces
+from ispa_server.parts import CATEGORIES, label_faces
 from ispa_server.rendering import TemplateRenderer
 from ispa_server.sessions import default_options
 from ispa_server.settings import ServerSettings
@@ -71,7 +71,6 @@ from ispa_server.templates import TemplateRegistry
 
 log = logging.getLogger("ispa_lab.applications_eval")
 
-CATEGORIES = ("chair", "sofa", "diningtable", "bed")
 SUCCESS_DEG = 15.0
 
 

@@ -67,6 +67,7 @@ from ispa_lab.loadgen import (
 )
 from ispa_lab.reference_loop import ReferenceLoop
 from ispa_server.aligner import AlignOptions
+from ispa_server.calls import SESSION_HEADER
 from ispa_server.geometry import geodesic_error_deg, med_err
 from ispa_server.images import decode_encoded
 from ispa_server.model_set import ModelSet
@@ -256,7 +257,7 @@ def bench_latency(cfg: BenchConfig, photos: list[HeldOutPhoto]) -> dict[str, Any
                     ),
                     timeout=120,
                 ).session_id
-                md = (("x-ispa-session", sid),)
+                md = ((SESSION_HEADER, sid),)
                 counts = ITERATION_COUNTS if batching else (5,)
                 for n in counts:
                     reqs = []

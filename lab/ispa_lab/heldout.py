@@ -28,10 +28,9 @@ from ispa_export.synthesis import load_backgrounds, sample_viewpoint, synthesize
 from ispa_lab.evaluate import PHOTO_DISTANCE, PHOTO_SIZE, randomize_untextured
 from ispa_server.geometry import Viewpoint
 from ispa_server.meshes import to_scene
+from ispa_server.parts import CATEGORIES
 from ispa_server.preprocess import Box
 from ispa_server.rendering import TemplateRenderer
-
-CATEGORIES = ("chair", "sofa", "diningtable", "bed")
 
 
 @dataclass(frozen=True)

@@ -36,8 +36,8 @@ import grpc
 import numpy as np
 
 from ispa.pose.v1 import pose_pb2, pose_pb2_grpc
+from ispa_server.calls import SESSION_HEADER
 
-SESSION_HEADER = "x-ispa-session"
 CHANNEL_OPTIONS = (
     ("grpc.max_receive_message_length", 64 << 20),
     ("grpc.max_send_message_length", 64 << 20),

@@ -35,6 +35,7 @@ from ispa_server.geometry import (
     Viewpoint,
     wrap_angle,
 )
+from ispa_server.limits import MAX_HYPOTHESES, MAX_ITERATIONS_RANGE
 from ispa_server.networks import Runner
 from ispa_server.preprocess import Box, mask_box, prepare_photo, prepare_render, square_crop_matrix
 from ispa_server.rendering import RenderResult, TemplateRenderer, render_or_fail
@@ -89,10 +90,11 @@ class AlignOptions:
         """Raise :class:`InvalidInput` on out-of-range options."""
         if len(self.tau) != 3 or not all(np.isfinite(t) and t >= 0 for t in self.tau):
             raise InvalidInput("tau must be three finite non-negative angles in degrees")
-        if not 1 <= self.max_iterations <= 50:
-            raise InvalidInput("max_iterations must be in 1..50")
-        if not 1 <= self.hypotheses <= COARSE_AZIMUTH_BINS:
-            raise InvalidInput(f"hypotheses must be in 1..{COARSE_AZIMUTH_BINS}")
+        lo, hi = MAX_ITERATIONS_RANGE
+        if not lo <= self.max_iterations <= hi:
+            raise InvalidInput(f"max_iterations must be in {lo}..{hi}")
+        if not 1 <= self.hypotheses <= MAX_HYPOTHESES:
+            raise InvalidInput(f"hypotheses must be in 1..{MAX_HYPOTHESES}")
         if self.start is not None and not all(np.isfinite(self.start.angles())):
             raise InvalidInput("start viewpoint must be finite")
 

@@ -23,9 +23,9 @@ from ispa_server.core import Alignment, AlignOverrides, PartTransfer, Photo, Rel
 from ispa_server.errors import InvalidImage, InvalidRequest
 from ispa_server.geometry import DEFAULT_DISTANCE, Viewpoint
 from ispa_server.images import decode_encoded, encode_png_u8, from_raw
+from ispa_server.limits import MAX_ITERATIONS_RANGE
 from ispa_server.preprocess import Box
 from ispa_server.sessions import SessionOptions, option_problems
-from ispa_server.settings import MAX_ITERATIONS_RANGE
 from ispa_server.templates import Template
 
 # --- inbound ---------------------------------------------------------------------------
@@ -78,7 +78,7 @@ def optional_tolerance(parent: object, field: str = "tau") -> Tau | None:
 
 
 def optional_iterations(parent: object, field: str = "max_iterations") -> int | None:
-    """``parent.max_iterations`` when set (1..50), else None."""
+    """``parent.max_iterations`` when set (within :data:`MAX_ITERATIONS_RANGE`), else None."""
     if not parent.HasField(field):  # type: ignore[attr-defined]
         return None
     n = int(getattr(parent, field))

@@ -154,6 +154,10 @@ def viewpoint_from_rotation(rot: np.ndarray, distance: float = DEFAULT_DISTANCE)
     return Viewpoint(azimuth, elevation, tilt, distance).wrapped()
 
 
+YFOV_DEG = 30.0
+"""Vertical field of view: a unit-diagonal object at distance 2.2 fills ~85% of the frame."""
+
+
 def camera_center(vp: Viewpoint) -> np.ndarray:
     """Camera centre in object coordinates, (3,) float64: d·(cos φ sin θ, −cos φ cos θ, sin φ)."""
     th, ph = np.deg2rad([vp.azimuth, vp.elevation])
@@ -173,6 +177,45 @@ def camera_pose(vp: Viewpoint) -> np.ndarray:
     pose[:3, :3] = rotation_matrix(vp).T
     pose[:3, 3] = camera_center(vp)
     return pose
+
+
+def intrinsics(size: int) -> np.ndarray:
+    """(3, 3) pinhole intrinsics of a square ``size``² render (pixels, y down)."""
+    f = size / 2.0 / np.tan(np.radians(YFOV_DEG) / 2.0)
+    return np.array([[f, 0.0, size / 2.0], [0.0, f, size / 2.0], [0.0, 0.0, 1.0]])
+
+
+def backproject(depth: np.ndarray, vp: Viewpoint) -> tuple[np.ndarray, np.ndarray]:
+    """Object-frame 3D points of the pixels with depth > 0.
+
+    Returns
+    -------
+    points : (n, 3) float64
+    mask : (H, W) bool
+        Which pixels the points belong to (row-major order).
+    """
+    h, w = depth.shape
+    k = intrinsics(w)
+    mask = depth > 0
+    v, u = np.nonzero(mask)
+    z = depth[mask].astype(np.float64)
+    # Pixel centres; camera frame is OpenGL's (y up, looking down −z).
+    x = (u + 0.5 - k[0, 2]) / k[0, 0] * z
+    y = -(v + 0.5 - k[1, 2]) / k[1, 1] * z
+    cam = np.stack([x, y, -z], axis=1)
+    pose = camera_pose(vp)
+    return cam @ pose[:3, :3].T + pose[:3, 3], mask
+
+
+def project(points: np.ndarray, vp: Viewpoint, size: int) -> np.ndarray:
+    """Project (n, 3) object-frame points to (n, 2) pixel coordinates (x right, y down)."""
+    pose = camera_pose(vp)
+    cam = (np.asarray(points, dtype=np.float64) - pose[:3, 3]) @ pose[:3, :3]
+    k = intrinsics(size)
+    z = -cam[:, 2]
+    u = k[0, 0] * cam[:, 0] / z + k[0, 2]
+    v = -k[1, 1] * cam[:, 1] / z + k[1, 2]
+    return np.stack([u, v], axis=1)
 
 
 def geodesic_error_deg(a: Viewpoint | np.ndarray, b: Viewpoint | np.ndarray) -> float:

@@ -20,6 +20,9 @@ PART_NAMES: dict[str, tuple[str, ...]] = {
 }
 """Part names per category; part i (1-based) in label images is ``PART_NAMES[c][i-1]``."""
 
+CATEGORIES: tuple[str, ...] = tuple(PART_NAMES)
+"""The object categories (templates, training, evaluation), in their reporting order."""
+
 
 def seat_height(mesh: trimesh.Trimesh) -> float:
     """z of the largest upward-facing horizontal area in the lower 75% of the mesh."""

@@ -16,8 +16,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from ispa_server.geometry import Viewpoint
-from ispa_server.rendering import backproject, project
+from ispa_server.geometry import Viewpoint, backproject, project
 
 INPUT_SIZE = 160
 """Network input side in pixels (stride-16 descriptor maps are 10×10)."""

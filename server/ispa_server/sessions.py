@@ -38,12 +38,11 @@ from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 from ispa_server.errors import InvalidSessionId, SessionLimitReached
-from ispa_server.settings import IMAGE_SIZE_RANGE, MAX_ITERATIONS_RANGE, ServerSettings
+from ispa_server.limits import IMAGE_SIZE_RANGE, MAX_HYPOTHESES, MAX_ITERATIONS_RANGE, MAX_TAU_DEG
+from ispa_server.settings import ServerSettings
 
 ID_VERSION = "v1"
 MAX_ID_LENGTH = 512
-MAX_HYPOTHESES = 16
-MAX_TAU_DEG = 180.0
 _B64 = re.compile(r"^[A-Za-z0-9_-]+$")
 _NONCE = re.compile(r"^[A-Za-z0-9_-]{22}$")
 _TEMPLATE_ID = re.compile(r"^[a-z0-9][a-z0-9_.-]{0,63}$")

@@ -20,10 +20,7 @@ from typing import Literal
 from pydantic import Field, SecretStr, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-IMAGE_SIZE_RANGE = (96, 384)
-"""Template render sizes (the ``image_size`` session option) the server accepts, pixels."""
-MAX_ITERATIONS_RANGE = (1, 50)
-"""Allowed refinement iteration counts per request."""
+from ispa_server.limits import IMAGE_SIZE_RANGE, MAX_ITERATIONS_RANGE
 
 
 class ServerSettings(BaseSettings):

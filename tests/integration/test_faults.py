@@ -36,12 +36,11 @@ from PIL import Image
 
 from ispa.pose.v1 import pose_pb2, pose_pb2_grpc
 from ispa_lab.loadgen import ServerProcess, free_port, open_channel
-from ispa_server.calls import request_id_var
+from ispa_server.calls import SESSION_HEADER, request_id_var
 from ispa_server.rendering import TemplateRenderer, WatchedRenderer
 from ispa_server.sessions import SessionSpec, SessionStore
 
 C: TypeAlias = grpc.StatusCode
-SESSION_HEADER = "x-ispa-session"
 FAULTY_SIZE = 100
 """Sessions created with this image_size get renderers the tests can break."""
 

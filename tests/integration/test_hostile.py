@@ -33,10 +33,10 @@ from PIL import Image
 
 from ispa.pose.v1 import pose_pb2, pose_pb2_grpc
 from ispa_lab.loadgen import ServerProcess, open_channel
+from ispa_server.calls import SESSION_HEADER
 from ispa_server.sessions import SessionOptions, SessionSpec, encode_session_id
 
 C: TypeAlias = grpc.StatusCode
-SESSION_HEADER = "x-ispa-session"
 FORBIDDEN = {C.INTERNAL, C.UNKNOWN, C.DEADLINE_EXCEEDED, C.UNAVAILABLE}
 MAX_PIXELS = 1 << 20
 """The fuzzed server's image limit (1 Mpixel), so that bombs just past it stay cheap."""

@@ -19,22 +19,20 @@ from PIL import Image
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
-from ispa_server import bench_render
-from ispa_server.geometry import Viewpoint, camera_pose
+from ispa_lab import bench_render
+from ispa_server.geometry import Viewpoint, backproject, camera_pose, project
 from ispa_server.meshes import merged_mesh
+from ispa_server.parts import CATEGORIES
 from ispa_server.rendering import (
     PHOTO_MULTISAMPLE,
     TEMPLATE_BACKGROUND,
     TEMPLATE_MULTISAMPLE,
     RenderResult,
     TemplateRenderer,
-    backproject,
-    project,
 )
 from ispa_server.templates import Template, TemplateRegistry
 
 REPO = Path(__file__).resolve().parents[2]
-CATEGORIES = ("chair", "sofa", "diningtable", "bed")
 SIZE = 128
 AZIMUTHS = tuple(range(0, 360, 45))
 SHEET_ELEVATION = 20.0

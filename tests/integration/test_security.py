@@ -38,12 +38,12 @@ from PIL import Image
 from ispa.pose.v1 import pose_pb2, pose_pb2_grpc
 from ispa_client import PoseClient, Unauthenticated
 from ispa_lab.loadgen import open_channel, rss_mb
+from ispa_server.calls import SESSION_HEADER
 from ispa_server.sessions import SessionOptions, SessionSpec, encode_session_id
 from ispa_server.templates import TemplateRegistry
 
 C: TypeAlias = grpc.StatusCode
 TOKEN = "s3cret-token-9f2c"
-SESSION_HEADER = "x-ispa-session"
 
 
 def png(rgb: np.ndarray) -> bytes:

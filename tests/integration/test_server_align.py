@@ -14,11 +14,10 @@ from PIL import Image
 
 from ispa.pose.v1 import pose_pb2, pose_pb2_grpc
 from ispa_client import PoseClient, Viewpoint
+from ispa_server.calls import SESSION_HEADER
 from ispa_server.geometry import Viewpoint as ServerViewpoint
 from ispa_server.geometry import symmetric_error_deg
 from ispa_server.templates import TemplateRegistry
-
-SESSION_HEADER = "x-ispa-session"
 
 
 def png(rgb: np.ndarray) -> bytes:

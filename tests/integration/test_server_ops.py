@@ -22,8 +22,8 @@ from grpcurl import find_grpcurl, grpcurl
 from PIL import Image
 
 from ispa.pose.v1 import pose_pb2, pose_pb2_grpc
+from ispa_server.calls import SESSION_HEADER
 
-SESSION_HEADER = "x-ispa-session"
 SERVICE = "ispa.pose.v1.PoseService"
 SERVING = health_pb2.HealthCheckResponse.SERVING
 NOT_SERVING = health_pb2.HealthCheckResponse.NOT_SERVING

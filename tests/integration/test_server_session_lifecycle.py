@@ -21,10 +21,10 @@ from prometheus_client.parser import text_string_to_metric_families
 
 from ispa.pose.v1 import pose_pb2, pose_pb2_grpc
 from ispa_client import PoseClient
+from ispa_server.calls import SESSION_HEADER
 from ispa_server.sessions import SessionOptions, SessionSpec, encode_session_id
 
 TTL_S = 0.4
-SESSION_HEADER = "x-ispa-session"
 
 
 def png(rgb: np.ndarray) -> bytes:

@@ -15,10 +15,10 @@ from conftest import RunningServer, running_server, test_settings
 from PIL import Image
 
 from ispa.pose.v1 import pose_pb2, pose_pb2_grpc
+from ispa_server.calls import SESSION_HEADER
 from ispa_server.sessions import SessionOptions, SessionSpec, encode_session_id
 
 C = grpc.StatusCode
-SESSION_HEADER = "x-ispa-session"
 W, H = 64, 48
 
 

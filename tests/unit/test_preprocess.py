@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from ispa_export.synthesis import jitter_box, nocs_grid, sample_viewpoint, synthesize
-from ispa_server.geometry import Viewpoint
+from ispa_server.geometry import Viewpoint, backproject, project
 from ispa_server.preprocess import (
     BOX_MARGIN,
     DISPARITY_SIZE,
@@ -29,7 +29,6 @@ from ispa_server.preprocess import (
     square_crop_matrix,
     warp,
 )
-from ispa_server.rendering import backproject, project
 
 REPO = Path(__file__).resolve().parents[2]
 SIZE = 96

@@ -10,11 +10,10 @@ import numpy as np
 import pytest
 
 from ispa_server.meshes import merged_mesh
-from ispa_server.parts import PART_NAMES
+from ispa_server.parts import CATEGORIES, PART_NAMES
 from ispa_server.templates import Template, TemplateRegistry, UnknownTemplate
 
 TEMPLATES = Path(__file__).resolve().parents[2] / "templates"
-CATEGORIES = ("chair", "sofa", "diningtable", "bed")
 SYMMETRY = {"chair": 1, "sofa": 1, "diningtable": 2, "bed": 1}
 """The shipped templates: only the rectangular table looks the same after a half turn."""
 

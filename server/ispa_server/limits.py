@@ -1,0 +1,15 @@
+"""The ranges a session's and a request's options must lie in: one home for the settings,
+the session store, the converters and the aligner (and ``docs/server.md``)."""
+
+from __future__ import annotations
+
+from ispa_server.geometry import COARSE_BINS
+
+IMAGE_SIZE_RANGE = (96, 384)
+"""Template render sizes (the ``image_size`` session option) the server accepts, pixels."""
+MAX_ITERATIONS_RANGE = (1, 50)
+"""Allowed refinement iteration counts per request."""
+MAX_HYPOTHESES = COARSE_BINS.azimuth_bins
+"""Most coarse hypotheses per alignment: one per coarse azimuth class (16)."""
+MAX_TAU_DEG = 180.0
+"""Largest stop tolerance per axis, degrees."""
