@@ -6,6 +6,9 @@ export PYOPENGL_PLATFORM ?= egl
 APT_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6 libopengl0 libgl1 mate-backgrounds nginx
 PROTO := proto/ispa/pose/v1/pose.proto
 
+# $(call needs,FILE,TARGET): stop with one line when FILE, which TARGET makes, is missing.
+needs = @test -e $(1) || { echo "make $@: $(1) is missing: run 'make $(2)' first" >&2; exit 1; }
+
 .PHONY: help setup apt venv serve test test-full grpcurl lint typecheck proto proto-check data templates \
         cache train export eval eval-apps bench bench-render test-container clean
 
@@ -69,6 +72,7 @@ train: cache ## Train every network on the cache (resumes from runs/train/checkp
 	$(MAKE) export
 
 export: venv ## Export the trained networks to models/ (ONNX + manifest, parity-checked)
+	$(call needs,runs/train/checkpoint.pt,train)
 	$(VENV)/bin/ispa-export --checkpoint runs/train/checkpoint.pt --out models
 
 eval: data ## Evaluate the committed models on the held-out instances; writes models/evaluation.json and the model card table
@@ -83,6 +87,7 @@ bench-render: venv ## Render benchmark: per-frame time at 128² and 224², creat
 	$(VENV)/bin/ispa-bench-render
 
 bench: venv ## Service benchmark (latency breakdown, overhead, throughput, memory)
+	$(call needs,data/sweethome3d/index.json,data)
 	$(VENV)/bin/ispa-bench --json build/bench.json
 
 test-container: venv ## Build the image with buildah from a debootstrapped bookworm, run it, check health + Align (root; ~6 min first run)

@@ -88,6 +88,8 @@ from ispa_server.templates import TemplateRegistry
 log = logging.getLogger("ispa_lab.bench")
 
 SECTIONS = ("latency", "throughput", "reference", "memory", "soak")
+PHOTO_SECTIONS = ("latency", "throughput", "reference", "soak")
+"""The sections that align held-out photos (they need the dataset index)."""
 ITERATION_COUNTS = (1, 3, 5, 10)
 CLIENT_COUNTS = (1, 2, 4, 8, 16)
 DEFAULT_SIZE = 192
@@ -584,7 +586,7 @@ def run(cfg: BenchConfig, sections: Sequence[str]) -> dict[str, Any]:
             "sizes": asdict(cfg.sizes),
         }
     }
-    need_photos = any(x in sections for x in ("latency", "throughput", "reference", "soak"))
+    need_photos = any(x in sections for x in PHOTO_SECTIONS)
     photos: list[HeldOutPhoto] = []
     if need_photos:
         count = max(cfg.sizes.reference_photos, 8)
@@ -703,6 +705,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--seed", type=int, default=7)
     a = ap.parse_args(argv)
+    sections = a.only or SECTIONS
+    if not a.index.is_file() and set(sections) & set(PHOTO_SECTIONS):
+        ap.error(f"{a.index} not found: run 'make data' first (or give --index)")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
     cfg = BenchConfig(
@@ -713,7 +718,7 @@ def main(argv: list[str] | None = None) -> int:
         sizes=QUICK if a.quick else FULL,
         seed=a.seed,
     )
-    report = run(cfg, a.only or SECTIONS)
+    report = run(cfg, sections)
     report["environment"]["command"] = " ".join(["ispa-bench", *(argv or sys.argv[1:])])
     report["environment"]["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
     sys.stdout.write(format_report(report))

@@ -7,12 +7,16 @@ scale as our exact one, which is checked here on real renders.
 
 from __future__ import annotations
 
+import json
 from collections.abc import Iterator
+from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import MODELS, TEMPLATES, HeldOutPhoto
+import skimage
+from conftest import MODELS, TEMPLATES, HeldOutPhoto, _heldout_index
 
+from ispa_lab import bench
 from ispa_lab.reference_loop import ReferenceLoop, flow_disparity
 from ispa_server.geometry import Viewpoint
 from ispa_server.model_set import ModelSet
@@ -62,3 +66,44 @@ def test_reference_loop_runs_its_fixed_iterations(
     assert res.iterations == 3 and res.start == again.start
     assert res.viewpoint == again.viewpoint  # deterministic for a seed
     assert res.timings.render_ms > 0 and res.timings.total_ms >= res.timings.render_ms
+
+
+def _bench_args(tmp_path: Path) -> list[str]:
+    root, _ = _heldout_index()  # imports the dataset when it is not there yet
+    backgrounds = Path(skimage.__file__).parent / "data"
+    return ["--index", str(root / "index.json"), "--backgrounds", str(backgrounds),
+            "--json", str(tmp_path / "bench.json")]  # fmt: skip
+
+
+def test_quick_bench_latency_section_reports_its_headline_figures(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``ispa-bench --quick`` end to end for its latency section (~30 s; all of it: slow)."""
+    assert bench.main(["--quick", "--only", "latency", *_bench_args(tmp_path)]) == 0
+    report = json.loads((tmp_path / "bench.json").read_text())
+    assert report["environment"]["quick"] and report["align_ms_p50"] > 0
+    assert report["serving_overhead_ratio"] > 0
+    assert "align_ms_p50" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_quick_bench_runs_every_section(tmp_path: Path) -> None:
+    """The whole ``ispa-bench --quick`` (about 4 minutes on two busy cores)."""
+    assert bench.main(["--quick", *_bench_args(tmp_path)]) == 0
+    report = json.loads((tmp_path / "bench.json").read_text())
+    assert {
+        "throughput_1",
+        "reference_speedup",
+        "rss_mb_per_session",
+        "soak_rss_growth_ratio",
+    } <= set(report)
+
+
+def test_bench_without_the_dataset_says_which_target_to_run(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    with pytest.raises(SystemExit) as exc:
+        bench.main(["--quick", "--index", str(tmp_path / "missing.json")])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].endswith("not found: run 'make data' first (or give --index)")
