@@ -6,6 +6,9 @@ export PYOPENGL_PLATFORM ?= egl
 APT_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6 libopengl0 libgl1 mate-backgrounds nginx
 PROTO := proto/ispa/pose/v1/pose.proto
 
+# $(call needs,FILE,TARGET): stop with one line when FILE, which TARGET makes, is missing.
+needs = @test -e $(1) || { echo "make $@: $(1) is missing: run 'make $(2)' first" >&2; exit 1; }
+
 .PHONY: help setup apt venv serve test test-full grpcurl lint typecheck proto proto-check data sweethome3d generated templates \
         cache train export eval eval-apps bench bench-render test-container clean
 
@@ -23,19 +26,20 @@ $(VENV)/.installed: pyproject.toml
 	$(PY) -m pip install -q -e '.[dev]'
 	touch $@
 
-venv: $(VENV)/.installed ## Create the virtual environment with every extra (dev = server + train + tools)
+venv: $(VENV)/.installed ## Create the virtual environment with every extra (dev = server + train + lab + tools)
 
 setup: apt venv ## apt packages + virtual environment
 
 serve: setup ## Set up, then start the server on :50051 (metrics on :9464) with the shipped models and templates
 	$(VENV)/bin/ispa-server
 
-lint: venv ## ruff (lint + format check)
+lint: venv ## ruff (lint + format check) and the import contracts (pyproject.toml [tool.importlinter])
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
+	$(VENV)/bin/lint-imports
 
 typecheck: venv ## mypy on the packages
-	$(VENV)/bin/mypy client/ispa_client server/ispa_server export/ispa_export
+	$(VENV)/bin/mypy client/ispa_client server/ispa_server export/ispa_export lab/ispa_lab
 
 proto: venv ## Regenerate the gRPC stubs from proto/
 	$(PY) -m grpc_tools.protoc -Iproto --python_out=client --pyi_out=client --grpc_python_out=client $(PROTO)
@@ -94,6 +98,7 @@ train: cache ## Train every network on the cache (resumes from runs/train/checkp
 	$(MAKE) export
 
 export: venv ## Export the trained networks to models/ (ONNX + manifest, parity-checked)
+	$(call needs,runs/train/checkpoint.pt,train)
 	$(VENV)/bin/ispa-export --checkpoint runs/train/checkpoint.pt --out models
 
 eval: sweethome3d ## Evaluate the committed models on the held-out instances; writes models/evaluation.json and the model card table
@@ -101,13 +106,14 @@ eval: sweethome3d ## Evaluate the committed models on the held-out instances; wr
 	  --count 50 --seed 7 --json models/evaluation.json --plot docs/evaluation.png --model-card models/README.md
 
 eval-apps: sweethome3d ## Measure the applications (localization, part transfer) on held-out meshes; writes build/localize.json, build/parts.json
-	$(PY) -m ispa_server.applications_eval localize --episodes 50 --survey 12 --survey 0 --strips build/strips --n-strips 1 --json build/localize.json & \
-	$(PY) -m ispa_server.applications_eval parts --images 50 --with-truth --json build/parts.json & wait
+	$(PY) -m ispa_lab.applications_eval localize --episodes 50 --survey 12 --survey 0 --strips build/strips --n-strips 1 --json build/localize.json & \
+	$(PY) -m ispa_lab.applications_eval parts --images 50 --with-truth --json build/parts.json & wait
 
 bench-render: venv ## Render benchmark: per-frame time at 128² and 224², creation and warm-up
 	$(VENV)/bin/ispa-bench-render
 
 bench: venv ## Service benchmark (latency breakdown, overhead, throughput, memory)
+	$(call needs,data/sweethome3d/index.json,sweethome3d)
 	$(VENV)/bin/ispa-bench --json build/bench.json
 
 test-container: venv ## Build the image with buildah from a debootstrapped bookworm, run it, check health + Align (root; ~6 min first run)

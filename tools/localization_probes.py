@@ -37,25 +37,24 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
+from ispa_client.localization import fuse_estimates
+from ispa_export.synthesis import load_backgrounds, sample_viewpoint
+from ispa_lab.evaluate import TEMPLATE_SIZE, randomize_untextured
+from ispa_lab.heldout import CATEGORIES, heldout_photos, split_meshes
+from ispa_lab.localization import FRAME_SIZE, CameraSimulator
 from ispa_server.aligner import (
-    Aligner,
     AlignOptions,
 )
-from ispa_server.app import bins_from_manifest
-from ispa_server.evaluate import TEMPLATE_SIZE, randomize_untextured
 from ispa_server.geometry import (
     Viewpoint,
     relative_delta,
     symmetric_error_deg,
     wrap_angle,
 )
-from ispa_server.heldout import CATEGORIES, heldout_photos, split_meshes
-from ispa_server.localization import FRAME_SIZE, CameraSimulator, fuse_estimates
 from ispa_server.meshes import to_scene
-from ispa_server.networks import NetworkSet
-from ispa_server.preprocess import prepare_render
+from ispa_server.model_set import ModelSet
+from ispa_server.preprocess import Box, prepare_render
 from ispa_server.rendering import TemplateRenderer
-from ispa_server.synthesis import load_backgrounds, sample_viewpoint
 from ispa_server.templates import Template, TemplateRegistry
 
 
@@ -63,16 +62,15 @@ class Probe:
     """Networks, templates and one template renderer per category."""
 
     def __init__(self, models: Path, templates: Path) -> None:
-        self.nets = NetworkSet(models, threads=1)  # as the server
-        self.al = Aligner(self.nets, bins_from_manifest(self.nets.manifest.raw))
+        self.models = ModelSet.load(models, threads=1)  # as the server
+        self.al = self.models.aligner()
         self.registry = TemplateRegistry.load(templates)
         self.renderers: dict[str, TemplateRenderer] = {}
 
     def template(self, category: str) -> tuple[Template, TemplateRenderer]:
         t = self.registry.for_category(category)
         if category not in self.renderers:
-            ms = self.nets.manifest.template_multisample
-            self.renderers[category] = TemplateRenderer(t, TEMPLATE_SIZE, multisample=ms)
+            self.renderers[category] = self.models.template_renderer(t, TEMPLATE_SIZE)
         return t, self.renderers[category]
 
     def close(self) -> None:
@@ -87,7 +85,7 @@ class Probe:
         """α and CNN_D features of the template rendered at ``vp`` (the template's slot)."""
         at, r = self.al.render_template(renderer, vp)
         prep = prepare_render(r.rgb, r.alpha, r.depth, at)
-        d = self.nets.run("disparity", {"disparity": prep.disparity[None]})
+        d = self.models.networks.run("disparity", {"disparity": prep.disparity[None]})
         return prep.alpha[None], d["disparity_features"]
 
 
@@ -156,7 +154,7 @@ def pairs(p: Probe, a: argparse.Namespace) -> None:
         def shoot(scene: trimesh.Scene, vp: Viewpoint, seed: int):  # type: ignore[no-untyped-def]
             photo_r.set_object(scene)
             rgb, box = CameraSimulator(photo_r, bgs, seed).frame(vp)
-            return p.al.photo_features(rgb, box)
+            return p.al.photo_features(rgb, Box(*box))
 
         for cat in CATEGORIES:
             t, tr = p.template(cat)

@@ -10,8 +10,9 @@
     ispa parts IMAGE --category chair --out labels.png [--overlay OUT.png] [--json]
 
 ``localize --simulate`` plays the camera itself: it renders MESH from the camera's
-viewpoint, asks the server how to move, moves, and repeats. It runs server-side code
-(rendering), so it needs the server extra installed next to the client.
+viewpoint, asks the server how to move, moves, and repeats. The simulated camera
+(rendering) is the lab's (``ispa_lab.localization``), found through the
+``ispa.simulators`` entry point, so it needs the lab extra installed next to the client.
 
 The server is ``--server`` or ``$ISPA_SERVER`` (default localhost:50051), the
 bearer token ``--token`` or ``$ISPA_TOKEN``. Human-readable output by default
@@ -36,6 +37,7 @@ import numpy as np
 from ispa_client.client import DEFAULT_TARGET, PoseClient
 from ispa_client.errors import IspaError
 from ispa_client.images import load_rgb
+from ispa_client.localization import CONTROLLERS, DEFAULT_STEPS, DEFAULT_SURVEY, DEFAULT_TAU
 from ispa_client.types import AlignmentResult, AlignmentStep, ServingStatus, Viewpoint
 
 
@@ -142,9 +144,9 @@ def build_parser() -> argparse.ArgumentParser:
         type=_tau,
         default=None,
         metavar="a[,b,c]",
-        help="tolerance in degrees (with --simulate: stop once every |move| < tau, default 5)",
+        help=f"tolerance in degrees (with --simulate: stop once every |move| < tau, default {DEFAULT_TAU:g})",
     )
-    sim = p.add_argument_group("simulation (needs the server extra)")
+    sim = p.add_argument_group("simulation (needs the lab extra)")
     sim.add_argument(
         "--simulate", action="store_true", help="play the camera around --mesh until aligned"
     )
@@ -168,9 +170,9 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument(
         "--steps",
         type=_at_least_one,
-        default=8,
+        default=DEFAULT_STEPS,
         metavar="N",
-        help="at most N moves after the survey",
+        help=f"at most N moves after the survey (default {DEFAULT_STEPS})",
     )
     sim.add_argument(
         "--backgrounds",
@@ -181,7 +183,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sim.add_argument(
         "--controller",
-        choices=("latest", "gated", "fused"),
+        choices=CONTROLLERS,
         default="fused",
         help="fused (default): move by the consensus of every frame's estimate, carried "
         "by the camera's own motion; gated: by each answer unless it contradicts that "
@@ -190,11 +192,11 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument(
         "--survey",
         type=survey_frames,
-        default=12,
+        default=DEFAULT_SURVEY,
         metavar="N",
         help="first circle the object: N frames 360/N degrees apart, so that the camera "
-        "knows where it started from views all around (default 12; 0 = head straight "
-        "for the reference)",
+        f"knows where it started from views all around (default {DEFAULT_SURVEY}; 0 = head "
+        "straight for the reference)",
     )
     sim.add_argument("--seed", type=int, default=0)
     sim.add_argument("--strip", metavar="OUT.png", help="write the camera's view at every step")
@@ -326,9 +328,22 @@ def _localize(client: PoseClient, args: argparse.Namespace) -> int:
     return 0
 
 
-_SIMULATE_NEEDS = (
-    "--simulate runs the renderer: install the server extra (pip install 'ispa[server]')"
-)
+_SIMULATE_NEEDS = "--simulate runs the renderer: install the lab extra (pip install 'ispa[lab]')"
+SIMULATORS = "ispa.simulators"
+"""Entry-point group of the simulated camera (``localize``); the lab registers it, so the
+client never imports the lab (or the server) itself."""
+
+
+def _load_simulator() -> Callable[..., Any]:
+    """The ``localize`` simulator plugged in by the lab; ImportError when it is missing."""
+    from importlib.metadata import entry_points
+
+    found = list(entry_points(group=SIMULATORS, name="localize"))
+    if not found:
+        raise ImportError(f"no {SIMULATORS!r} entry point named 'localize'")
+    return found[0].load()  # type: ignore[no-any-return]
+
+
 _DEFAULT_BACKGROUNDS = "/usr/share/backgrounds/mate/nature"
 
 
@@ -337,9 +352,7 @@ def _simulate(client: PoseClient, args: argparse.Namespace) -> int:
         _err("ispa: error: localize --simulate needs --mesh MESH and --reference IMAGE only")
         return 2
     try:
-        # Server-side code, imported only here so that the client install stays light.
-        from ispa_server.geometry import Viewpoint as ServerViewpoint
-        from ispa_server.localization import simulate_with_service
+        simulate_with_service = _load_simulator()
     except ImportError as exc:
         _fail(f"{_SIMULATE_NEEDS} ({exc})")
         return 1
@@ -357,8 +370,8 @@ def _simulate(client: PoseClient, args: argparse.Namespace) -> int:
             args.mesh,
             reference,
             reference_box=args.reference_box,
-            start=ServerViewpoint(*args.start) if args.start else None,
-            tau=args.tau or 5.0,
+            start=Viewpoint(*args.start) if args.start else None,
+            tau=args.tau or DEFAULT_TAU,
             max_steps=args.steps,
             controller=args.controller,
             survey=args.survey,
@@ -590,7 +603,7 @@ def _whole_number(ok: Callable[[int], bool], expected: str) -> Callable[[str], i
 
 _at_least_one = _whole_number(lambda n: n >= 1, "at least 1")
 survey_frames = _whole_number(lambda n: n == 0 or n >= 2, "0 (no survey) or at least 2 frames")
-"""``--survey``'s type (also ``ispa_server.applications_eval``'s): 0 or at least 2."""
+"""``--survey``'s type (also ``ispa_lab.applications_eval``'s): 0 or at least 2."""
 
 
 def _tau(text: str) -> tuple[float, ...]:

@@ -35,6 +35,7 @@ from ispa_server.geometry import (
     Viewpoint,
     wrap_angle,
 )
+from ispa_server.limits import MAX_HYPOTHESES, MAX_ITERATIONS_RANGE
 from ispa_server.networks import Runner
 from ispa_server.preprocess import Box, mask_box, prepare_photo, prepare_render, square_crop_matrix
 from ispa_server.rendering import RenderResult, TemplateRenderer, render_or_fail
@@ -89,10 +90,11 @@ class AlignOptions:
         """Raise :class:`InvalidInput` on out-of-range options."""
         if len(self.tau) != 3 or not all(np.isfinite(t) and t >= 0 for t in self.tau):
             raise InvalidInput("tau must be three finite non-negative angles in degrees")
-        if not 1 <= self.max_iterations <= 50:
-            raise InvalidInput("max_iterations must be in 1..50")
-        if not 1 <= self.hypotheses <= COARSE_AZIMUTH_BINS:
-            raise InvalidInput(f"hypotheses must be in 1..{COARSE_AZIMUTH_BINS}")
+        lo, hi = MAX_ITERATIONS_RANGE
+        if not lo <= self.max_iterations <= hi:
+            raise InvalidInput(f"max_iterations must be in {lo}..{hi}")
+        if not 1 <= self.hypotheses <= MAX_HYPOTHESES:
+            raise InvalidInput(f"hypotheses must be in 1..{MAX_HYPOTHESES}")
         if self.start is not None and not all(np.isfinite(self.start.angles())):
             raise InvalidInput("start viewpoint must be finite")
 
@@ -146,6 +148,22 @@ class Timings:
     render_ms: float = 0.0
     inference_ms: float = 0.0
     total_ms: float = 0.0
+
+    def merged(self, *others: Timings, total_ms: float | None = None) -> Timings:
+        """Stage-by-stage sums of these timings and ``others`` (the parts of one request).
+
+        ``total_ms`` replaces the summed total when given: the parts of a request may
+        overlap or leave gaps, so its wall-clock total is measured, not added up.
+        """
+        parts = (self, *others)
+        return Timings(
+            decode_ms=sum(t.decode_ms for t in parts),
+            features_ms=sum(t.features_ms for t in parts),
+            coarse_ms=sum(t.coarse_ms for t in parts),
+            render_ms=sum(t.render_ms for t in parts),
+            inference_ms=sum(t.inference_ms for t in parts),
+            total_ms=sum(t.total_ms for t in parts) if total_ms is None else total_ms,
+        )
 
 
 @dataclass(frozen=True)

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from conftest import MODELS, TEMPLATES
 
-from ispa_server.evaluate import main, read_labelled_photos
+from ispa_lab.evaluate import main, read_labelled_photos
 from ispa_server.geometry import Viewpoint
 from ispa_server.rendering import RendererUnavailable, TemplateRenderer
 from ispa_server.templates import TemplateRegistry

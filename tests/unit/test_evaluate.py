@@ -13,8 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ispa_server.aligner import AlignOptions
-from ispa_server.evaluate import (
+from ispa_lab.evaluate import (
     GROSS_DEG,
     Evaluation,
     Outcome,
@@ -22,6 +21,7 @@ from ispa_server.evaluate import (
     model_card_table,
     write_model_card,
 )
+from ispa_server.aligner import AlignOptions
 from ispa_server.geometry import Viewpoint
 
 
@@ -93,7 +93,7 @@ def outcome(
 
 def evaluation(outcomes: list[Outcome], symmetry: dict[str, int]) -> Evaluation:
     return Evaluation(
-        aligner=None,  # type: ignore[arg-type]  # report() runs nothing
+        models=None,  # type: ignore[arg-type]  # report() runs nothing
         templates=FakeRegistry(symmetry),  # type: ignore[arg-type]
         backgrounds=[],
         options=AlignOptions(),

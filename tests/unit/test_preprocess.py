@@ -13,7 +13,8 @@ import cv2
 import numpy as np
 import pytest
 
-from ispa_server.geometry import Viewpoint
+from ispa_export.synthesis import jitter_box, nocs_grid, sample_viewpoint, synthesize
+from ispa_server.geometry import Viewpoint, backproject, project
 from ispa_server.preprocess import (
     BOX_MARGIN,
     DISPARITY_SIZE,
@@ -28,8 +29,6 @@ from ispa_server.preprocess import (
     square_crop_matrix,
     warp,
 )
-from ispa_server.rendering import backproject, project
-from ispa_server.synthesis import jitter_box, nocs_grid, sample_viewpoint, synthesize
 
 REPO = Path(__file__).resolve().parents[2]
 SIZE = 96

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from ispa_server.preprocess import Box
-from ispa_server.synthesis import Augment, jpeg_roundtrip, texture_object, truncate_box
+from ispa_export.synthesis import Augment, jpeg_roundtrip, texture_object, truncate_box
 
 
 def _object(size: int = 64) -> tuple[np.ndarray, np.ndarray]:
@@ -65,7 +65,7 @@ def test_synthesize_without_augment_draws_the_same_photo_as_before(tmp_path) -> 
     """augment=None must not consume random numbers: the held-out protocol stays the same."""
     trimesh = pytest.importorskip("trimesh")
     from ispa_server.rendering import RendererUnavailable, TemplateRenderer
-    from ispa_server.synthesis import synthesize
+    from ispa_export.synthesis import synthesize
 
     scene = trimesh.Scene(trimesh.creation.box(extents=(0.5, 0.4, 0.7)))
     try:

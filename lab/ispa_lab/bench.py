@@ -21,7 +21,7 @@ of medians taken in the same run:
     estimate of :attr:`LoadResult.throughput`; the CPU seconds the server and the
     clients spend per alignment give ``concurrency_gain_bound``, what two cores allow.
 ``reference``
-    :class:`~ispa_server.reference_loop.ReferenceLoop` (the released pipeline's shape)
+    :class:`~ispa_lab.reference_loop.ReferenceLoop` (the released pipeline's shape)
     against ours with default settings on the same held-out photos:
     ``reference_speedup`` (median time per alignment, theirs ÷ ours) and both MedErr.
 ``memory``
@@ -31,7 +31,7 @@ of medians taken in the same run:
     16 clients for a bounded time; ``soak_rss_growth_ratio`` = server RSS at the end
     ÷ RSS after the warm-up, both under load.
 
-Held-out photos are :func:`~ispa_server.heldout.heldout_photos` of the test split
+Held-out photos are :func:`~ispa_lab.heldout.heldout_photos` of the test split
 over background photos never used in training.
 
 Example::
@@ -55,12 +55,8 @@ from typing import Any
 
 import numpy as np
 
-from ispa_server.aligner import Aligner, AlignOptions
-from ispa_server.app import bins_from_manifest
-from ispa_server.geometry import geodesic_error_deg, med_err
-from ispa_server.heldout import HeldOutPhoto, heldout_photos
-from ispa_server.images import decode_encoded
-from ispa_server.loadgen import (
+from ispa_lab.heldout import HeldOutPhoto, heldout_photos
+from ispa_lab.loadgen import (
     ServerProcess,
     align_request,
     cpu_seconds,
@@ -69,7 +65,13 @@ from ispa_server.loadgen import (
     soak,
     tree_cpu_seconds,
 )
-from ispa_server.networks import NetworkSet, Runner
+from ispa_lab.reference_loop import ReferenceLoop
+from ispa_server.aligner import AlignOptions
+from ispa_server.calls import SESSION_HEADER
+from ispa_server.geometry import geodesic_error_deg, med_err
+from ispa_server.images import decode_encoded
+from ispa_server.model_set import ModelSet
+from ispa_server.networks import Runner
 from ispa_server.preprocess import (
     Box,
     cell_mask,
@@ -79,14 +81,15 @@ from ispa_server.preprocess import (
     square_crop_matrix,
     warp,
 )
-from ispa_server.reference_loop import ReferenceLoop
 from ispa_server.rendering import TemplateRenderer
 from ispa_server.settings import ServerSettings
 from ispa_server.templates import TemplateRegistry
 
-log = logging.getLogger("ispa_server.bench")
+log = logging.getLogger("ispa_lab.bench")
 
 SECTIONS = ("latency", "throughput", "reference", "memory", "soak")
+PHOTO_SECTIONS = ("latency", "throughput", "reference", "soak")
+"""The sections that align held-out photos (they need the dataset index)."""
 ITERATION_COUNTS = (1, 3, 5, 10)
 CLIENT_COUNTS = (1, 2, 4, 8, 16)
 DEFAULT_SIZE = 192
@@ -219,12 +222,10 @@ def bench_latency(cfg: BenchConfig, photos: list[HeldOutPhoto]) -> dict[str, Any
     trials = cfg.sizes.latency_trials
     registry = TemplateRegistry.load(cfg.templates)
     template = registry.for_category(cfg.category)
-    networks = NetworkSet(cfg.models, threads=SERVER_THREADS)
-    timed = TimedRunner(networks)
-    aligner = Aligner(timed, bins_from_manifest(networks.manifest.raw))
-    renderer = TemplateRenderer(
-        template, DEFAULT_SIZE, multisample=networks.manifest.template_multisample
-    )
+    models = ModelSet.load(cfg.models, threads=SERVER_THREADS)
+    timed = TimedRunner(models.networks)
+    aligner = models.aligner(timed)
+    renderer = models.template_renderer(template, DEFAULT_SIZE)
     chairs = [p for p in photos if p.category == cfg.category] or photos
 
     inproc_cpu: list[float] = []
@@ -258,7 +259,7 @@ def bench_latency(cfg: BenchConfig, photos: list[HeldOutPhoto]) -> dict[str, Any
                     ),
                     timeout=120,
                 ).session_id
-                md = (("x-ispa-session", sid),)
+                md = ((SESSION_HEADER, sid),)
                 counts = ITERATION_COUNTS if batching else (5,)
                 for n in counts:
                     reqs = []
@@ -353,7 +354,7 @@ def _breakdown(runs: list[tuple[Any, float, list]], renderer: TemplateRenderer, 
 
 def _prep_split(renderer: TemplateRenderer, frames: int = 20) -> tuple[float, float]:
     """Median ms of (crop + normalize + α grid) and of the exact disparity map."""
-    from ispa_server.bench_render import bench_viewpoints
+    from ispa_lab.bench_render import bench_viewpoints
 
     crop, dmap = [], []
     for vp in bench_viewpoints(frames, seed=1):
@@ -431,8 +432,8 @@ def bench_throughput(cfg: BenchConfig, photos: list[HeldOutPhoto]) -> dict[str, 
 def bench_reference(cfg: BenchConfig, photos: list[HeldOutPhoto]) -> dict[str, Any]:
     """Time and MedErr of the reference loop and of ours on the same held-out photos."""
     registry = TemplateRegistry.load(cfg.templates)
-    nets = NetworkSet(cfg.models, threads=SERVER_THREADS)
-    aligner = Aligner(nets, bins_from_manifest(nets.manifest.raw))
+    models = ModelSet.load(cfg.models, threads=SERVER_THREADS)
+    aligner = models.aligner()
     reference = ReferenceLoop(aligner)
     rng = np.random.default_rng(cfg.seed)
     renderers: dict[str, TemplateRenderer] = {}
@@ -440,10 +441,8 @@ def bench_reference(cfg: BenchConfig, photos: list[HeldOutPhoto]) -> dict[str, A
     try:
         for i, p in enumerate(photos):
             if p.category not in renderers:
-                renderers[p.category] = TemplateRenderer(
-                    registry.for_category(p.category),
-                    DEFAULT_SIZE,
-                    multisample=nets.manifest.template_multisample,
+                renderers[p.category] = models.template_renderer(
+                    registry.for_category(p.category), DEFAULT_SIZE
                 )
             r = renderers[p.category]
             if i == 0:  # warm both paths once
@@ -587,7 +586,7 @@ def run(cfg: BenchConfig, sections: Sequence[str]) -> dict[str, Any]:
             "sizes": asdict(cfg.sizes),
         }
     }
-    need_photos = any(x in sections for x in ("latency", "throughput", "reference", "soak"))
+    need_photos = any(x in sections for x in PHOTO_SECTIONS)
     photos: list[HeldOutPhoto] = []
     if need_photos:
         count = max(cfg.sizes.reference_photos, 8)
@@ -706,6 +705,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--seed", type=int, default=7)
     a = ap.parse_args(argv)
+    sections = a.only or SECTIONS
+    if not a.index.is_file() and set(sections) & set(PHOTO_SECTIONS):
+        ap.error(f"{a.index} not found: run 'make data' first (or give --index)")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
     cfg = BenchConfig(
@@ -716,7 +718,7 @@ def main(argv: list[str] | None = None) -> int:
         sizes=QUICK if a.quick else FULL,
         seed=a.seed,
     )
-    report = run(cfg, a.only or SECTIONS)
+    report = run(cfg, sections)
     report["environment"]["command"] = " ".join(["ispa-bench", *(argv or sys.argv[1:])])
     report["environment"]["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
     sys.stdout.write(format_report(report))

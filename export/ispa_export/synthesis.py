@@ -169,7 +169,8 @@ def jpeg_roundtrip(rng: np.random.Generator, img: np.ndarray) -> np.ndarray:
     ok, buf = cv2.imencode(".jpg", img[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, q])
     if not ok:
         return img
-    return cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1].copy()
+    out = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+    return img if out is None else out[..., ::-1].copy()
 
 
 @dataclass
