@@ -477,6 +477,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--max-iterations", type=int, default=10)
     ap.add_argument("--tau", type=float, default=1.0)
     ap.add_argument("--hypotheses", type=int, default=2)
+    ap.add_argument(
+        "--flip", action="store_true", help="also refine each start turned by 180° (AlignOptions.flip)"
+    )
     ap.add_argument("--method", choices=["ispa", "direct", "both"], default="both")
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument(
@@ -499,7 +502,9 @@ def main(argv: list[str] | None = None) -> None:
     models = ModelSet.load(a.models, threads=a.threads)
     if a.template_multisample is None:  # render templates as the networks saw them
         a.template_multisample = models.template_multisample
-    opts = AlignOptions(tau=(a.tau,) * 3, max_iterations=a.max_iterations, hypotheses=a.hypotheses)
+    opts = AlignOptions(
+        tau=(a.tau,) * 3, max_iterations=a.max_iterations, hypotheses=a.hypotheses, flip=a.flip
+    )
     ev = Evaluation(
         models=models,
         templates=TemplateRegistry.load(a.templates),
@@ -544,6 +549,7 @@ def main(argv: list[str] | None = None) -> None:
         "max_iterations": a.max_iterations,
         "tau_deg": a.tau,
         "hypotheses": a.hypotheses,
+        "flip": a.flip,
         "backgrounds": [str(b) for b in a.backgrounds or []],
         "source": str(a.index or a.meshes or a.photos),
         "split": a.split,

@@ -9,8 +9,10 @@ One alignment of a photo I_a against a session's template:
    compute F_b, the exact disparity map and CNN_D, then CNN_R gives Δθ, Δφ and the
    tilt ψ of I_a relative to the untilted render; update θ += Δθ, φ += Δφ, ψ = Δψ;
 4. stop when |Δθ|, |Δφ| and the change of ψ are all below τ, or after n iterations;
-5. with several hypotheses, keep the one whose final render the pose head is most
-   confident is already aligned (the probability mass of Δθ within ±5°);
+5. with several hypotheses (the top-k of CNN_G, and with ``flip`` each one's 180°
+   turn too), keep the one whose last render CNN_R scores as most likely aligned with
+   the photo: its trained aligned/not-aligned output where the model set has one
+   (``aligned``), else the probability mass of Δθ within ±5°;
 6. with ``mirror``, run 1–5 also on the horizontally mirrored photo, mirror its result
    back ((θ, φ, ψ) → (−θ, φ, −ψ): the templates are symmetric about their left-right
    plane) and keep the more confident of the two.
@@ -78,6 +80,10 @@ class AlignOptions:
         Also align the horizontally mirrored photo and keep the more confident result
         (twice the work; a front/back or left/right confusion of the photo is often not
         made on its mirror image).
+    flip : bool
+        Also refine every starting viewpoint turned by 180° in azimuth (numbered after
+        the others) and keep the best scored: front/back confusions of CNN_G are the
+        commonest gross error (twice the work).
     """
 
     tau: tuple[float, float, float] = (1.0, 1.0, 1.0)
@@ -85,6 +91,7 @@ class AlignOptions:
     start: Viewpoint | None = None
     hypotheses: int = 1
     mirror: bool = False
+    flip: bool = False
 
     def validate(self) -> None:
         """Raise :class:`InvalidInput` on out-of-range options."""
@@ -319,7 +326,9 @@ class Aligner:
         disparity_features: np.ndarray,
     ) -> tuple[np.ndarray, float]:
         """CNN_R on one pair: decoded (Δθ, Δφ, ψ_a) = v_a − v_b in degrees, and the
-        probability mass of Δθ within ±5° (the confidence that they are aligned)."""
+        confidence that the two are aligned: the sigmoid of CNN_R's ``aligned`` output
+        (trained to tell views within 15° from others, 90° and 180° turns included), or
+        for model sets without it the probability mass of Δθ within ±5°."""
         out = self.runner.run(
             "pose",
             {
@@ -337,6 +346,8 @@ class Aligner:
                 float(self.tilt_bins.decode_probs(softmax(out["d_tilt"][0]))),
             ]
         )
+        if "aligned" in out:
+            return delta, float(1.0 / (1.0 + np.exp(-float(out["aligned"].ravel()[0]))))
         return delta, float(p_az[self._aligned].sum())
 
     # -- the loop -------------------------------------------------------------------
@@ -478,6 +489,8 @@ class Aligner:
             t0 = time.perf_counter()
             starts = [v for v, _ in self.coarse(pf, opts.hypotheses)]
             clock.coarse = (time.perf_counter() - t0) * 1000
+        if opts.flip:
+            starts += [replace(v, azimuth=v.azimuth + 180.0).wrapped() for v in starts]
         best: tuple[float, int, Viewpoint, list[AlignStep], bool] | None = None
         alternatives: list[tuple[Viewpoint, float]] = []
         for h, start in enumerate(starts):

@@ -463,3 +463,54 @@ def test_silhouette_is_drawn_in_the_photos_frame() -> None:
     iou = (on & want).sum() / (on | want).sum()
     assert iou > 0.9
     assert r.rendered[-1].distance == DEFAULT_DISTANCE
+
+
+# -- flipped starts and the trained scorer ------------------------------------------------
+
+
+@dataclass
+class FlipConfusedRunner(OracleRunner):
+    """A pose head fooled by front/back (it answers "aligned" from the far side) and a
+    trained ``aligned`` output that is not: high only within 15° of the truth."""
+
+    scorer: bool = True
+
+    def run(self, name: str, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        out = super().run(name, feeds)
+        if name != "pose":
+            return out
+        at = self.renderer.rendered[-1]
+        gap = float(wrap_angle(self.truth.azimuth - at.azimuth))
+        if abs(gap) > 90:  # the far side looks like the near one to CNN_R's Δ heads
+            out["d_azimuth"] = logits(AZIMUTH_BINS.n, int(AZIMUTH_BINS.encode(0.0)))
+        if self.scorer:
+            out["aligned"] = np.array([[8.0 if abs(gap) < 15 else -8.0]], np.float32)
+        return out
+
+
+def test_flip_refines_the_180_degree_turn_and_the_scorer_picks_it() -> None:
+    r = FakeRenderer()
+    # CNN_G's only guess is the back: class 1 (−146.25°), 180° from the truth's 37°.
+    runner = FlipConfusedRunner(r, TRUTH, coarse_order=(1,))
+    aligner = Aligner(runner)
+    plain = aligner.align(r, PHOTO, options=AlignOptions(max_iterations=6))  # type: ignore[arg-type]
+    assert az_gap(plain.viewpoint, TRUTH) > 150  # stuck on the far side
+    assert plain.score < 0.01  # ... and the scorer says so
+    res = aligner.align(r, PHOTO, options=AlignOptions(max_iterations=6, flip=True))  # type: ignore[arg-type]
+    assert len(res.alternatives) == 2 and res.hypothesis == 1
+    assert az_gap(res.viewpoint, TRUTH) < 1.0 and res.score > 0.99
+    assert res.coarse.azimuth == pytest.approx(-146.25 + 180.0)
+    # A given start is flipped too.
+    start = Viewpoint(-140.0, 10.0, 0.0)
+    res = aligner.align(r, PHOTO, options=AlignOptions(max_iterations=6, flip=True, start=start))  # type: ignore[arg-type]
+    assert [s.hypothesis for s in res.trajectory] == [1] * res.iterations
+    assert az_gap(res.viewpoint, TRUTH) < 1.0
+
+
+def test_without_a_scorer_output_the_delta_mass_decides() -> None:
+    r = FakeRenderer()
+    runner = FlipConfusedRunner(r, TRUTH, coarse_order=(1,), scorer=False)
+    res = Aligner(runner).align(r, PHOTO, options=AlignOptions(max_iterations=6, flip=True))  # type: ignore[arg-type]
+    # Both ends look aligned to the Δ heads: the ±5° mass ties and the first hypothesis stays.
+    assert res.hypothesis == 0 and res.score > 0.99
+    assert az_gap(res.viewpoint, TRUTH) > 150
