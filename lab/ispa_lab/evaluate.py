@@ -478,7 +478,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--tau", type=float, default=1.0)
     ap.add_argument("--hypotheses", type=int, default=2)
     ap.add_argument(
-        "--flip", action="store_true", help="also refine each start turned by 180° (AlignOptions.flip)"
+        "--flip",
+        action="store_true",
+        help="also refine each start turned by 180° (AlignOptions.flip)",
     )
     ap.add_argument("--method", choices=["ispa", "direct", "both"], default="both")
     ap.add_argument("--threads", type=int, default=None)
