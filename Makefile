@@ -9,7 +9,7 @@ PROTO := proto/ispa/pose/v1/pose.proto
 # $(call needs,FILE,TARGET): stop with one line when FILE, which TARGET makes, is missing.
 needs = @test -e $(1) || { echo "make $@: $(1) is missing: run 'make $(2)' first" >&2; exit 1; }
 
-.PHONY: help setup apt venv serve test test-full grpcurl lint typecheck proto proto-check data sweethome3d generated templates \
+.PHONY: help setup apt venv serve test test-full grpcurl lint typecheck proto proto-check data sweethome3d generated heldout-generated eval-generated templates \
         cache train export eval eval-apps bench bench-render test-container clean
 
 help: ## List the targets
@@ -78,6 +78,20 @@ generated: venv $(INFINIGEN_VENV)/.installed ## Generate procedural training fur
 	$(INFINIGEN_VENV)/bin/python tools/infinigen/generate.py data/generated-raw $(GENERATED_A) > data/generated-a.log 2>&1 & \
 	$(INFINIGEN_VENV)/bin/python tools/infinigen/generate.py data/generated-raw $(GENERATED_B) > data/generated-b.log 2>&1 & wait
 	$(VENV)/bin/ispa-import generated data/generated-raw --out data/generated
+
+# Held-out generated furniture: seeds far from the training ranges (never trained on), for ispa-eval --meshes.
+HELDOUT_GENERATED := chair:ChairFactory:900-905 chair:OfficeChairFactory:900-903 sofa:SofaFactory:900-905 \
+                     sofa:ArmChairFactory:900-903 diningtable:TableDiningFactory:900-909 bed:BedFrameFactory:900-909
+
+heldout-generated: $(INFINIGEN_VENV)/.installed ## Generate the held-out Infinigen furniture into data/heldout-generated (~15 min)
+	$(INFINIGEN_VENV)/bin/python tools/infinigen/generate.py data/heldout-generated $(HELDOUT_GENERATED)
+
+eval-generated: venv ## ispa-eval --meshes on each category of data/heldout-generated; writes build/eval-generated-<category>.json
+	$(call needs,data/heldout-generated/chair,heldout-generated)
+	for c in chair sofa diningtable bed; do \
+	  $(VENV)/bin/ispa-eval --meshes data/heldout-generated/$$c --category $$c --up z --front=-y \
+	    --backgrounds /usr/share/backgrounds/mate/nature --count 50 --seed 7 --json build/eval-generated-$$c.json || exit 1; \
+	done
 
 data: sweethome3d generated ## All training and evaluation meshes: Sweet Home 3D import + generated furniture
 
