@@ -242,14 +242,20 @@ class Aligner:
         batching layer in front of one).
     bins : (3,) MuLawBins
         Azimuth, elevation and tilt bins of the pose head (from the manifest).
+    tilt_sign : float
+        +1, or −1 for model sets trained with the old, opposite tilt sign (the
+        manifest's :attr:`~ispa_server.networks.Manifest.tilt_sign`).
     """
 
     def __init__(
         self,
         runner: Runner,
         bins: tuple[MuLawBins, MuLawBins, MuLawBins] = (AZIMUTH_BINS, ELEVATION_BINS, TILT_BINS),
+        *,
+        tilt_sign: float = 1.0,
     ) -> None:
         self.runner = runner
+        self.tilt_sign = tilt_sign
         self.az_bins, self.el_bins, self.tilt_bins = bins
         centers = self.az_bins.centers_deg()
         self._aligned = np.abs(centers) < ALIGNED_WINDOW_DEG
@@ -343,7 +349,7 @@ class Aligner:
             [
                 float(self.az_bins.decode_probs(p_az)),
                 float(self.el_bins.decode_probs(softmax(out["d_elevation"][0]))),
-                float(self.tilt_bins.decode_probs(softmax(out["d_tilt"][0]))),
+                self.tilt_sign * float(self.tilt_bins.decode_probs(softmax(out["d_tilt"][0]))),
             ]
         )
         if "aligned" in out:

@@ -64,7 +64,11 @@ class ModelSet:
             What runs the networks (a batching or instrumented layer in front of
             :attr:`networks`); the networks themselves when None.
         """
-        return Aligner(runner if runner is not None else self.networks, self.bins)
+        return Aligner(
+            runner if runner is not None else self.networks,
+            self.bins,
+            tilt_sign=self.manifest.tilt_sign,
+        )
 
     def template_renderer(
         self, template: Template, size: int, *, warmup: bool = True, multisample: int | None = None

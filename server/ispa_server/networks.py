@@ -46,6 +46,11 @@ class Runner(Protocol):
         ...
 
 
+TILT_CONVENTION = "pascal3d"
+"""What ``manifest.json``'s ``viewpoint_convention.tilt`` says for networks trained with
+PASCAL3D+'s tilt sign (a positive tilt turns the object counter-clockwise on screen)."""
+
+
 @dataclass(frozen=True)
 class Manifest:
     """The parts of ``manifest.json`` the serving code relies on."""
@@ -70,6 +75,14 @@ class Manifest:
         the field was recorded were trained on pyrender's fixed 4× MSAA.
         """
         return int(self.raw.get("template_render", {}).get("multisample", PYRENDER_MULTISAMPLE))
+
+    @property
+    def tilt_sign(self) -> float:
+        """+1 for networks trained with PASCAL3D+'s tilt sign (``R = Rz(ψ)···``), −1 for
+        model sets exported before the switch (``viewpoint_convention`` absent), whose
+        CNN_R answers tilts with the opposite sign; the aligner corrects them."""
+        conv = self.raw.get("viewpoint_convention") or {}
+        return 1.0 if conv.get("tilt") == TILT_CONVENTION else -1.0
 
     @property
     def bins(self) -> dict[str, dict[str, Any]]:

@@ -514,3 +514,17 @@ def test_without_a_scorer_output_the_delta_mass_decides() -> None:
     # Both ends look aligned to the Δ heads: the ±5° mass ties and the first hypothesis stays.
     assert res.hypothesis == 0 and res.score > 0.99
     assert az_gap(res.viewpoint, TRUTH) > 150
+
+
+def test_tilt_sign_of_old_model_sets_is_corrected() -> None:
+    from ispa_server.networks import TILT_CONVENTION, Manifest
+
+    assert Manifest({}).tilt_sign == -1.0  # exported before the switch to PASCAL3D+'s sign
+    assert Manifest({"viewpoint_convention": {"tilt": TILT_CONVENTION}}).tilt_sign == 1.0
+    r = FakeRenderer()
+    opts = AlignOptions(max_iterations=10)
+    new = Aligner(OracleRunner(r, TRUTH)).align(r, PHOTO, options=opts)  # type: ignore[arg-type]
+    r2 = FakeRenderer()
+    old = Aligner(OracleRunner(r2, TRUTH), tilt_sign=-1.0).align(r2, PHOTO, options=opts)  # type: ignore[arg-type]
+    assert new.viewpoint.tilt == pytest.approx(-old.viewpoint.tilt)
+    assert new.viewpoint.azimuth == pytest.approx(old.viewpoint.azimuth)
