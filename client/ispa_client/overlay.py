@@ -23,6 +23,14 @@ _OUTLINE = (0, 255, 120)
 _BOX = (255, 200, 0)
 
 
+def outline_width(width: int, height: int) -> int:
+    """Silhouette outline thickness for a ``width`` × ``height`` photo, pixels (odd, ≥ 3).
+
+    3 px up to ~1200 px photos, then about one pixel in 400 of the longer side.
+    """
+    return max(3, 2 * (max(width, height) // 800) + 1)
+
+
 def render_overlay(
     rgb: np.ndarray, result: AlignmentResult, box: Sequence[float] | None = None
 ) -> PILImage.Image:
@@ -45,8 +53,12 @@ def render_overlay(
     width, height = canvas.size
     mask = result.silhouette()
     if mask is not None and mask.shape == (height, width):
+        # The outline is traced on the mask at the photo's own resolution (the server
+        # resamples the template's render smoothly into the photo's pixels), then
+        # thickened in proportion to the photo so that it reads the same at any size.
         mask_im = Image.fromarray(mask.astype(np.uint8) * 255, "L")
-        edge = mask_im.filter(ImageFilter.FIND_EDGES).filter(ImageFilter.MaxFilter(3))
+        width_px = outline_width(width, height)
+        edge = mask_im.filter(ImageFilter.FIND_EDGES).filter(ImageFilter.MaxFilter(width_px))
         canvas.paste(Image.new("RGB", canvas.size, _OUTLINE), mask=edge)
 
     draw = ImageDraw.Draw(canvas)

@@ -22,7 +22,6 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
-import cv2
 import numpy as np
 
 from ispa_server.geometry import (
@@ -39,6 +38,7 @@ from ispa_server.limits import MAX_HYPOTHESES, MAX_ITERATIONS_RANGE
 from ispa_server.networks import Runner
 from ispa_server.preprocess import Box, mask_box, prepare_photo, prepare_render, square_crop_matrix
 from ispa_server.rendering import RenderResult, TemplateRenderer, render_or_fail
+from ispa_server.silhouette import photo_silhouette
 
 COARSE_AZIMUTH_BINS = COARSE_BINS.azimuth_bins
 RENDER_ELEVATION_RANGE = (-10.0, 65.0)
@@ -537,13 +537,12 @@ class Aligner:
         """The template's mask at ``vp`` drawn in the photo's pixel frame, (H, W) uint8 0/255.
 
         The render is cropped to its own box as in the loop, and that crop is mapped
-        back through the inverse of the photo's crop.
+        back through the inverse of the photo's crop (smoothly, at the photo's resolution:
+        :func:`~ispa_server.silhouette.photo_silhouette`).
         """
         r = render_or_fail(renderer, Viewpoint(vp.azimuth, vp.elevation, vp.tilt, DEFAULT_DISTANCE))
         b = mask_box(r.alpha) or Box(0, 0, r.alpha.shape[1], r.alpha.shape[0])
         m_b = np.vstack([square_crop_matrix(b), [0, 0, 1]])
         m_a = np.vstack([pf.matrix, [0, 0, 1]])
         to_photo = (np.linalg.inv(m_a) @ m_b)[:2]
-        h, w = pf.shape
-        mask = cv2.warpAffine(r.alpha, to_photo, (w, h), flags=cv2.INTER_LINEAR)
-        return ((mask > 0.5) * 255).astype(np.uint8)
+        return photo_silhouette(r.alpha, to_photo, pf.shape)

@@ -1,0 +1,90 @@
+"""The overlay's silhouette at the photo's resolution: smooth at any photo size.
+
+The server renders the template at the session's image_size and resamples its mask into
+the photo (``ispa_server.silhouette``); the client traces that mask's outline on the
+photo (``ispa_client.overlay``).  On a photo ten or twenty times the render's size a
+plainly resampled binary mask is a staircase of render pixels; these tests fail on it.
+"""
+
+from __future__ import annotations
+
+import io
+
+import cv2
+import numpy as np
+import pytest
+from PIL import Image
+
+from ispa_client.overlay import _OUTLINE, outline_width, render_overlay
+from ispa_client.types import AlignmentResult, Timings, Viewpoint
+from ispa_server.silhouette import photo_silhouette
+
+RENDER = 64
+SCALE = 20.0
+RADIUS = 24.0  # render pixels
+
+
+def _disc(shape: tuple[int, int], cx: float, cy: float, r: float) -> np.ndarray:
+    y, x = np.mgrid[0 : shape[0], 0 : shape[1]].astype(np.float64)
+    return ((x - cx) ** 2 + (y - cy) ** 2) < r * r
+
+
+def _outline_length(mask: np.ndarray) -> float:
+    contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    c = max(contours, key=len)
+    return float(cv2.arcLength(cv2.approxPolyDP(c, 1.0, True), True))
+
+
+def _large_silhouette() -> tuple[np.ndarray, np.ndarray]:
+    c = RENDER / 2 - 0.5  # pixel centres at integer coordinates, as OpenCV's warps
+    alpha = _disc((RENDER, RENDER), c, c, RADIUS).astype(np.float32)
+    to_photo = np.array([[SCALE, 0.0, 0.0], [0.0, SCALE, 0.0]])
+    side = int(RENDER * SCALE)
+    sil = photo_silhouette(alpha, to_photo, (side, side)) > 0
+    ideal = _disc((side, side), c * SCALE, c * SCALE, RADIUS * SCALE)
+    return sil, ideal
+
+
+def test_silhouette_on_a_large_photo_is_a_smooth_curve() -> None:
+    sil, ideal = _large_silhouette()
+    assert (sil & ideal).sum() / (sil | ideal).sum() > 0.97
+    # A staircase of 20-pixel steps is ~6% longer than the circle (25% if not
+    # interpolated at all); a smooth outline is within 3%.
+    assert _outline_length(sil) / (2 * np.pi * RADIUS * SCALE) < 1.03
+
+
+def test_thin_parts_survive_the_smoothing() -> None:
+    alpha = np.zeros((RENDER, RENDER), np.float32)
+    alpha[10:50, 30] = 1.0  # a one-pixel-wide leg
+    sil = photo_silhouette(alpha, np.array([[4.0, 0, 0], [0, 4.0, 0]]), (RENDER * 4, RENDER * 4))
+    assert sil[40 * 4 // 2 + 40, :].any()
+
+
+def _result(mask: np.ndarray) -> AlignmentResult:
+    buf = io.BytesIO()
+    Image.fromarray(mask.astype(np.uint8) * 255, "L").save(buf, format="PNG")
+    v = Viewpoint(10.0, 5.0, 0.0, 2.2)
+    return AlignmentResult(
+        viewpoint=v, trajectory=(), converged=True, iterations=1, coarse=v, score=0.9,
+        timings=Timings(0, 0, 0, 0, 0, 0), silhouette_png=buf.getvalue(),
+    )  # fmt: skip
+
+
+@pytest.mark.parametrize("size", [(480, 640), (1800, 2400)])
+def test_overlay_outline_follows_the_mask_at_the_photos_resolution(size: tuple[int, int]) -> None:
+    h, w = size
+    mask = _disc(size, w / 2, h / 2, h / 3)
+    photo = np.full((h, w, 3), 40, np.uint8)
+    out = np.asarray(render_overlay(photo, _result(mask)))
+    assert out.shape == (h, w, 3)
+    drawn = np.all(out == _OUTLINE, axis=-1)
+    # Along the row through the centre, the outline crosses the right edge of the disc
+    # once, as thick as outline_width says (which grows with the photo).
+    row = drawn[h // 2, w // 2 :]
+    k = outline_width(w, h)
+    assert k >= (7 if w > 2000 else 3)
+    assert k - 1 <= row.sum() <= k + 1
+    # Every outline pixel lies within the outline's width of the disc's boundary.
+    y, x = np.nonzero(drawn[h // 4 : 3 * h // 4, w // 4 : 3 * w // 4])
+    dist = np.hypot(x + w // 4 - w / 2, y + h // 4 - h / 2) - h / 3
+    assert np.abs(dist).max() <= k
