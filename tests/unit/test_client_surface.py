@@ -35,12 +35,32 @@ def test_all_names_exist_and_no_public_class_is_missing() -> None:
 
 def test_import_needs_no_heavy_dependencies() -> None:
     code = (
-        "import sys; import ispa_client, ispa_client.cli, ispa_client.overlay; "
-        "heavy = ('onnxruntime', 'pyrender', 'torch', 'cv2', 'ispa_server', 'ispa_export'); "
+        "import sys; import ispa_client, ispa_client.cli, ispa_client.overlay, "
+        "ispa_client.localization; "
+        "heavy = ('onnxruntime', 'pyrender', 'torch', 'cv2', 'ispa_server', 'ispa_export', "
+        "'ispa_lab'); "
         "assert not any(m in sys.modules for m in heavy), [m for m in heavy if m in sys.modules]"
     )
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in sys.path if p)}
     subprocess.run([sys.executable, "-c", code], check=True, env=env, timeout=60)
+
+
+@pytest.mark.parametrize(
+    ("module", "absent"),
+    [
+        ("ispa_server.app", ("ispa_client", "ispa_export", "ispa_lab", "matplotlib", "torch")),
+        ("ispa_export.synthesis", ("torch", "ispa_lab", "matplotlib")),
+    ],
+)
+def test_serving_and_synthesis_import_light(module: str, absent: tuple[str, ...]) -> None:
+    """What the import contracts (make lint) promise, checked at run time too."""
+    code = (
+        f"import sys, {module}; absent = {absent!r}; "
+        "found = sorted(m for m in sys.modules if m.split('.')[0] in absent); "
+        "assert not found, found"
+    )
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in sys.path if p)}
+    subprocess.run([sys.executable, "-c", code], check=True, env=env, timeout=120)
 
 
 def test_health_codec_matches_protobuf() -> None:
