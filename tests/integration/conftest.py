@@ -40,6 +40,17 @@ MODELS = Path(os.environ.get("ISPA_TEST_MODELS_DIR") or REPO / "models")
 TEMPLATES = REPO / "templates"
 
 
+def png(rgb: np.ndarray) -> bytes:
+    """(H, W, 3) uint8 pixels as PNG file bytes."""
+    import io
+
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(rgb).save(buf, format="PNG")
+    return buf.getvalue()
+
+
 def test_settings(**overrides: Any) -> ServerSettings:
     """Settings for an in-process test server: loopback, free ports, the repo's models."""
     base: dict[str, Any] = {

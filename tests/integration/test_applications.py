@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 import skimage
 import trimesh
-from conftest import RunningServer, _backgrounds, _heldout_index
+from conftest import RunningServer, _backgrounds, _heldout_index, png
 from PIL import Image
 
 from ispa.pose.v1 import pose_pb2, pose_pb2_grpc
@@ -68,12 +68,6 @@ def heldout_with_parts(category: str, vp: ServerViewpoint, seed: int, index: int
 @pytest.fixture(scope="module")
 def chair_parts() -> PartsPhoto:
     return heldout_with_parts("chair", ServerViewpoint(35.0, 15.0, 0.0, 3.0), seed=3)
-
-
-def png(rgb: np.ndarray) -> bytes:
-    buf = io.BytesIO()
-    Image.fromarray(rgb).save(buf, format="PNG")
-    return buf.getvalue()
 
 
 # --- part transfer ---------------------------------------------------------------------

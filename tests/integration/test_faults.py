@@ -16,7 +16,6 @@ on demand. Process faults use ``ispa-server`` subprocesses
 from __future__ import annotations
 
 import functools
-import io
 import os
 import signal
 import subprocess
@@ -31,8 +30,15 @@ from typing import Any, TypeAlias
 import grpc
 import numpy as np
 import pytest
-from conftest import MODELS, TEMPLATES, HeldOutPhoto, RunningServer, running_server, test_settings
-from PIL import Image
+from conftest import (
+    MODELS,
+    TEMPLATES,
+    HeldOutPhoto,
+    RunningServer,
+    png,
+    running_server,
+    test_settings,
+)
 
 from ispa.pose.v1 import pose_pb2, pose_pb2_grpc
 from ispa_lab.loadgen import ServerProcess, free_port, open_channel
@@ -43,12 +49,6 @@ from ispa_server.sessions import SessionSpec, SessionStore
 C: TypeAlias = grpc.StatusCode
 FAULTY_SIZE = 100
 """Sessions created with this image_size get renderers the tests can break."""
-
-
-def png(rgb: np.ndarray) -> bytes:
-    buf = io.BytesIO()
-    Image.fromarray(rgb).save(buf, format="PNG")
-    return buf.getvalue()
 
 
 IMAGE = pose_pb2.Image(

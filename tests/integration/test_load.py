@@ -8,23 +8,15 @@ measured under load). The quick size runs in CI; the two-minute soak is ``slow``
 
 from __future__ import annotations
 
-import io
 import json
 
 import numpy as np
 import pytest
-from conftest import MODELS, TEMPLATES, HeldOutPhoto
-from PIL import Image
+from conftest import MODELS, TEMPLATES, HeldOutPhoto, png
 
 from ispa_lab.loadgen import ServerProcess, align_request, soak
 
 CLIENTS = 16
-
-
-def png(rgb: np.ndarray) -> bytes:
-    buf = io.BytesIO()
-    Image.fromarray(rgb).save(buf, format="PNG")
-    return buf.getvalue()
 
 
 @pytest.mark.parametrize(

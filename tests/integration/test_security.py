@@ -14,7 +14,6 @@
 from __future__ import annotations
 
 import functools
-import io
 import json
 import logging
 import shutil
@@ -29,11 +28,10 @@ from typing import Any, TypeAlias
 import grpc
 import numpy as np
 import pytest
-from conftest import TEMPLATES, RunningServer, running_server, test_settings
+from conftest import TEMPLATES, RunningServer, png, running_server, test_settings
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from PIL import Image
 
 from ispa.pose.v1 import pose_pb2, pose_pb2_grpc
 from ispa_client import PoseClient, Unauthenticated
@@ -44,12 +42,6 @@ from ispa_server.templates import TemplateRegistry
 
 C: TypeAlias = grpc.StatusCode
 TOKEN = "s3cret-token-9f2c"
-
-
-def png(rgb: np.ndarray) -> bytes:
-    buf = io.BytesIO()
-    Image.fromarray(rgb).save(buf, format="PNG")
-    return buf.getvalue()
 
 
 IMAGE = np.random.default_rng(4).integers(0, 256, (48, 64, 3), dtype=np.uint8)

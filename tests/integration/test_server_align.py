@@ -9,7 +9,7 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pytest
-from conftest import HeldOutPhoto, RunningServer, manifest_trained
+from conftest import HeldOutPhoto, RunningServer, manifest_trained, png
 from PIL import Image
 
 from ispa.pose.v1 import pose_pb2, pose_pb2_grpc
@@ -18,12 +18,6 @@ from ispa_server.calls import SESSION_HEADER
 from ispa_server.geometry import Viewpoint as ServerViewpoint
 from ispa_server.geometry import symmetric_error_deg
 from ispa_server.templates import TemplateRegistry
-
-
-def png(rgb: np.ndarray) -> bytes:
-    buf = io.BytesIO()
-    Image.fromarray(rgb).save(buf, format="PNG")
-    return buf.getvalue()
 
 
 def create(stub: pose_pb2_grpc.PoseServiceStub, category: str = "chair", **options) -> str:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import base64
-import io
 import json
 import os
 import signal
@@ -16,10 +15,9 @@ from pathlib import Path
 import grpc
 import numpy as np
 import pytest
-from conftest import MODELS, REPO, TEMPLATES, RunningServer, running_server, test_settings
+from conftest import MODELS, REPO, TEMPLATES, RunningServer, png, running_server, test_settings
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpcurl import find_grpcurl, grpcurl
-from PIL import Image
 
 from ispa.pose.v1 import pose_pb2, pose_pb2_grpc
 from ispa_server.calls import SESSION_HEADER
@@ -27,12 +25,6 @@ from ispa_server.calls import SESSION_HEADER
 SERVICE = "ispa.pose.v1.PoseService"
 SERVING = health_pb2.HealthCheckResponse.SERVING
 NOT_SERVING = health_pb2.HealthCheckResponse.NOT_SERVING
-
-
-def png(rgb: np.ndarray) -> bytes:
-    buf = io.BytesIO()
-    Image.fromarray(rgb).save(buf, format="PNG")
-    return buf.getvalue()
 
 
 IMAGE = pose_pb2.Image(

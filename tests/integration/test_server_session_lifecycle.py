@@ -7,7 +7,6 @@ rebuilds the session instead of failing: the client only pays one renderer warm-
 
 from __future__ import annotations
 
-import io
 import time
 from collections.abc import Iterator
 from typing import Any
@@ -15,8 +14,7 @@ from typing import Any
 import grpc
 import numpy as np
 import pytest
-from conftest import RunningServer, running_server, test_settings
-from PIL import Image
+from conftest import RunningServer, png, running_server, test_settings
 from prometheus_client.parser import text_string_to_metric_families
 
 from ispa.pose.v1 import pose_pb2, pose_pb2_grpc
@@ -25,12 +23,6 @@ from ispa_server.calls import SESSION_HEADER
 from ispa_server.sessions import SessionOptions, SessionSpec, encode_session_id
 
 TTL_S = 0.4
-
-
-def png(rgb: np.ndarray) -> bytes:
-    buf = io.BytesIO()
-    Image.fromarray(rgb).save(buf, format="PNG")
-    return buf.getvalue()
 
 
 IMAGE = np.random.default_rng(1).integers(0, 256, (96, 128, 3), dtype=np.uint8)

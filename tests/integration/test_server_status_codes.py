@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import io
 import struct
 import zlib
 from collections.abc import Callable
@@ -11,8 +10,7 @@ from typing import Any
 import grpc
 import numpy as np
 import pytest
-from conftest import RunningServer, running_server, test_settings
-from PIL import Image
+from conftest import RunningServer, png, running_server, test_settings
 
 from ispa.pose.v1 import pose_pb2, pose_pb2_grpc
 from ispa_server.calls import SESSION_HEADER
@@ -20,12 +18,6 @@ from ispa_server.sessions import SessionOptions, SessionSpec, encode_session_id
 
 C = grpc.StatusCode
 W, H = 64, 48
-
-
-def png(rgb: np.ndarray) -> bytes:
-    buf = io.BytesIO()
-    Image.fromarray(rgb).save(buf, format="PNG")
-    return buf.getvalue()
 
 
 def huge_png_header(width: int = 100_000, height: int = 100_000) -> bytes:
