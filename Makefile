@@ -95,4 +95,4 @@ test-container: venv ## Build the image with buildah from a debootstrapped bookw
 	PYTHON=$(PY) bash docker/build_and_test.sh
 
 clean: ## Remove build outputs (keeps data/ and the venv)
-	rm -rf build .pytest_cache .mypy_cache .ruff_cache
+	rm -rf build .pytest_cache .mypy_cache .ruff_cache .import_linter_cache

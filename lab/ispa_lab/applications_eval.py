@@ -48,6 +48,7 @@ from ispa_client.localization import (
     DEFAULT_TAU,
     run_episode,
 )
+from ispa_export.importer import read_index
 from ispa_export.synthesis import load_backgrounds, sample_viewpoint, synthesize
 from ispa_lab.evaluate import PHOTO_DISTANCE, PHOTO_SIZE, randomize_untextured
 from ispa_lab.localization import (
@@ -91,13 +92,12 @@ class Setup:
 
     def meshes(self, category: str, split: str, rng: np.random.Generator) -> list[Any]:
         """(id, scene) of one category's meshes of a split, untextured ones coloured."""
-        doc = json.loads(self.index.read_text())
         out = []
-        for e in doc["entries"]:
-            if e["split"] == split and e["category"] == category:
-                loaded = trimesh.load(str(self.index.parent / e["path"]), process=False)
+        for e in read_index(self.index):
+            if e.split == split and e.category == category:
+                loaded = trimesh.load(str(self.index.parent / e.path), process=False)
                 scene = to_scene(loaded)  # type: ignore[arg-type]
-                out.append((e["id"], randomize_untextured(scene, rng)))
+                out.append((e.id, randomize_untextured(scene, rng)))
         return out
 
 

@@ -355,7 +355,7 @@ def main(argv: list[str] | None = None) -> None:
     rng = np.random.default_rng(a.seed)
     groups: dict[str, list[tuple[str, trimesh.Scene]]] = {}
     if a.index is not None:
-        from ispa_export.importer import read_index  # light: json + dataclasses only
+        from ispa_export.importer import read_index  # the one reader of index.json
 
         for e in read_index(a.index):
             if e.split == a.split and (not a.category or e.category in a.category):

@@ -15,7 +15,6 @@ Example
 from __future__ import annotations
 
 import io
-import json
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,6 +23,7 @@ import numpy as np
 import trimesh
 from PIL import Image
 
+from ispa_export.importer import read_index
 from ispa_export.synthesis import load_backgrounds, sample_viewpoint, synthesize
 from ispa_lab.evaluate import PHOTO_DISTANCE, PHOTO_SIZE, randomize_untextured
 from ispa_server.geometry import Viewpoint
@@ -74,11 +74,10 @@ def encode_png(rgb: np.ndarray) -> bytes:
 
 def split_meshes(index: Path, categories: Sequence[str]) -> dict[str, list[tuple[str, Path]]]:
     """Test-split mesh ids and paths of an ``index.json``, by category."""
-    doc = json.loads(index.read_text())
     out: dict[str, list[tuple[str, Path]]] = {c: [] for c in categories}
-    for e in doc["entries"]:
-        if e["split"] == "test" and e["category"] in out:
-            out[e["category"]].append((e["id"], index.parent / e["path"]))
+    for e in read_index(index):
+        if e.split == "test" and e.category in out:
+            out[e.category].append((e.id, index.parent / e.path))
     return {c: v for c, v in out.items() if v}
 
 

@@ -50,6 +50,11 @@ def test_import_needs_no_heavy_dependencies() -> None:
     [
         ("ispa_server.app", ("ispa_client", "ispa_export", "ispa_lab", "matplotlib", "torch")),
         ("ispa_export.synthesis", ("torch", "ispa_lab", "matplotlib")),
+        (  # the lab extra is the server's plus matplotlib: no torch
+            "ispa_lab.evaluate, ispa_lab.bench, ispa_lab.bench_render, ispa_lab.loadgen, "
+            "ispa_lab.applications_eval, ispa_lab.localization, ispa_lab.reference_loop",
+            ("torch", "onnx"),
+        ),
     ],
 )
 def test_serving_and_synthesis_import_light(module: str, absent: tuple[str, ...]) -> None:
