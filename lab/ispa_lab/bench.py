@@ -70,6 +70,7 @@ from ispa_server.aligner import AlignOptions
 from ispa_server.calls import SESSION_HEADER
 from ispa_server.geometry import geodesic_error_deg, med_err
 from ispa_server.images import decode_encoded
+from ispa_server.limits import DEFAULT_IMAGE_SIZE, DEFAULT_MAX_IMAGE_PIXELS
 from ispa_server.model_set import ModelSet
 from ispa_server.networks import Runner
 from ispa_server.preprocess import (
@@ -92,9 +93,9 @@ PHOTO_SECTIONS = ("latency", "throughput", "reference", "soak")
 """The sections that align held-out photos (they need the dataset index)."""
 ITERATION_COUNTS = (1, 3, 5, 10)
 CLIENT_COUNTS = (1, 2, 4, 8, 16)
-DEFAULT_SIZE = 192
+DEFAULT_SIZE = DEFAULT_IMAGE_SIZE
 SMALL_SIZE = 96
-MAX_PIXELS = 4096 * 4096
+MAX_PIXELS = DEFAULT_MAX_IMAGE_PIXELS
 
 
 @dataclass(frozen=True)

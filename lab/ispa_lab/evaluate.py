@@ -32,6 +32,7 @@ import trimesh
 from ispa_export.synthesis import load_backgrounds, sample_viewpoint, synthesize
 from ispa_server.aligner import Aligner, AlignOptions, softmax
 from ispa_server.geometry import Viewpoint, acc_at, geodesic_error_deg, med_err, symmetric_error_deg
+from ispa_server.limits import DEFAULT_IMAGE_SIZE
 from ispa_server.meshes import load_canonical, to_scene
 from ispa_server.model_set import ModelSet
 from ispa_server.rendering import TemplateRenderer
@@ -41,7 +42,7 @@ log = logging.getLogger(__name__)
 
 PHOTO_SIZE = 256
 PHOTO_DISTANCE = 3.0
-TEMPLATE_SIZE = 192
+TEMPLATE_SIZE = DEFAULT_IMAGE_SIZE
 GROSS_DEG = 90.0
 
 

@@ -38,6 +38,7 @@ from ispa_client.localization import (
     run_episode,
 )
 from ispa_export.synthesis import synthesize
+from ispa_lab.evaluate import PHOTO_DISTANCE, PHOTO_SIZE
 from ispa_server.aligner import Aligner, AlignOptions
 from ispa_server.geometry import Viewpoint, relative_delta
 from ispa_server.preprocess import Box
@@ -48,10 +49,10 @@ if TYPE_CHECKING:
 
 Move = tuple[float, float, float]
 
-CAMERA_DISTANCE = 3.0
-"""Camera distance of the simulated frames, template diagonals (as ``ispa-eval``)."""
-FRAME_SIZE = 256
-"""Side of the simulated frames, pixels."""
+CAMERA_DISTANCE = PHOTO_DISTANCE
+"""Camera distance of the simulated frames, template diagonals (as ``ispa-eval``'s photos)."""
+FRAME_SIZE = PHOTO_SIZE
+"""Side of the simulated frames, pixels (as ``ispa-eval``'s photos)."""
 
 
 def to_client(v: Viewpoint) -> ClientViewpoint:

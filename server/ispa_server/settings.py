@@ -20,7 +20,12 @@ from typing import Literal
 from pydantic import Field, SecretStr, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from ispa_server.limits import IMAGE_SIZE_RANGE, MAX_ITERATIONS_RANGE
+from ispa_server.limits import (
+    DEFAULT_IMAGE_SIZE,
+    DEFAULT_MAX_IMAGE_PIXELS,
+    IMAGE_SIZE_RANGE,
+    MAX_ITERATIONS_RANGE,
+)
 
 
 class ServerSettings(BaseSettings):
@@ -91,7 +96,7 @@ class ServerSettings(BaseSettings):
 
     max_message_bytes: int = Field(default=64 * 1024 * 1024, ge=1024)
     """Largest gRPC message received or sent, bytes."""
-    max_image_pixels: int = Field(default=4096 * 4096, ge=1)
+    max_image_pixels: int = Field(default=DEFAULT_MAX_IMAGE_PIXELS, ge=1)
     """Largest image accepted (width·height, pixels), checked before decoding."""
 
     grace_period_s: float = Field(default=10.0, ge=0)
@@ -110,7 +115,9 @@ class ServerSettings(BaseSettings):
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
     """Level of the JSON-lines log written to stderr."""
 
-    default_image_size: int = Field(default=192, ge=IMAGE_SIZE_RANGE[0], le=IMAGE_SIZE_RANGE[1])
+    default_image_size: int = Field(
+        default=DEFAULT_IMAGE_SIZE, ge=IMAGE_SIZE_RANGE[0], le=IMAGE_SIZE_RANGE[1]
+    )
     """Template render size of sessions that do not choose one, pixels."""
     default_max_iterations: int = Field(
         default=5, ge=MAX_ITERATIONS_RANGE[0], le=MAX_ITERATIONS_RANGE[1]
