@@ -6,6 +6,7 @@ Shared by the sync and the asyncio clients so that both build identical requests
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import fields
 
 from ispa.pose.v1 import pose_pb2
 from ispa_client.errors import InternalError, InvalidArgument
@@ -178,15 +179,8 @@ def delta(m: pose_pb2.ViewpointDelta) -> ViewpointDelta:
 
 
 def timings(m: pose_pb2.Timings) -> Timings:
-    """Message -> Timings."""
-    return Timings(
-        decode_ms=m.decode_ms,
-        features_ms=m.features_ms,
-        coarse_ms=m.coarse_ms,
-        render_ms=m.render_ms,
-        inference_ms=m.inference_ms,
-        total_ms=m.total_ms,
-    )
+    """Message -> Timings (the same fields, by name)."""
+    return Timings(**{f.name: getattr(m, f.name) for f in fields(Timings)})
 
 
 def step(m: pose_pb2.AlignmentStep) -> AlignmentStep:

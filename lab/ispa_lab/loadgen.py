@@ -109,6 +109,20 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
+def server_command(port: int, *args: str) -> list[str]:
+    """The command line of an ``ispa-server`` child on 127.0.0.1:``port``, in this Python."""
+    return [
+        sys.executable,
+        "-m",
+        "ispa_server.main",
+        "--host",
+        "127.0.0.1",
+        "--port",
+        str(port),
+        *args,
+    ]
+
+
 def _pythonpath() -> str:
     """PYTHONPATH that lets a child import ispa_server and the ispa stubs as we do."""
     import ispa
@@ -185,18 +199,7 @@ class ServerProcess:
         else:
             self.metrics_port = free_port()
             args += ["--metrics-port", str(self.metrics_port)]
-        cmd = [
-            sys.executable,
-            "-m",
-            "ispa_server.main",
-            "--host",
-            "127.0.0.1",
-            "--port",
-            str(self.port),
-            "--log-level",
-            self.log_level,
-            *args,
-        ]
+        cmd = server_command(self.port, "--log-level", self.log_level, *args)
         env = {**os.environ, "PYTHONPATH": _pythonpath(), **self.env}
         env.setdefault("PYOPENGL_PLATFORM", "egl")
         log = open(self.log_path, "wb")  # noqa: SIM115  (owned by the child; closed below)

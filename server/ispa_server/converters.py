@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 import time
+from dataclasses import asdict
 
 import numpy as np
 
@@ -148,15 +149,11 @@ def delta_msg(d: tuple[float, float, float]) -> pose_pb2.ViewpointDelta:
 
 
 def timings_msg(t: Timings) -> pose_pb2.Timings:
-    """Request timings (already in the proto's meaning, see the core) → ``Timings``."""
-    return pose_pb2.Timings(
-        decode_ms=t.decode_ms,
-        features_ms=t.features_ms,
-        coarse_ms=t.coarse_ms,
-        render_ms=t.render_ms,
-        inference_ms=t.inference_ms,
-        total_ms=t.total_ms,
-    )
+    """Request timings (already in the proto's meaning, see the core) → ``Timings``.
+
+    The dataclass and the message have the same fields, by name.
+    """
+    return pose_pb2.Timings(**asdict(t))
 
 
 def step_msg(s: AlignStep) -> pose_pb2.AlignmentStep:

@@ -7,7 +7,6 @@ import json
 import os
 import signal
 import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -20,6 +19,7 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpcurl import find_grpcurl, grpcurl
 
 from ispa.pose.v1 import pose_pb2, pose_pb2_grpc
+from ispa_lab.loadgen import server_command
 from ispa_server.calls import SESSION_HEADER
 
 SERVICE = "ispa.pose.v1.PoseService"
@@ -179,14 +179,8 @@ def test_sigterm_drains_and_exits_cleanly(tmp_path: Path) -> None:
         "PYTHONPATH": os.pathsep.join(str(REPO / p) for p in ("server", "client", "export")),
         "ISPA_MAX_SESSIONS": "2",
     }
-    cmd = [
-        sys.executable,
-        "-m",
-        "ispa_server.main",
-        "--host",
-        "127.0.0.1",
-        "--port",
-        "0",
+    cmd = server_command(
+        0,
         "--no-metrics",
         "--models-dir",
         str(MODELS),
@@ -196,7 +190,7 @@ def test_sigterm_drains_and_exits_cleanly(tmp_path: Path) -> None:
         "2",
         "--inference-threads",
         "1",
-    ]
+    )
     proc = subprocess.Popen(cmd, env=env, stderr=subprocess.PIPE, text=True)
     lines: list[dict] = []
     try:
