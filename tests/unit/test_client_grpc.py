@@ -593,3 +593,21 @@ def test_session_exit_keeps_the_original_error(target: str, fake: FakePose) -> N
                 fake.failures["CloseSession"] = [grpc.StatusCode.INTERNAL]
                 1 / 0  # noqa: B018
         assert fake.calls["CloseSession"] == 1
+
+
+def test_cli_simulation_is_the_labs_plugin(monkeypatch, capsys, tmp_path) -> None:
+    """``localize --simulate`` finds the lab's simulator by entry point, never by import."""
+    from ispa_client import cli
+
+    plugin = cli._load_simulator()
+    assert plugin.__module__ == "ispa_lab.localization"
+    assert plugin.__name__ == "simulate_with_service"
+    # Without the lab installed: one line saying which extra to install, exit 1.
+    monkeypatch.setattr("importlib.metadata.entry_points", lambda **kw: [])
+    ref = tmp_path / "ref.png"
+    ref.write_bytes(b"not read")
+    argv = ["localize", "--simulate", "--mesh", "m.obj", "--reference", str(ref),
+            "--category", "chair", "--server", "127.0.0.1:1"]  # fmt: skip
+    assert cli.main(argv) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "pip install 'ispa[lab]'" in err[0]
