@@ -27,6 +27,7 @@ import cv2
 import numpy as np
 
 from ispa_client import Viewpoint as ClientViewpoint
+from ispa_client.angles import Move
 from ispa_client.localization import (
     DEFAULT_STEPS,
     DEFAULT_SURVEY,
@@ -46,8 +47,6 @@ from ispa_server.rendering import TemplateRenderer
 
 if TYPE_CHECKING:
     from ispa_client import Session as ClientSession
-
-Move = tuple[float, float, float]
 
 CAMERA_DISTANCE = PHOTO_DISTANCE
 """Camera distance of the simulated frames, template diagonals (as ``ispa-eval``'s photos)."""
