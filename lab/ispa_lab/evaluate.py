@@ -39,6 +39,7 @@ import trimesh
 from ispa_export.synthesis import load_backgrounds, sample_viewpoint, synthesize
 from ispa_server.aligner import Aligner, AlignOptions, softmax
 from ispa_server.geometry import Viewpoint, acc_at, geodesic_error_deg, med_err, symmetric_error_deg
+from ispa_server.limits import DEFAULT_IMAGE_SIZE
 from ispa_server.meshes import load_canonical, to_scene
 from ispa_server.model_set import ModelSet
 from ispa_server.preprocess import Box
@@ -49,7 +50,7 @@ log = logging.getLogger(__name__)
 
 PHOTO_SIZE = 256
 PHOTO_DISTANCE = 3.0
-TEMPLATE_SIZE = 192
+TEMPLATE_SIZE = DEFAULT_IMAGE_SIZE
 GROSS_DEG = 90.0
 
 
@@ -520,7 +521,7 @@ def main(argv: list[str] | None = None) -> None:
     if a.photos is not None:
         ev.run_photos(photos, a.misses)
     elif a.index is not None:
-        from ispa_export.importer import read_index  # light: json + dataclasses only
+        from ispa_export.importer import read_index  # the one reader of index.json
 
         for e in read_index(a.index):
             if e.split == a.split and (not a.category or e.category in a.category):

@@ -27,6 +27,7 @@ import cv2
 import numpy as np
 
 from ispa_client import Viewpoint as ClientViewpoint
+from ispa_client.angles import Move
 from ispa_client.localization import (
     DEFAULT_STEPS,
     DEFAULT_SURVEY,
@@ -38,6 +39,7 @@ from ispa_client.localization import (
     run_episode,
 )
 from ispa_export.synthesis import synthesize
+from ispa_lab.evaluate import PHOTO_DISTANCE, PHOTO_SIZE
 from ispa_server.aligner import Aligner, AlignOptions
 from ispa_server.geometry import Viewpoint, relative_delta
 from ispa_server.preprocess import Box
@@ -46,12 +48,10 @@ from ispa_server.rendering import TemplateRenderer
 if TYPE_CHECKING:
     from ispa_client import Session as ClientSession
 
-Move = tuple[float, float, float]
-
-CAMERA_DISTANCE = 3.0
-"""Camera distance of the simulated frames, template diagonals (as ``ispa-eval``)."""
-FRAME_SIZE = 256
-"""Side of the simulated frames, pixels."""
+CAMERA_DISTANCE = PHOTO_DISTANCE
+"""Camera distance of the simulated frames, template diagonals (as ``ispa-eval``'s photos)."""
+FRAME_SIZE = PHOTO_SIZE
+"""Side of the simulated frames, pixels (as ``ispa-eval``'s photos)."""
 
 
 def to_client(v: Viewpoint) -> ClientViewpoint:

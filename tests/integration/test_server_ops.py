@@ -3,12 +3,10 @@
 from __future__ import annotations
 
 import base64
-import io
 import json
 import os
 import signal
 import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -16,23 +14,17 @@ from pathlib import Path
 import grpc
 import numpy as np
 import pytest
-from conftest import MODELS, REPO, TEMPLATES, RunningServer, running_server, test_settings
+from conftest import MODELS, REPO, TEMPLATES, RunningServer, png, running_server, test_settings
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpcurl import find_grpcurl, grpcurl
-from PIL import Image
 
 from ispa.pose.v1 import pose_pb2, pose_pb2_grpc
+from ispa_lab.loadgen import server_command
 from ispa_server.calls import SESSION_HEADER
 
 SERVICE = "ispa.pose.v1.PoseService"
 SERVING = health_pb2.HealthCheckResponse.SERVING
 NOT_SERVING = health_pb2.HealthCheckResponse.NOT_SERVING
-
-
-def png(rgb: np.ndarray) -> bytes:
-    buf = io.BytesIO()
-    Image.fromarray(rgb).save(buf, format="PNG")
-    return buf.getvalue()
 
 
 IMAGE = pose_pb2.Image(
@@ -187,14 +179,8 @@ def test_sigterm_drains_and_exits_cleanly(tmp_path: Path) -> None:
         "PYTHONPATH": os.pathsep.join(str(REPO / p) for p in ("server", "client", "export")),
         "ISPA_MAX_SESSIONS": "2",
     }
-    cmd = [
-        sys.executable,
-        "-m",
-        "ispa_server.main",
-        "--host",
-        "127.0.0.1",
-        "--port",
-        "0",
+    cmd = server_command(
+        0,
         "--no-metrics",
         "--models-dir",
         str(MODELS),
@@ -204,7 +190,7 @@ def test_sigterm_drains_and_exits_cleanly(tmp_path: Path) -> None:
         "2",
         "--inference-threads",
         "1",
-    ]
+    )
     proc = subprocess.Popen(cmd, env=env, stderr=subprocess.PIPE, text=True)
     lines: list[dict] = []
     try:
