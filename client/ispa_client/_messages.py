@@ -72,6 +72,7 @@ def session_options_msg(
     tau: TauLike | None,
     max_iterations: int | None,
     coarse_hypotheses: int | None,
+    flip_hypotheses: bool | None = None,
 ) -> pose_pb2.SessionOptions:
     """Session defaults; every None is left unset so the server picks its default."""
     msg = pose_pb2.SessionOptions()
@@ -84,6 +85,8 @@ def session_options_msg(
         msg.max_iterations = max_iterations
     if coarse_hypotheses is not None:
         msg.coarse_hypotheses = coarse_hypotheses
+    if flip_hypotheses is not None:
+        msg.flip_hypotheses = flip_hypotheses
     return msg
 
 
@@ -234,6 +237,7 @@ def session_options(m: pose_pb2.SessionOptions) -> SessionOptions:
         tau=(m.tau.azimuth, m.tau.elevation, m.tau.tilt),
         max_iterations=m.max_iterations,
         coarse_hypotheses=m.coarse_hypotheses,
+        flip_hypotheses=m.flip_hypotheses,
     )
 
 

@@ -118,9 +118,12 @@ class AsyncPoseClient:
         tau: m.TauLike | None = None,
         max_iterations: int | None = None,
         coarse_hypotheses: int | None = None,
+        flip_hypotheses: bool | None = None,
     ) -> _SessionOpener:
         """Open a session: ``async with client.session("chair") as s`` or ``await``."""
-        options = m.session_options_msg(image_size, tau, max_iterations, coarse_hypotheses)
+        options = m.session_options_msg(
+            image_size, tau, max_iterations, coarse_hypotheses, flip_hypotheses
+        )
         req = m.create_session_request(category, template_id, options)
         return _SessionOpener(self, req)
 

@@ -136,13 +136,16 @@ class PoseClient:
         tau: m.TauLike | None = None,
         max_iterations: int | None = None,
         coarse_hypotheses: int | None = None,
+        flip_hypotheses: bool | None = None,
     ) -> Session:
         """Open a session on a category's default template or on ``template_id``.
 
         Unset options take the server's defaults. Use the session as a context
         manager to close it on exit. Never retried (each call makes a session).
         """
-        options = m.session_options_msg(image_size, tau, max_iterations, coarse_hypotheses)
+        options = m.session_options_msg(
+            image_size, tau, max_iterations, coarse_hypotheses, flip_hypotheses
+        )
         req = m.create_session_request(category, template_id, options)
         resp = self._invoke(self._stub.CreateSession, req, policy=NO_RETRY)
         return Session(self, resp)

@@ -148,6 +148,8 @@ class SessionOptions:
     """Default convergence tolerance (azimuth, elevation, tilt), degrees."""
     max_iterations: int
     coarse_hypotheses: int
+    flip_hypotheses: bool = False
+    """Each coarse hypothesis is also refined turned by 180° in azimuth."""
 
 
 @dataclass(frozen=True)

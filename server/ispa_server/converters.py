@@ -123,6 +123,9 @@ def session_options(msg: pose_pb2.SessionOptions, defaults: SessionOptions) -> S
         coarse_hypotheses=int(msg.coarse_hypotheses)
         if msg.HasField("coarse_hypotheses")
         else defaults.coarse_hypotheses,
+        flip_hypotheses=bool(msg.flip_hypotheses)
+        if msg.HasField("flip_hypotheses")
+        else defaults.flip_hypotheses,
     )
     problems = option_problems(o)
     if problems:
@@ -196,6 +199,7 @@ def options_msg(o: SessionOptions) -> pose_pb2.SessionOptions:
         tau=pose_pb2.Tolerance(azimuth=o.tau[0], elevation=o.tau[1], tilt=o.tau[2]),
         max_iterations=o.max_iterations,
         coarse_hypotheses=o.coarse_hypotheses,
+        flip_hypotheses=o.flip_hypotheses,
     )
 
 

@@ -322,6 +322,7 @@ class PoseCore:
             tau=tau if tau is not None else session.tau,
             max_iterations=max_iterations if max_iterations is not None else session.max_iterations,
             hypotheses=session.coarse_hypotheses,
+            flip=session.flip_hypotheses,
         )
         opts.validate()
         return opts

@@ -62,12 +62,15 @@ class SessionOptions:
         Default maximum refinement iterations.
     coarse_hypotheses : int
         Coarse hypotheses refined per alignment.
+    flip_hypotheses : bool
+        Also refine each hypothesis turned by 180° in azimuth.
     """
 
     image_size: int
     tau: tuple[float, float, float]
     max_iterations: int
     coarse_hypotheses: int
+    flip_hypotheses: bool = False
 
 
 def option_problems(o: SessionOptions) -> list[str]:
@@ -96,6 +99,7 @@ def default_options(settings: ServerSettings) -> SessionOptions:
         tau=(tau, tau, tau),
         max_iterations=settings.default_max_iterations,
         coarse_hypotheses=settings.default_coarse_hypotheses,
+        flip_hypotheses=settings.default_flip_hypotheses,
     )
 
 
@@ -131,6 +135,8 @@ def _payload(spec: SessionSpec) -> str:
         },
         "t": spec.template_id,
     }
+    if o.flip_hypotheses:  # absent = off, so ids minted before the option stay valid
+        doc["o"]["f"] = True
     text = json.dumps(doc, sort_keys=True, separators=(",", ":"), allow_nan=False)
     return _b64encode(text.encode("utf-8"))
 
@@ -184,7 +190,9 @@ def _spec_from_doc(doc: Any) -> SessionSpec:
     o, tid = doc["o"], doc["t"]
     if not isinstance(tid, str) or not _TEMPLATE_ID.match(tid):
         raise bad
-    if not isinstance(o, dict) or set(o) != {"h", "i", "s", "t"}:
+    if not isinstance(o, dict) or not {"h", "i", "s", "t"} <= set(o) <= {"f", "h", "i", "s", "t"}:
+        raise bad
+    if o.get("f", True) is not True:  # present only when on
         raise bad
     ints = [o["h"], o["i"], o["s"]]
     if not all(isinstance(v, int) and not isinstance(v, bool) for v in ints):
@@ -193,7 +201,11 @@ def _spec_from_doc(doc: Any) -> SessionSpec:
     if not isinstance(tau, list) or not all(isinstance(t, float) for t in tau):
         raise bad
     options = SessionOptions(
-        image_size=o["s"], tau=tuple(tau), max_iterations=o["i"], coarse_hypotheses=o["h"]
+        image_size=o["s"],
+        tau=tuple(tau),
+        max_iterations=o["i"],
+        coarse_hypotheses=o["h"],
+        flip_hypotheses="f" in o,
     )  # type: ignore[arg-type]
     problems = option_problems(options)
     if problems:

@@ -127,6 +127,8 @@ class ServerSettings(BaseSettings):
     """Convergence tolerance on every axis for sessions that do not choose one, degrees."""
     default_coarse_hypotheses: int = Field(default=1, ge=1, le=16)
     """Coarse hypotheses refined by sessions that do not choose a number."""
+    default_flip_hypotheses: bool = False
+    """Whether sessions that do not choose also refine each hypothesis turned by 180°."""
 
     @model_validator(mode="after")
     def _tls_pair(self) -> ServerSettings:

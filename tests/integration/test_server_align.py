@@ -90,6 +90,24 @@ def test_align_heldout_instance_within_30_degrees(
     assert err < 30.0
 
 
+def test_flip_hypotheses_session_refines_each_start_and_its_turn(
+    server: RunningServer, heldout_chair: HeldOutPhoto
+) -> None:
+    with PoseClient(server.target, timeout=60) as client:
+        with client.session(
+            "chair", coarse_hypotheses=2, flip_hypotheses=True, max_iterations=3
+        ) as s:
+            assert s.options.flip_hypotheses is True and s.options.coarse_hypotheses == 2
+            steps = list(s.align_stream(heldout_chair.rgb, box=heldout_chair.box))
+        with client.session("chair") as plain:
+            assert plain.options.flip_hypotheses is False  # the server's default
+    assert {st.hypothesis for st in steps} == {0, 1, 2, 3}
+    starts = {st.hypothesis: st.rendered.azimuth for st in steps if st.index == 0}
+    for h in (0, 1):  # hypotheses 2 and 3 are 0 and 1 turned by 180°
+        gap = (starts[h + 2] - starts[h]) % 360.0
+        assert gap == pytest.approx(180.0, abs=1e-6)
+
+
 def test_stream_yields_every_iteration_then_the_unary_result(
     stub: pose_pb2_grpc.PoseServiceStub, heldout_chair: HeldOutPhoto
 ) -> None:

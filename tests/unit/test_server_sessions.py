@@ -38,6 +38,20 @@ def test_round_trip_and_unique_nonces() -> None:
     assert a.startswith("v1.") and len(a.split(".")) == 3
 
 
+def test_flip_hypotheses_round_trip_and_old_ids_mean_off() -> None:
+    import dataclasses
+
+    flip = SessionSpec("chair-chair", dataclasses.replace(OPTS, flip_hypotheses=True))
+    assert decode_session_id(encode_session_id(flip)) == flip
+    plain = encode_session_id(SPEC)
+    payload = json.loads(base64.urlsafe_b64decode(plain.split(".")[1] + "=="))
+    assert "f" not in payload["o"]  # ids without the option are the ids minted before it
+    assert decode_session_id(plain).options.flip_hypotheses is False
+    bad = dict(payload, o=dict(payload["o"], f=False))
+    with pytest.raises(InvalidSessionId):
+        decode_session_id(f"v1.{_b64(bad)}.{plain.split('.')[2]}")
+
+
 def test_fixed_nonce_is_deterministic() -> None:
     nonce = "category-default-00000"
     assert encode_session_id(SPEC, nonce) == encode_session_id(SPEC, nonce)
