@@ -117,6 +117,19 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--max-iterations", type=int, default=None, metavar="N")
     p.add_argument(
+        "--hypotheses",
+        type=_at_least_one,
+        default=None,
+        metavar="K",
+        help="refine the top-K coarse viewpoints (default: the server's)",
+    )
+    p.add_argument(
+        "--flip",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="also refine each coarse viewpoint turned by 180 degrees (default: the server's)",
+    )
+    p.add_argument(
         "--start",
         type=_floats(3),
         default=None,
@@ -262,7 +275,12 @@ def _templates(client: PoseClient, args: argparse.Namespace) -> int:
 
 def _align(client: PoseClient, args: argparse.Namespace) -> int:
     start = Viewpoint(*args.start) if args.start else None
-    with client.session(args.category, template_id=args.template_id) as s:
+    with client.session(
+        args.category,
+        template_id=args.template_id,
+        coarse_hypotheses=args.hypotheses,
+        flip_hypotheses=args.flip,
+    ) as s:
         kwargs: dict[str, Any] = dict(
             box=args.box,
             tau=args.tau,

@@ -611,3 +611,21 @@ def test_cli_simulation_is_the_labs_plugin(monkeypatch, capsys, tmp_path) -> Non
     assert cli.main(argv) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "pip install 'ispa[lab]'" in err[0]
+
+
+def test_cli_align_passes_hypotheses_and_flip_as_session_options(
+    target: str, fake: FakePose, png_path: str
+) -> None:
+    args = ["align", png_path, "--category", "chair", "--server", target]
+    assert cli_main([*args, "--hypotheses", "3", "--flip"]) == 0
+    o = fake.requests["CreateSession"].options
+    assert o.coarse_hypotheses == 3 and o.HasField("flip_hypotheses") and o.flip_hypotheses
+    assert cli_main([*args, "--no-flip"]) == 0
+    o = fake.requests["CreateSession"].options
+    assert not o.HasField("coarse_hypotheses") and o.HasField("flip_hypotheses")
+    assert not o.flip_hypotheses
+    assert cli_main(args) == 0  # neither: the server's defaults
+    o = fake.requests["CreateSession"].options
+    assert not o.HasField("coarse_hypotheses") and not o.HasField("flip_hypotheses")
+    with pytest.raises(SystemExit):
+        cli_main([*args, "--hypotheses", "0"])
