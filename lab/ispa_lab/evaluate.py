@@ -230,6 +230,40 @@ class Evaluation:
         """The server's aligner with the models' bins."""
         return self.models.aligner()
 
+    def evaluate_one(
+        self,
+        tr: TemplateRenderer,
+        category: str,
+        name: str,
+        truth: Viewpoint,
+        rgb: np.ndarray,
+        box: Box | None,
+    ) -> Outcome:
+        """Align one photo as the server does, record and return its :class:`Outcome`."""
+        t0 = time.perf_counter()
+        pf = self.aligner.photo_features(rgb, box)
+        res = self.aligner.align_features(tr, pf, self.options)
+        ms = (time.perf_counter() - t0) * 1000
+        steps = res.trajectory
+        # The k = 1 answer is hypothesis 0; its first step is not kept when
+        # another hypothesis wins, so "first" is taken from the winner.
+        out = Outcome(
+            category=category,
+            mesh=name,
+            truth=truth,
+            coarse=self.aligner.coarse(pf, 1)[0][0],
+            first=steps[0].updated,
+            final=res.viewpoint,
+            final_k1=res.alternatives[0][0] if res.alternatives else res.viewpoint,
+            per_iteration=[s.updated for s in steps],
+            iterations=res.iterations,
+            ms=ms,
+        )
+        if self.direct is not None:
+            out.direct = self.direct.predict(pf.features)
+        self.outcomes.append(out)
+        return out
+
     def run_category(
         self, category: str, meshes: list[tuple[str, trimesh.Scene]], count: int, seed: int
     ) -> None:
@@ -247,28 +281,7 @@ class Evaluation:
                 v = sample_viewpoint(rng)
                 truth = Viewpoint(v.azimuth, v.elevation, v.tilt, PHOTO_DISTANCE)
                 photo = synthesize(rng, pr, self.backgrounds, truth)
-                t0 = time.perf_counter()
-                pf = self.aligner.photo_features(photo.full, photo.box)
-                res = self.aligner.align_features(tr, pf, self.options)
-                ms = (time.perf_counter() - t0) * 1000
-                steps = res.trajectory
-                # The k = 1 answer is hypothesis 0; its first step is not kept when
-                # another hypothesis wins, so "first" is taken from the winner.
-                out = Outcome(
-                    category=category,
-                    mesh=name,
-                    truth=truth,
-                    coarse=self.aligner.coarse(pf, 1)[0][0],
-                    first=steps[0].updated,
-                    final=res.viewpoint,
-                    final_k1=res.alternatives[0][0] if res.alternatives else res.viewpoint,
-                    per_iteration=[s.updated for s in steps],
-                    iterations=res.iterations,
-                    ms=ms,
-                )
-                if self.direct is not None:
-                    out.direct = self.direct.predict(pf.features)
-                self.outcomes.append(out)
+                self.evaluate_one(tr, category, name, truth, photo.full, photo.box)
         finally:
             tr.close()
             pr.close()
@@ -285,26 +298,7 @@ class Evaluation:
             )
             try:
                 for ph in group:
-                    t0 = time.perf_counter()
-                    pf = self.aligner.photo_features(ph.image, ph.box)
-                    res = self.aligner.align_features(tr, pf, self.options)
-                    ms = (time.perf_counter() - t0) * 1000
-                    steps = res.trajectory
-                    out = Outcome(
-                        category=category,
-                        mesh=ph.name,
-                        truth=ph.truth,
-                        coarse=self.aligner.coarse(pf, 1)[0][0],
-                        first=steps[0].updated,
-                        final=res.viewpoint,
-                        final_k1=res.alternatives[0][0] if res.alternatives else res.viewpoint,
-                        per_iteration=[s.updated for s in steps],
-                        iterations=res.iterations,
-                        ms=ms,
-                    )
-                    if self.direct is not None:
-                        out.direct = self.direct.predict(pf.features)
-                    self.outcomes.append(out)
+                    out = self.evaluate_one(tr, category, ph.name, ph.truth, ph.image, ph.box)
                     if misses is not None and geodesic_error_deg(out.final, out.truth) > MISS_DEG:
                         write_miss(misses / f"{Path(ph.name).stem}.png", ph, out, tr)
             finally:
