@@ -536,21 +536,8 @@ def test_cli_json_outputs_parse(target: str, capsys, png_path: str, tmp_path) ->
 
 def test_cli_human_output_and_overlay(target: str, capsys, png_path: str, tmp_path) -> None:
     overlay = tmp_path / "overlay.png"
-    assert (
-        cli_main(
-            [
-                "align",
-                png_path,
-                "--category",
-                "chair",
-                "--server",
-                target,
-                "--overlay",
-                str(overlay),
-            ]
-        )
-        == 0
-    )
+    args = ["align", png_path, "--category", "chair", "--server", target]
+    assert cli_main([*args, "--overlay", str(overlay)]) == 0
     out = capsys.readouterr().out
     assert "final" in out and "converged after 3 iterations" in out
     with Image.open(overlay) as im:

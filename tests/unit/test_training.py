@@ -330,15 +330,9 @@ class SmallBatches:
         self.src = src
         self.splits: list[str] = []
 
-    def sample(
-        self,
-        rng: np.random.Generator,
-        batch: int,
-        split: str = "train",
-        fixed_daz: float | None = None,
-    ) -> dict:
+    def sample(self, rng: np.random.Generator, batch: int, split: str = "train", **kw: Any) -> dict:
         self.splits.append(split)
-        return self.src.sample(rng, 8, split, fixed_daz)
+        return self.src.sample(rng, 8, split, **kw)
 
 
 def test_validate_reports_finite_pair_metrics(source: T.PairSource) -> None:
