@@ -85,6 +85,7 @@ def main() -> None:
     ap.add_argument("specs", nargs="+", help="category:Factory:first-last")
     ap.add_argument("--max-faces", type=int, default=16000)
     a = ap.parse_args(argv)
+    a.out = a.out.resolve()  # Generator() changes directory (Infinigen's configs are relative)
     rejected: dict[str, dict[str, str]] = {}
     todo = []
     for spec in a.specs:
