@@ -126,17 +126,15 @@ def _b64decode(text: str) -> bytes:
 
 def _payload(spec: SessionSpec) -> str:
     o = spec.options
-    doc = {
-        "o": {
-            "h": o.coarse_hypotheses,
-            "i": o.max_iterations,
-            "s": o.image_size,
-            "t": [float(t) for t in o.tau],
-        },
-        "t": spec.template_id,
+    opts: dict[str, Any] = {
+        "h": o.coarse_hypotheses,
+        "i": o.max_iterations,
+        "s": o.image_size,
+        "t": [float(t) for t in o.tau],
     }
     if o.flip_hypotheses:  # absent = off, so ids minted before the option stay valid
-        doc["o"]["f"] = True
+        opts["f"] = True
+    doc = {"o": opts, "t": spec.template_id}
     text = json.dumps(doc, sort_keys=True, separators=(",", ":"), allow_nan=False)
     return _b64encode(text.encode("utf-8"))
 
