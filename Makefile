@@ -126,9 +126,9 @@ eval-apps: sweethome3d ## Measure the applications (localization, part transfer)
 bench-render: venv ## Render benchmark: per-frame time at 128² and 224², creation and warm-up
 	$(VENV)/bin/ispa-bench-render
 
-bench: venv ## Service benchmark (latency breakdown, overhead, throughput, memory)
+bench: venv ## Service benchmark (latency breakdown, overhead, throughput, memory; ARGS=--quick for CI sizes)
 	$(call needs,data/sweethome3d/index.json,sweethome3d)
-	$(VENV)/bin/ispa-bench --json build/bench.json
+	$(VENV)/bin/ispa-bench --json build/bench.json $(ARGS)
 
 test-container: venv ## Build the image with buildah from a debootstrapped bookworm, run it, check health + Align (root; ~6 min first run)
 	@command -v buildah >/dev/null && command -v debootstrap >/dev/null || $(MAKE) apt APT_PACKAGES="buildah debootstrap"
