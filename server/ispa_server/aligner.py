@@ -132,7 +132,8 @@ class AlignStep:
     updated : Viewpoint
         The estimate after this iteration.
     confidence : float
-        Pose head's probability that ``rendered_at`` is within ±5° azimuth of the photo.
+        CNN_R's confidence that the render at ``rendered_at`` is aligned with the photo
+        (its ``aligned`` output where the model set has one, else the Δθ mass within ±5°).
     timings : StepTimings
     """
 
