@@ -64,9 +64,9 @@ data/sweethome3d/index.json: | venv
 
 INFINIGEN_VENV ?= .venv-infinigen
 # category:Factory:first-last seeds; two processes, split by category (see tools/infinigen/generate.py)
-GENERATED_A := chair:ChairFactory:0-79 chair:OfficeChairFactory:0-39 \
+GENERATED_A := chair:ChairFactory:0-79 chair:OfficeChairFactory:0-79 \
                diningtable:TableDiningFactory:0-119
-GENERATED_B := sofa:SofaFactory:0-89 sofa:ArmChairFactory:0-29 bed:BedFrameFactory:0-99 bed:BedFactory:0-19
+GENERATED_B := sofa:SofaFactory:0-89 sofa:ArmChairFactory:0-29 bed:BedFrameFactory:0-119 bed:BedFactory:0-9
 
 $(INFINIGEN_VENV)/.installed:
 	/usr/bin/python3.11 -m venv $(INFINIGEN_VENV)

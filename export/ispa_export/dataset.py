@@ -15,7 +15,10 @@ Cache layout (one ``.npz`` per category under ``--cache``):
   ``grid_disp`` (V, 2, 40, 40) float16, ``grid_nocs``, ``grid_mask`` and
   ``grid_multisample`` (the MSAA samples of the grid renders; absent = 4, the caches
   made before it was recorded).  A cache whose grid was rendered with other samples
-  than :data:`~ispa_server.rendering.TEMPLATE_MULTISAMPLE` gets its grid rebuilt.
+  than :data:`~ispa_server.rendering.TEMPLATE_MULTISAMPLE` gets its grid rebuilt;
+* ``feature_blocks``: how many trunk blocks the features went through (absent = all
+  :data:`~ispa_export.networks.TRUNK_BLOCKS`).  ``--below-tuned`` caches the
+  activations below the block that ``ispa-train --tune-trunk`` fine-tunes.
 """
 
 from __future__ import annotations
@@ -34,7 +37,7 @@ import torch
 from tqdm import tqdm
 
 from ispa_export.importer import read_index
-from ispa_export.networks import Trunk
+from ispa_export.networks import TRUNK_BLOCKS, TUNED_BLOCKS, Trunk
 from ispa_export.synthesis import Augment, load_backgrounds, nocs_grid, synthesize
 from ispa_server.geometry import Viewpoint
 from ispa_server.meshes import to_scene
@@ -101,6 +104,7 @@ class CacheConfig:
     backgrounds: tuple[Path, ...] = ()
     textures: tuple[Path, ...] = ()
     shape_variants: int = SHAPE_VARIANTS
+    feature_blocks: int = TRUNK_BLOCKS
 
 
 def scaled_variant(scene: Any, rng: np.random.Generator) -> Any:
@@ -122,12 +126,13 @@ class TrunkRunner:
     server uses, so the cached features are what serving computes.
     """
 
-    def __init__(self, threads: int = 1) -> None:
+    def __init__(self, threads: int = 1, blocks: int = TRUNK_BLOCKS) -> None:
         import tempfile
 
         import onnxruntime as ort
 
-        trunk = Trunk(pretrained=True).eval()
+        self.blocks = blocks
+        trunk = Trunk(pretrained=True, blocks=blocks).eval()
         with tempfile.TemporaryDirectory() as d:
             path = Path(d) / "trunk.onnx"
             x = torch.zeros(1, 3, 160, 160)
@@ -174,12 +179,18 @@ def build_grid(template: Template, trunk: TrunkRunner, batch: int = 64) -> dict[
         "grid_mask": np.stack(mask).astype(np.float16),
         "template_id": np.asarray(template.id),
         "grid_multisample": np.asarray(r.multisample),
+        "feature_blocks": np.asarray(trunk.blocks),
     }
 
 
 def grid_multisample(cache: Mapping[str, Any]) -> int:
     """MSAA samples a cache's template grid was rendered with (4 when not recorded)."""
     return int(cache.get("grid_multisample", PYRENDER_MULTISAMPLE))
+
+
+def feature_blocks(cache: Mapping[str, Any]) -> int:
+    """Trunk blocks a cache's features went through (all of them when not recorded)."""
+    return int(cache.get("feature_blocks", TRUNK_BLOCKS))
 
 
 def training_entries(index_paths: Sequence[Path], category: str) -> list[tuple[Path, Any]]:
@@ -251,7 +262,7 @@ def build_category(
     With ``grid_only`` the photos of an existing cache are kept and only the template
     grid is recomputed (after a template or renderer change).
     """
-    trunk = TrunkRunner()
+    trunk = TrunkRunner(blocks=cfg.feature_blocks)
     template = templates.for_category(cfg.category)
     path = out / f"{cfg.category}.npz"
     if grid_only:
@@ -298,6 +309,10 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--cache", type=Path, default=Path("data/cache/features"))
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--grid-only", action="store_true", help="recompute the template grid only")
+    ap.add_argument(
+        "--below-tuned", action="store_true",
+        help="cache the activations below the trunk block that ispa-train --tune-trunk tunes",
+    )  # fmt: skip
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     torch.set_num_threads(args.threads)
@@ -307,12 +322,18 @@ def main(argv: list[str] | None = None) -> None:
         args.index = [Path("data/sweethome3d/index.json")]
         if Path("data/generated/index.json").exists():
             args.index.append(Path("data/generated/index.json"))
+    blocks = TRUNK_BLOCKS - TUNED_BLOCKS if args.below_tuned else TRUNK_BLOCKS
     for c in args.category:
         path = args.cache / f"{c}.npz"
         grid_only = args.grid_only
         if path.exists() and not grid_only:
             with np.load(path) as z:
                 stale = grid_multisample(z) != TEMPLATE_MULTISAMPLE
+                if feature_blocks(z) != blocks:
+                    raise SystemExit(
+                        f"{path}: features from {feature_blocks(z)} trunk blocks, asked for "
+                        f"{blocks}; use another --cache folder"
+                    )
             if not stale:
                 log.info("cached: %s", c)
                 continue
@@ -325,6 +346,7 @@ def main(argv: list[str] | None = None) -> None:
             backgrounds=tuple(args.backgrounds),
             textures=tuple(args.textures),
             shape_variants=args.shape_variants,
+            feature_blocks=blocks,
         )
         p = build_category(cfg, args.index, reg, args.cache, grid_only)
         log.info("wrote %s", p)

@@ -1,7 +1,9 @@
 """The iSPA-Net networks in PyTorch (sections 3.1–3.6 of the paper).
 
 * :class:`Trunk` — ImageNet EfficientNet-Lite0 cut after its stride-16 stage
-  (112 channels); stands in for the paper's GoogLeNet up to pool4.  Frozen.
+  (112 channels); stands in for the paper's GoogLeNet up to pool4.  Frozen below
+  its last block; that block (:data:`TUNED_BLOCKS`) is fine-tuned on our data when
+  training asks for it (``ispa-train --tune-trunk``).
 * :class:`CorrespondenceNet` — the Siamese branch: trunk + a trainable 1×1 head giving
   L2-normalized d-dimensional descriptors F on an h×w grid.
 * :func:`correlation` — the normalized correlation layer: S[k, i, j] = ⟨F_a(k), F_b(i, j)⟩
@@ -29,6 +31,16 @@ from torch import nn
 from ispa_server.geometry import COARSE_BINS
 
 TRUNK_CHANNELS = 112
+TRUNK_BLOCKS = 11
+"""EfficientNet-Lite0's blocks up to its last stride-16 one (the trunk's output)."""
+TUNED_BLOCKS = 1
+"""The trunk's last block (112 channels, expanded to 672), fine-tuned with ``--tune-trunk``.
+
+One block, not the whole 3-block stage: on this 2-core CPU a step with the stage
+trainable took ~1.9 s for the 192 images of a batch against ~0.3 s for the heads;
+one block in channels-last layout, with gradients through the photo branch only,
+adds ~0.3 s.
+"""
 DESCRIPTOR_DIM = 64
 GRID = 10
 COARSE_AZIMUTH_BINS = COARSE_BINS.azimuth_bins
@@ -47,9 +59,15 @@ def _conv(cin: int, cout: int, k: int = 3, s: int = 1) -> nn.Sequential:
 
 
 class Trunk(nn.Module):
-    """EfficientNet-Lite0 up to its last stride-16 block: (N, 3, S, S) → (N, 112, S/16, S/16)."""
+    """EfficientNet-Lite0 up to its last stride-16 block: (N, 3, S, S) → (N, 112, S/16, S/16).
 
-    def __init__(self, pretrained: bool = True) -> None:
+    ``blocks`` keeps fewer blocks (the activations below the tuned stage, cached for
+    fine-tuning); ``top`` replaces the last :data:`TUNED_BLOCKS` by fine-tuned ones.
+    """
+
+    def __init__(
+        self, pretrained: bool = True, blocks: int = TRUNK_BLOCKS, top: nn.Module | None = None
+    ) -> None:
         super().__init__()
         from efficientnet_lite_pytorch import EfficientNet
 
@@ -65,10 +83,18 @@ class Trunk(nn.Module):
             )
             net.load_state_dict(state)
         self.stem = nn.Sequential(net._conv_stem, net._bn0, nn.ReLU6())
-        self.blocks = nn.Sequential(*list(net._blocks)[:11])
+        kept = list(net._blocks)[:blocks]
+        if top is not None:
+            kept = kept[: TRUNK_BLOCKS - TUNED_BLOCKS] + list(top)
+        self.blocks = nn.Sequential(*kept)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.blocks(self.stem(x))
+
+
+def trunk_top(pretrained: bool = True) -> nn.Sequential:
+    """A trainable copy of the trunk's last :data:`TUNED_BLOCKS` blocks (112 → 112 channels)."""
+    return nn.Sequential(*list(Trunk(pretrained).blocks)[TRUNK_BLOCKS - TUNED_BLOCKS :])
 
 
 class DescriptorHead(nn.Module):

@@ -1,7 +1,11 @@
 """Train the iSPA-Net heads on cached features (``ispa-train`` / ``make train``).
 
-Frozen: the EfficientNet-Lite0 trunk (ImageNet weights).  Trained, jointly, from
-pairs drawn on the fly from the feature cache of :mod:`ispa_export.dataset`:
+Frozen: the EfficientNet-Lite0 trunk (ImageNet weights), all of it by default; with
+``--tune-trunk`` its last block is trained too (at ``trunk_lr_scale`` × the rate, its
+batch norms kept at their ImageNet statistics, gradients through the photo branch only:
+the template branch runs the same weights without a graph), on a cache made with
+``python -m ispa_export.dataset --below-tuned``.  Trained, jointly, from pairs drawn
+on the fly from the feature cache of :mod:`ispa_export.dataset`:
 
 * the descriptor head of the Siamese correspondence network (contrastive loss, eq. 1,
   with correspondences from canonical object coordinates, plus the pose loss through
@@ -42,7 +46,7 @@ from torch import nn
 from tqdm import tqdm
 
 from ispa_export import networks as N
-from ispa_export.dataset import grid_multisample
+from ispa_export.dataset import feature_blocks, grid_multisample
 from ispa_server.geometry import (
     AZIMUTH_BINS,
     COARSE_BINS,
@@ -87,19 +91,48 @@ class TrainConfig:
     """Share of pairs whose template view is turned ±90° or 180° (± 10°) from the photo."""
     aligned_weight: float = 0.5
     aligned_deg: float = 15.0
+    tune_trunk: bool = False
+    """Fine-tune the trunk's last block (the cache must hold the activations below it)."""
+    trunk_lr_scale: float = 0.3
     history: list[dict[str, float]] = field(default_factory=list)
 
 
 class Heads(nn.Module):
-    """Everything that trains: descriptor head, CNN_D, CNN_R, CNN_G and the baseline."""
+    """Everything that trains: descriptor head, CNN_D, CNN_R, CNN_G and the baseline.
 
-    def __init__(self) -> None:
+    With ``tune_trunk``, also ``trunk_top``: the trunk's last block, from ImageNet.
+    """
+
+    def __init__(self, tune_trunk: bool = False) -> None:
         super().__init__()
+        self.trunk_top = N.trunk_top() if tune_trunk else None
         self.descriptor = N.DescriptorHead()
         self.disparity = N.DisparityNet()
         self.pose = N.PoseEstimator(AZIMUTH_BINS.n, ELEVATION_BINS.n, TILT_BINS.n)
         self.coarse = N.CoarseClassifier()
         self.direct = N.DirectClassifier()
+        if self.trunk_top is not None:
+            # Depthwise convolutions run ~1.6× faster channels-last on this CPU (measured).
+            self.trunk_top.to(memory_format=torch.channels_last)
+
+    def train(self, mode: bool = True) -> Heads:
+        """As :meth:`nn.Module.train`, but the tuned block's batch norms stay frozen."""
+        super().train(mode)
+        if self.trunk_top is not None:
+            for m in self.trunk_top.modules():
+                if isinstance(m, nn.BatchNorm2d):
+                    m.eval()
+        return self
+
+    def features(self, photo: torch.Tensor, template: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """Trunk features of both branches: cached ones, or the tuned block on top of them."""
+        if self.trunk_top is None:
+            return photo, template
+        cl = torch.channels_last
+        fa = self.trunk_top(photo.contiguous(memory_format=cl)).contiguous()
+        with torch.no_grad():
+            fb = self.trunk_top(template.contiguous(memory_format=cl)).contiguous()
+        return fa, fb
 
 
 class PairSource:
@@ -108,8 +141,16 @@ class PairSource:
     def __init__(self, cfg: TrainConfig) -> None:
         self.hard_negatives = cfg.hard_negatives
         self.cats = []
+        want = N.TRUNK_BLOCKS - (N.TUNED_BLOCKS if cfg.tune_trunk else 0)
         for c in cfg.categories:
             z = np.load(Path(cfg.cache) / f"{c}.npz")
+            if feature_blocks(z) != want:
+                raise ValueError(
+                    f"{cfg.cache}/{c}.npz holds features from {feature_blocks(z)} trunk blocks; "
+                    f"{'--tune-trunk needs' if cfg.tune_trunk else 'training needs'} {want} "
+                    f"(python -m ispa_export.dataset {'--below-tuned ' if cfg.tune_trunk else ''}"
+                    "--cache <another folder>)"
+                )
             inst = z["photo_instance"]
             n_inst = int(inst.max()) + 1
             val_ids = set(range(n_inst - min(cfg.val_instances, n_inst - 1), n_inst))
@@ -250,7 +291,7 @@ def forward(
     heads: Heads, b: dict[str, torch.Tensor], lab: dict[str, torch.Tensor], cfg: TrainConfig
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """All losses for a batch; returns (total, parts)."""
-    fa, fb = b["fa"], b["fb"]
+    fa, fb = heads.features(b["fa"], b["fb"])
     if heads.training and cfg.feature_dropout > 0:
         drop = nn.functional.dropout2d
         fa, fb = drop(fa, cfg.feature_dropout), drop(fb, cfg.feature_dropout)
@@ -353,8 +394,12 @@ def train(cfg: TrainConfig) -> Path:
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     ckpt = out / "checkpoint.pt"
-    heads = Heads()
-    opt = torch.optim.AdamW(heads.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    heads = Heads(cfg.tune_trunk)
+    top = set(heads.trunk_top.parameters()) if heads.trunk_top is not None else set()
+    groups = [{"params": [p for p in heads.parameters() if p not in top], "lr_scale": 1.0}]
+    if top:
+        groups.append({"params": list(top), "lr_scale": cfg.trunk_lr_scale})
+    opt = torch.optim.AdamW(groups, lr=cfg.lr, weight_decay=cfg.weight_decay)
     rng = np.random.default_rng(cfg.seed)
     step = 0
     if ckpt.exists():
@@ -392,7 +437,7 @@ def train(cfg: TrainConfig) -> Path:
     t0 = time.perf_counter()
     while step < cfg.steps:
         for g in opt.param_groups:
-            g["lr"] = lr_at(step, cfg)
+            g["lr"] = lr_at(step, cfg) * g["lr_scale"]
         b = src.sample(rng, cfg.batch)
         lab = labels(b, cfg.sigma_delta, cfg.aligned_deg)
         loss, parts = forward(heads, b, lab, cfg)
@@ -446,6 +491,10 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--categories", default=",".join(d.categories))
     ap.add_argument("--val-every", type=int, default=d.val_every)
     ap.add_argument("--ckpt-every", type=int, default=d.ckpt_every)
+    ap.add_argument(
+        "--tune-trunk", action="store_true",
+        help="fine-tune the trunk's last block (cache made with dataset --below-tuned)",
+    )  # fmt: skip
     a = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     cfg = TrainConfig(
@@ -461,6 +510,7 @@ def main(argv: list[str] | None = None) -> None:
         threads=a.threads,
         val_every=a.val_every,
         ckpt_every=a.ckpt_every,
+        tune_trunk=a.tune_trunk,
     )
     train(cfg)
 

@@ -160,6 +160,30 @@ def test_export_of_a_checkpoint_carries_its_weights_and_metadata(tmp_path: Path)
     assert np.abs(got - want).max() < 1e-4
 
 
+def test_export_of_a_tuned_trunk_serves_the_tuned_block(tmp_path: Path) -> None:
+    from ispa_export import networks as N
+    from ispa_export.train import Heads
+
+    torch.manual_seed(4)
+    heads = Heads(tune_trunk=True)
+    with torch.no_grad():
+        for p in heads.trunk_top.parameters():  # type: ignore[union-attr]
+            p.mul_(1 + 0.1 * torch.randn_like(p))  # a change of the size training makes
+    ckpt = tmp_path / "checkpoint.pt"
+    torch.save({"heads": heads.state_dict(), "step": 1, "config": {"tune_trunk": True}}, ckpt)
+    manifest = E.export(ckpt, tmp_path / "models")
+    assert "fine-tuned" in manifest["backbone"]
+    image = E.random_inputs({"image": (3, 160, 160)}, 1, seed=5)["image"]
+    got = NetworkSet(tmp_path / "models", threads=1).run("correspondence", {"image": image})
+    heads.eval()
+    x = torch.from_numpy(image)
+    with torch.no_grad():
+        want = N.Trunk(pretrained=True, top=heads.trunk_top).eval()(x).numpy()
+        frozen = N.Trunk(pretrained=True).eval()(x).numpy()
+    assert np.abs(got["features"] - want).max() < 1e-3
+    assert np.abs(got["features"] - frozen).max() > 1e-2
+
+
 def test_checkpoint_records_how_its_templates_were_rendered(tmp_path: Path) -> None:
     from ispa_export.train import Heads
 

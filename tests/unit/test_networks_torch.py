@@ -227,3 +227,23 @@ def test_one_optimisation_step_decreases_the_loss_deterministically() -> None:
     b2, a2, w2 = _one_step(0)
     assert (b1, a1) == (b2, a2)
     assert all(torch.equal(x, y) for x, y in zip(w1, w2, strict=True))
+
+
+def test_the_trunk_splits_below_its_tuned_block_and_takes_a_tuned_one() -> None:
+    torch.manual_seed(0)
+    x = torch.randn(B, 3, 64, 64)
+    full = N.Trunk(pretrained=True).eval()
+    below = N.Trunk(pretrained=True, blocks=N.TRUNK_BLOCKS - N.TUNED_BLOCKS).eval()
+    top = N.trunk_top().eval()
+    with torch.no_grad():
+        want = full(x)
+        lower = below(x)
+        assert lower.shape[1] == N.TRUNK_CHANNELS and lower.shape[2:] == want.shape[2:]
+        assert torch.allclose(top(lower), want, atol=1e-5)  # pretrained top = the frozen trunk
+        for p in top.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+        tuned = N.Trunk(pretrained=True, top=top).eval()
+        got = tuned(x)
+    assert len(tuned.blocks) == N.TRUNK_BLOCKS
+    assert torch.allclose(got, top(lower), atol=1e-5)  # the trunk runs the given block
+    assert (got - want).abs().max() > 1e-2

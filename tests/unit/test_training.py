@@ -427,6 +427,61 @@ def test_a_category_with_one_instance_can_be_validated(tmp_path: Path) -> None:
     assert np.isfinite(v["val_daz_med"])
 
 
+def below_tuned_cache(root: Path) -> Path:
+    """The test cache recorded as holding activations below the trunk's tuned block."""
+    root.mkdir(parents=True, exist_ok=True)
+    write_cache(root, 0, "chair")
+    with np.load(root / "chair.npz") as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays["feature_blocks"] = np.asarray(N.TRUNK_BLOCKS - N.TUNED_BLOCKS)
+    np.savez(root / "chair.npz", **arrays)
+    return root
+
+
+def test_tuning_the_trunk_needs_a_cache_from_below_its_tuned_block(
+    cache: Path, tmp_path: Path
+) -> None:
+    with pytest.raises(ValueError, match="--below-tuned"):
+        T.PairSource(T.TrainConfig(categories=("chair",), cache=str(cache), tune_trunk=True))
+    below = below_tuned_cache(tmp_path / "below")
+    with pytest.raises(ValueError, match="11"):
+        T.PairSource(T.TrainConfig(categories=("chair",), cache=str(below)))
+    T.PairSource(T.TrainConfig(categories=("chair",), cache=str(below), tune_trunk=True))
+
+
+def test_tuning_the_trunk_trains_its_last_block_through_the_photo_branch_only(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(T, "validate", quick_validate)
+    below = below_tuned_cache(tmp_path / "below")
+    cfg = config(below, tmp_path / "run", steps=3, tune_trunk=True, warmup=1)
+    heads = T.Heads(tune_trunk=True)
+    start = {k: v.clone() for k, v in heads.trunk_top.state_dict().items()}  # type: ignore[union-attr]
+    heads.train()
+    bns = [m for m in heads.trunk_top.modules() if isinstance(m, torch.nn.BatchNorm2d)]  # type: ignore[union-attr]
+    assert bns and not any(m.training for m in bns)  # ImageNet statistics stay
+    assert heads.descriptor.training
+    src = T.PairSource(cfg)
+    b = src.sample(np.random.default_rng(0), 4)
+    fa, fb = heads.features(b["fa"], b["fb"])
+    assert fa.shape == fb.shape == (4, N.TRUNK_CHANNELS, 10, 10)
+    assert fa.requires_grad and not fb.requires_grad
+
+    state = torch.load(T.train(cfg), map_location="cpu", weights_only=False)
+    assert state["config"]["tune_trunk"] is True
+    tuned = {
+        k[len("trunk_top.") :]: v for k, v in state["heads"].items() if k.startswith("trunk_top.")
+    }
+    assert tuned.keys() == start.keys()
+    moved = [k for k in tuned if k.endswith("weight") and not torch.equal(tuned[k], start[k])]
+    assert moved  # the block trained
+    stats = [k for k in tuned if k.endswith(("running_mean", "running_var"))]
+    assert stats and all(torch.equal(tuned[k], start[k]) for k in stats)
+    # The tuned block trains at trunk_lr_scale x the heads' rate.
+    lrs = sorted(g["lr"] for g in state["opt"]["param_groups"])
+    assert lrs[0] == pytest.approx(lrs[1] * cfg.trunk_lr_scale)
+
+
 # -- the cache builder ------------------------------------------------------------------
 
 
