@@ -177,7 +177,7 @@ def pairs(p: Probe, a: argparse.Namespace) -> None:
                 ea = p.al.align_features(tr, fa, opts).viewpoint
                 truth = float(wrap_angle(vb.azimuth - va.azimuth))
                 mediated = relative_delta(ea, eb, t.symmetry)[0]
-                (direct, _, _), _ = p.al.compare(
+                (direct, _, _), _ = p.al.cnn_r(
                     fa.descriptors, fb.descriptors, *p.slot_b(tr, eb)
                 )  # v_a − v_b
                 # Both modulo the template's symmetry (the service's contract).
@@ -191,7 +191,7 @@ def pairs(p: Probe, a: argparse.Namespace) -> None:
                     vk = Viewpoint(start.azimuth + 360.0 * k / a.ring, start.elevation, 0.0, 3.0)
                     vk = vk.wrapped()
                     fk = shoot(scenes[ia], vk, seed)
-                    dk, _ = p.al.compare(fb.descriptors, fk.descriptors, *p.slot_b(tr, vk))
+                    dk, _ = p.al.cnn_r(fb.descriptors, fk.descriptors, *p.slot_b(tr, vk))
                     ests.append(
                         (float(wrap_angle(vk.azimuth + dk[0])), vk.elevation + dk[1], dk[2])
                     )

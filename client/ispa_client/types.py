@@ -78,9 +78,11 @@ class AlignmentStep:
     index: int
     """0-based iteration index within its hypothesis."""
     rendered: Viewpoint
-    """Viewpoint the template was rendered at."""
+    """Viewpoint the template was rendered at: the previous estimate's azimuth, its
+    elevation clipped to the trained range, tilt 0 (templates are rendered upright)."""
     delta: ViewpointDelta
-    """Predicted viewpoint change, degrees."""
+    """The pose estimator's prediction, photo minus render, degrees (its tilt is the
+    photo's tilt: the render has none)."""
     updated: Viewpoint
     """Viewpoint after the update, ``wrap(rendered + delta)``."""
     timings: StepTimings

@@ -28,8 +28,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from ispa_server.aligner import RENDER_ELEVATION_RANGE, Aligner, Timings, softmax
-from ispa_server.geometry import DEFAULT_DISTANCE, Viewpoint, wrap_angle
+from ispa_server.aligner import Aligner, Timings
+from ispa_server.geometry import Viewpoint
 from ispa_server.preprocess import (
     DISPARITY_SHIFT,
     DISPARITY_SIZE,
@@ -139,45 +139,29 @@ class ReferenceLoop:
     ) -> ReferenceResult:
         """Align a photo: ``iterations`` steps from a random start, nothing cached."""
         t_start = time.perf_counter()
-        runner = self.aligner.runner
         a = self.aligner
         start = self.random_start(rng)
         vp = start
         render_ms = features_ms = inference_ms = 0.0
-        lo, hi = RENDER_ELEVATION_RANGE
         for _ in range(self.iterations):
-            at = Viewpoint(vp.azimuth, float(np.clip(vp.elevation, lo, hi)), 0.0, DEFAULT_DISTANCE)
             t0 = time.perf_counter()
-            r = renderer.render(at)
+            at, r = a.render_template(renderer, vp)
             r2 = renderer.render(at.moved(DISPARITY_SHIFT))
             t1 = time.perf_counter()
             x_a, _ = prepare_photo(rgb, box)
-            fa = runner.run("correspondence", {"image": x_a[None]})
+            fa = a.siamese(x_a)
             b = mask_box(r.alpha) or Box(0, 0, r.alpha.shape[1], r.alpha.shape[0])
             m = square_crop_matrix(b)
             image_b = normalize(warp(r.rgb, m))
             alpha_b = cell_mask(warp(r.alpha, m))[None]
             disparity = flow_disparity(r.rgb, r2.rgb, r.alpha, m)
-            fb = runner.run("correspondence", {"image": image_b[None]})
+            fb = a.siamese(image_b)
             t2 = time.perf_counter()
-            dfeat = runner.run("disparity", {"disparity": disparity[None]})
-            out = runner.run(
-                "pose",
-                {
-                    "desc_a": fa["descriptors"],
-                    "desc_b": fb["descriptors"],
-                    "alpha_b": alpha_b[None],
-                    "disparity_features": dfeat["disparity_features"],
-                },
-            )
+            d_feat = a.cnn_d(disparity)
+            delta, _ = a.cnn_r(fa["descriptors"], fb["descriptors"], alpha_b[None], d_feat)
             t3 = time.perf_counter()
-            delta = (
-                float(a.az_bins.decode_probs(softmax(out["d_azimuth"][0]))),
-                float(a.el_bins.decode_probs(softmax(out["d_elevation"][0]))),
-                float(a.tilt_bins.decode_probs(softmax(out["d_tilt"][0]))),
-            )
             vp = Viewpoint(
-                float(wrap_angle(vp.azimuth + delta[0])), at.elevation + delta[1], delta[2]
+                at.azimuth + delta[0], at.elevation + delta[1], at.tilt + delta[2]
             ).wrapped()
             render_ms += (t1 - t0) * 1000
             features_ms += (t2 - t1) * 1000

@@ -1,14 +1,20 @@
 """The refinement loop (pure core: numpy + the network runner + a renderer, no grpc).
 
-One alignment of a photo I_a against a session's template:
+One alignment of a photo I_a against a session's template, with the paper's networks
+(each run through the model set's ONNX file named in brackets):
 
-1. crop I_a to its box and compute F_a once (correspondence network);
-2. start from the caller's viewpoint, or from the top-k hypotheses of CNN_G;
-3. per iteration: render the template at the current (θ, φ) with tilt 0 — exactly
-   as in training, where template views were never tilted — crop it to its own box,
-   compute F_b, the exact disparity map and CNN_D, then CNN_R gives Δθ, Δφ and the
-   tilt ψ of I_a relative to the untilted render; update θ += Δθ, φ += Δφ, ψ = Δψ;
-4. stop when |Δθ|, |Δφ| and the change of ψ are all below τ, or after n iterations;
+1. crop I_a to its box and compute F_a once (the Siamese correspondence network,
+   ``correspondence``);
+2. start from the caller's viewpoint, or from the top-k hypotheses of CNN_G
+   (``coarse``);
+3. per iteration (:meth:`Aligner.step`): render the template at the current (θ, φ)
+   with tilt 0 — exactly as in training, where template views were never tilted — and
+   the elevation clipped to the trained range (the only place it is clipped); crop it
+   to its own box, compute F_b, the exact disparity map and CNN_D (``disparity``); then
+   CNN_R (``pose``) predicts Δ = v_a − v_rendered: Δθ, Δφ and Δψ, which is the photo's
+   tilt since the render has none; the estimate becomes v_rendered + Δ;
+4. stop when the estimate moved less than τ on every axis in one iteration, or after
+   n iterations;
 5. with several hypotheses (the top-k of CNN_G, and with ``flip`` each one's 180°
    turn too), keep the one whose last render CNN_R scores as most likely aligned with
    the photo: its trained aligned/not-aligned output where the model set has one
@@ -125,25 +131,57 @@ class AlignStep:
         0-based iteration within its hypothesis.
     hypothesis : int
         Which starting hypothesis (0 = the most likely coarse azimuth).
-    rendered_at : Viewpoint
-        The estimate the template was rendered at (rendered with tilt 0).
+    rendered : Viewpoint
+        The viewpoint the template was actually rendered at: the estimate's azimuth, its
+        elevation clipped to :data:`RENDER_ELEVATION_RANGE`, tilt 0, the template distance.
     delta : (3,) float
-        Predicted correction (Δθ, Δφ, Δψ) in degrees; Δψ is the change of the tilt estimate.
+        CNN_R's Δ = v_a − v_rendered (Δθ, Δφ, Δψ) in degrees; Δψ is the photo's tilt,
+        the render having none.
     updated : Viewpoint
-        The estimate after this iteration.
+        The estimate after this iteration: ``wrap(rendered + delta)`` at the estimate's
+        distance.
     confidence : float
-        CNN_R's confidence that the render at ``rendered_at`` is aligned with the photo
-        (its ``aligned`` output where the model set has one, else the Δθ mass within ±5°).
+        CNN_R's confidence that the render is aligned with the photo (its ``aligned``
+        output where the model set has one, else the Δθ mass within ±5°).
     timings : StepTimings
     """
 
     index: int
     hypothesis: int
-    rendered_at: Viewpoint
+    rendered: Viewpoint
     delta: tuple[float, float, float]
     updated: Viewpoint
     confidence: float
     timings: StepTimings
+
+    def moved(self, estimate: Viewpoint) -> tuple[float, float, float]:
+        """How far this step moved ``estimate`` (the viewpoint it started from), per axis."""
+        u = self.updated
+        return (
+            float(wrap_angle(u.azimuth - estimate.azimuth)),
+            u.elevation - estimate.elevation,
+            float(wrap_angle(u.tilt - estimate.tilt)),
+        )
+
+
+@dataclass(frozen=True)
+class Hypothesis:
+    """One refined starting viewpoint: where it started, its steps, how it ended."""
+
+    index: int
+    start: Viewpoint
+    steps: tuple[AlignStep, ...]
+    converged: bool
+
+    @property
+    def viewpoint(self) -> Viewpoint:
+        """The final estimate."""
+        return self.steps[-1].updated
+
+    @property
+    def score(self) -> float:
+        """CNN_R's confidence at the last render (hypotheses are ranked by it)."""
+        return self.steps[-1].confidence
 
 
 @dataclass(frozen=True)
@@ -277,7 +315,7 @@ class Aligner:
                 raise InvalidInput(f"box {vals} lies outside the {w}×{h} image")
         t0 = time.perf_counter()
         x, m = prepare_photo(rgb, box)
-        out = self.runner.run("correspondence", {"image": x[None]})
+        out = self.siamese(x)
         return PhotoFeatures(
             descriptors=out["descriptors"],
             features=out["features"],
@@ -289,53 +327,41 @@ class Aligner:
 
     def coarse(self, pf: PhotoFeatures, k: int = 1) -> list[tuple[Viewpoint, float]]:
         """CNN_G's top-k starting viewpoints with their probabilities."""
-        out = self.runner.run("coarse", {"features": pf.features})
+        out = self.cnn_g(pf.features)
         p_az = softmax(out["azimuth"][0])
         p_el = softmax(out["elevation"][0])
         el = float(p_el @ COARSE_BINS.elevation_centers)
         order = np.argsort(-p_az)[:k]
         return [(Viewpoint(COARSE_BINS.azimuth_center(i), el, 0.0), float(p_az[i])) for i in order]
 
-    def step(
-        self, renderer: TemplateRenderer, pf: PhotoFeatures, vp: Viewpoint
-    ) -> tuple[np.ndarray, float, StepTimings]:
-        """One render-and-compare: returns (Δθ, Δφ, ψ_a) in degrees, confidence, timings."""
-        t0 = time.perf_counter()
-        at, r = self.render_template(renderer, vp)
-        t1 = time.perf_counter()
-        prep = prepare_render(r.rgb, r.alpha, r.depth, at)
-        fb = self.runner.run("correspondence", {"image": prep.image[None]})
-        t2 = time.perf_counter()
-        dfeat = self.runner.run("disparity", {"disparity": prep.disparity[None]})
-        delta, conf = self.compare(
-            pf.descriptors, fb["descriptors"], prep.alpha[None], dfeat["disparity_features"]
-        )
-        t3 = time.perf_counter()
-        timings = StepTimings(
-            render_ms=(t1 - t0) * 1000, features_ms=(t2 - t1) * 1000, inference_ms=(t3 - t2) * 1000
-        )
-        return delta, conf, timings
+    # -- the networks, by the paper's names ------------------------------------------
+    def siamese(self, image: np.ndarray) -> dict[str, np.ndarray]:
+        """The Siamese correspondence network on one network input: descriptors F and
+        trunk features (``correspondence``)."""
+        return self.runner.run("correspondence", {"image": image[None]})
 
-    def render_template(
-        self, renderer: TemplateRenderer, vp: Viewpoint
-    ) -> tuple[Viewpoint, RenderResult]:
-        """The template as CNN_R sees it at ``vp``: untilted, at the template distance,
-        elevation clipped to the trained range; returns (viewpoint rendered, render)."""
-        lo, hi = RENDER_ELEVATION_RANGE
-        at = Viewpoint(vp.azimuth, float(np.clip(vp.elevation, lo, hi)), 0.0, DEFAULT_DISTANCE)
-        return at, render_or_fail(renderer, at)
+    def cnn_g(self, features: np.ndarray) -> dict[str, np.ndarray]:
+        """CNN_G, the coarse viewpoint classifier, on I_a's trunk features (``coarse``)."""
+        return self.runner.run("coarse", {"features": features})
 
-    def compare(
+    def cnn_d(self, disparity: np.ndarray) -> np.ndarray:
+        """CNN_D on the template's (2, 40, 40) disparity map (``disparity``)."""
+        return self.runner.run("disparity", {"disparity": disparity[None]})["disparity_features"]
+
+    def cnn_r(
         self,
         desc_a: np.ndarray,
         desc_b: np.ndarray,
         alpha_b: np.ndarray,
         disparity_features: np.ndarray,
     ) -> tuple[np.ndarray, float]:
-        """CNN_R on one pair: decoded (Δθ, Δφ, ψ_a) = v_a − v_b in degrees, and the
-        confidence that the two are aligned: the sigmoid of CNN_R's ``aligned`` output
-        (trained to tell views within 15° from others, 90° and 180° turns included), or
-        for model sets without it the probability mass of Δθ within ±5°."""
+        """CNN_R, the pose estimator, on one pair (``pose``).
+
+        Returns the decoded Δ = v_a − v_b (Δθ, Δφ, Δψ) in degrees and the confidence
+        that the two are aligned: the sigmoid of CNN_R's ``aligned`` output (trained to
+        tell views within 15° from others, 90° and 180° turns included), or for model
+        sets without it the probability mass of Δθ within ±5°.
+        """
         out = self.runner.run(
             "pose",
             {
@@ -356,6 +382,47 @@ class Aligner:
         if "aligned" in out:
             return delta, float(1.0 / (1.0 + np.exp(-float(out["aligned"].ravel()[0]))))
         return delta, float(p_az[self._aligned].sum())
+
+    # -- one iteration ----------------------------------------------------------------
+    def step(
+        self,
+        renderer: TemplateRenderer,
+        pf: PhotoFeatures,
+        estimate: Viewpoint,
+        *,
+        index: int = 0,
+        hypothesis: int = 0,
+    ) -> AlignStep:
+        """One render-and-compare from ``estimate`` (step 3 of the module docstring)."""
+        t0 = time.perf_counter()
+        rendered, r = self.render_template(renderer, estimate)
+        t1 = time.perf_counter()
+        prep = prepare_render(r.rgb, r.alpha, r.depth, rendered)
+        fb = self.siamese(prep.image)
+        t2 = time.perf_counter()
+        d_feat = self.cnn_d(prep.disparity)
+        delta, conf = self.cnn_r(pf.descriptors, fb["descriptors"], prep.alpha[None], d_feat)
+        t3 = time.perf_counter()
+        updated = Viewpoint(
+            rendered.azimuth + delta[0],
+            rendered.elevation + delta[1],
+            rendered.tilt + delta[2],
+            estimate.distance,
+        ).wrapped()
+        timings = StepTimings(
+            render_ms=(t1 - t0) * 1000, features_ms=(t2 - t1) * 1000, inference_ms=(t3 - t2) * 1000
+        )
+        d = (float(delta[0]), float(delta[1]), float(delta[2]))
+        return AlignStep(index, hypothesis, rendered, d, updated, conf, timings)
+
+    def render_template(
+        self, renderer: TemplateRenderer, vp: Viewpoint
+    ) -> tuple[Viewpoint, RenderResult]:
+        """The template as CNN_R sees it at ``vp``: untilted, at the template distance,
+        elevation clipped to the trained range; returns (viewpoint rendered, render)."""
+        lo, hi = RENDER_ELEVATION_RANGE
+        at = Viewpoint(vp.azimuth, float(np.clip(vp.elevation, lo, hi)), 0.0, DEFAULT_DISTANCE)
+        return at, render_or_fail(renderer, at)
 
     # -- the loop -------------------------------------------------------------------
     def align(
@@ -418,7 +485,7 @@ class Aligner:
             raise ValueError("these photo features do not keep their crop")
         t0 = time.perf_counter()
         crop = np.ascontiguousarray(pf.crop[:, :, ::-1])
-        out = self.runner.run("correspondence", {"image": crop[None]})
+        out = self.siamese(crop)
         size = crop.shape[2]
         flip = np.array([[-1.0, 0.0, size - 1.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
         return PhotoFeatures(
@@ -450,7 +517,7 @@ class Aligner:
         def back(s: AlignStep) -> AlignStep:
             d = s.delta
             return replace(
-                s, hypothesis=s.hypothesis + k, rendered_at=s.rendered_at.mirrored(),
+                s, hypothesis=s.hypothesis + k, rendered=s.rendered.mirrored(),
                 delta=(-d[0], d[1], -d[2]), updated=s.updated.mirrored(),
             )  # fmt: skip
 
@@ -459,14 +526,7 @@ class Aligner:
         start = opts.start.mirrored() if opts.start is not None else None
         m = self._refine(renderer, pfm, replace(opts, start=start), relay, cancelled, t_start)
         alternatives = result.alternatives + tuple((v.mirrored(), c) for v, c in m.alternatives)
-        t, tm = result.timings, m.timings
-        timings = Timings(
-            features_ms=t.features_ms + tm.features_ms,
-            coarse_ms=t.coarse_ms + tm.coarse_ms,
-            render_ms=t.render_ms + tm.render_ms,
-            inference_ms=t.inference_ms + tm.inference_ms,
-            total_ms=(time.perf_counter() - t_start) * 1000,
-        )
+        timings = result.timings.merged(m.timings, total_ms=(time.perf_counter() - t_start) * 1000)
         if result.score >= m.score:
             return replace(result, timings=timings, alternatives=alternatives)
         return replace(
@@ -498,57 +558,58 @@ class Aligner:
             clock.coarse = (time.perf_counter() - t0) * 1000
         if opts.flip:
             starts += [replace(v, azimuth=v.azimuth + 180.0).wrapped() for v in starts]
-        best: tuple[float, int, Viewpoint, list[AlignStep], bool] | None = None
-        alternatives: list[tuple[Viewpoint, float]] = []
-        for h, start in enumerate(starts):
-            vp = start
-            steps: list[AlignStep] = []
-            converged = False
-            conf = 0.0
-            for i in range(opts.max_iterations):
-                if cancelled is not None and cancelled():
-                    raise AlignmentCancelled()
-                delta, conf, st = self.step(renderer, pf, vp)
-                clock.render += st.render_ms
-                clock.features += st.features_ms
-                clock.inference += st.inference_ms
-                # Δφ is relative to the elevation actually rendered (clipped in step()).
-                rendered_el = float(np.clip(vp.elevation, *RENDER_ELEVATION_RANGE))
-                new = Viewpoint(
-                    vp.azimuth + delta[0], rendered_el + delta[1], delta[2], vp.distance
-                ).wrapped()
-                d = (float(delta[0]), float(delta[1]), float(wrap_angle(new.tilt - vp.tilt)))
-                s = AlignStep(i, h, vp, d, new, conf, st)
-                steps.append(s)
-                if on_step is not None:
-                    on_step(s)
-                vp = new
-                if all(abs(x) < t for x, t in zip(d, opts.tau, strict=True)):
-                    converged = True
-                    break
-            alternatives.append((vp, conf))
-            if best is None or conf > best[0]:
-                best = (conf, h, start, steps, converged)
-        assert best is not None
-        conf, h, start, steps, converged = best
-        total = (time.perf_counter() - t_start) * 1000
+        refined = [
+            self._hypothesis(renderer, pf, opts, h, start, on_step, cancelled, clock)
+            for h, start in enumerate(starts)
+        ]
+        best = max(refined, key=lambda x: x.score)  # the first of equals, as ranked by CNN_G
         return AlignResult(
-            viewpoint=steps[-1].updated,
-            coarse=start,
-            trajectory=tuple(steps),
-            converged=converged,
-            iterations=len(steps),
-            score=conf,
-            hypothesis=h,
+            viewpoint=best.viewpoint,
+            coarse=best.start,
+            trajectory=best.steps,
+            converged=best.converged,
+            iterations=len(best.steps),
+            score=best.score,
+            hypothesis=best.index,
             timings=Timings(
                 features_ms=clock.features,
                 coarse_ms=clock.coarse,
                 render_ms=clock.render,
                 inference_ms=clock.inference,
-                total_ms=total,
+                total_ms=(time.perf_counter() - t_start) * 1000,
             ),
-            alternatives=tuple(alternatives),
+            alternatives=tuple((x.viewpoint, x.score) for x in refined),
         )
+
+    def _hypothesis(
+        self,
+        renderer: TemplateRenderer,
+        pf: PhotoFeatures,
+        opts: AlignOptions,
+        index: int,
+        start: Viewpoint,
+        on_step: Callable[[AlignStep], None] | None,
+        cancelled: Callable[[], bool] | None,
+        clock: _Clock,
+    ) -> Hypothesis:
+        """Steps 3–4 of the module docstring from one starting viewpoint."""
+        estimate = start
+        steps: list[AlignStep] = []
+        for i in range(opts.max_iterations):
+            if cancelled is not None and cancelled():
+                raise AlignmentCancelled()
+            s = self.step(renderer, pf, estimate, index=i, hypothesis=index)
+            clock.render += s.timings.render_ms
+            clock.features += s.timings.features_ms
+            clock.inference += s.timings.inference_ms
+            steps.append(s)
+            if on_step is not None:
+                on_step(s)
+            moved = s.moved(estimate)
+            estimate = s.updated
+            if all(abs(x) < t for x, t in zip(moved, opts.tau, strict=True)):
+                return Hypothesis(index, start, tuple(steps), converged=True)
+        return Hypothesis(index, start, tuple(steps), converged=False)
 
     # -- pictures -------------------------------------------------------------------
     def silhouette(

@@ -165,7 +165,7 @@ def step_msg(s: AlignStep) -> pose_pb2.AlignmentStep:
     inference = t.features_ms + t.inference_ms
     return pose_pb2.AlignmentStep(
         index=s.index,
-        rendered=viewpoint_msg(s.rendered_at),
+        rendered=viewpoint_msg(s.rendered),
         delta=delta_msg(s.delta),
         updated=viewpoint_msg(s.updated),
         timings=pose_pb2.StepTimings(

@@ -14,9 +14,10 @@ from PIL import Image
 
 from ispa.pose.v1 import pose_pb2, pose_pb2_grpc
 from ispa_client import PoseClient, Viewpoint
+from ispa_server.aligner import RENDER_ELEVATION_RANGE
 from ispa_server.calls import SESSION_HEADER
 from ispa_server.geometry import Viewpoint as ServerViewpoint
-from ispa_server.geometry import symmetric_error_deg
+from ispa_server.geometry import symmetric_error_deg, wrap_angle
 from ispa_server.templates import TemplateRegistry
 
 
@@ -128,7 +129,13 @@ def test_stream_yields_every_iteration_then_the_unary_result(
             pose_pb2.AlignResponse(trajectory=[b])
         )
     for prev, nxt in zip(steps, steps[1:], strict=False):
-        assert nxt.rendered == prev.updated
+        # The next render is at the updated estimate, untilted, elevation clipped.
+        assert nxt.rendered.azimuth == pytest.approx(prev.updated.azimuth)
+        lo, hi = RENDER_ELEVATION_RANGE
+        assert nxt.rendered.elevation == pytest.approx(min(max(prev.updated.elevation, lo), hi))
+        assert nxt.rendered.tilt == 0.0
+    for st in steps:  # updated = wrap(rendered + delta), tilt included
+        assert st.updated.tilt == pytest.approx(wrap_angle(st.rendered.tilt + st.delta.tilt))
     assert without_timings(result) == without_timings(unary)
     assert unary.timings.total_ms > 0 and unary.timings.render_ms > 0
     stub.CloseSession(pose_pb2.CloseSessionRequest(session_id=sid), metadata=md, timeout=10)

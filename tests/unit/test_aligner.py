@@ -105,6 +105,20 @@ class OracleRunner:
         }
 
 
+def as_rendered(v: Viewpoint) -> Viewpoint:
+    """How the loop renders the template for estimate ``v``."""
+    el = float(np.clip(v.elevation, *RENDER_ELEVATION_RANGE))
+    return Viewpoint(v.azimuth, el, 0.0, DEFAULT_DISTANCE)
+
+
+def assert_updated_is_rendered_plus_delta(s: AlignStep) -> None:
+    """A step's update is its render moved by its Δ, on all three axes."""
+    u, r, d = s.updated, s.rendered, s.delta
+    assert u.azimuth == pytest.approx(float(wrap_angle(r.azimuth + d[0])), abs=1e-6)
+    assert u.elevation == pytest.approx(r.elevation + d[1], abs=1e-6)
+    assert u.tilt == pytest.approx(float(wrap_angle(r.tilt + d[2])), abs=1e-6)
+
+
 PHOTO = np.full((90, 120, 3), 90, np.uint8)
 TRUTH = Viewpoint(37.0, 12.0, 4.0)
 
@@ -131,8 +145,9 @@ def test_loop_converges_to_the_truth_and_stops_below_tau() -> None:
     assert az_gap(res.viewpoint, TRUTH) < 1.0
     assert abs(res.viewpoint.elevation - TRUTH.elevation) < 1.2
     assert abs(res.viewpoint.tilt - TRUTH.tilt) < 2.5  # one tilt bin around 4°
-    last = res.trajectory[-1].delta
-    assert all(abs(d) < 1.0 for d in last)
+    prev, last = res.trajectory[-2:]
+    assert all(abs(d) < 1.0 for d in last.moved(prev.updated))  # the estimate stood still
+    assert all(abs(d) < 1.0 for d in last.delta[:2])
     assert all(abs(d) >= 1.0 for d in res.trajectory[0].delta[:2])
     # Renders are untilted, at the template distance.
     assert all(v.tilt == 0.0 and v.distance == DEFAULT_DISTANCE for v in r.rendered)
@@ -162,13 +177,12 @@ def test_on_step_sees_every_step_in_order_and_steps_chain() -> None:
     )
     assert tuple(seen) == res.trajectory
     assert [s.index for s in seen] == [0, 1, 2, 3]
-    assert seen[0].rendered_at == start
+    assert seen[0].rendered == as_rendered(start)
+    assert r.rendered == [s.rendered for s in seen]  # what was rendered, as it was
     for a, b in zip(seen, seen[1:], strict=False):
-        assert b.rendered_at == a.updated
-        assert a.updated.azimuth == pytest.approx(
-            float(wrap_angle(a.rendered_at.azimuth + a.delta[0]))
-        )
-        assert a.updated.elevation == pytest.approx(a.rendered_at.elevation + a.delta[1])
+        assert b.rendered == as_rendered(a.updated)
+    for a in seen:
+        assert_updated_is_rendered_plus_delta(a)
     assert res.viewpoint == seen[-1].updated
 
 
@@ -199,7 +213,7 @@ def test_start_skips_the_coarse_classifier() -> None:
     res = aligner.align(r, PHOTO, options=AlignOptions(start=start, hypotheses=3))  # type: ignore[arg-type]
     assert "coarse" not in runner.calls
     assert res.coarse == start.wrapped()
-    assert res.trajectory[0].rendered_at == start.wrapped()
+    assert res.trajectory[0].rendered == as_rendered(start.wrapped())
     assert res.timings.coarse_ms == 0.0
     assert len(res.alternatives) == 1
 
@@ -262,8 +276,38 @@ def test_elevation_correction_is_relative_to_the_rendered_elevation() -> None:
     aligner, r, _ = setup(truth)
     opts = AlignOptions(tau=(0.0, 0.0, 0.0), max_iterations=1, start=Viewpoint(0.0, 80.0, 0.0))
     res = aligner.align(r, PHOTO, options=opts)  # type: ignore[arg-type]
+    assert res.trajectory[0].rendered.elevation == RENDER_ELEVATION_RANGE[1]
     assert res.trajectory[0].delta[1] == pytest.approx(below, abs=1e-3)
     assert res.viewpoint.elevation == pytest.approx(truth.elevation, abs=0.1)
+
+
+def test_tilt_delta_is_the_photos_tilt_and_convergence_is_the_estimate_standing_still() -> None:
+    # Templates are rendered untilted, so every step's Δψ is the photo's whole tilt;
+    # the loop still converges once the estimate stops moving (tilt included).
+    truth = Viewpoint(10.0, 20.0, float(TILT_BINS.centers_deg()[TILT_BINS.n // 2 + 3]))
+    assert abs(truth.tilt) > 2.0
+    aligner, r, _ = setup(truth)
+    opts = AlignOptions(tau=(1.0, 1.0, 1.0), max_iterations=6, start=Viewpoint(10.0, 20.0, 0.0))
+    res = aligner.align(r, PHOTO, options=opts)  # type: ignore[arg-type]
+    assert all(s.delta[2] == pytest.approx(truth.tilt, abs=1e-3) for s in res.trajectory)
+    assert all(s.rendered.tilt == 0.0 for s in res.trajectory)
+    assert res.converged and res.iterations == 2  # tilt moved in step 1, stood in step 2
+    assert res.viewpoint.tilt == pytest.approx(truth.tilt, abs=1e-3)
+    first, second = res.trajectory
+    assert first.moved(Viewpoint(10.0, 20.0, 0.0))[2] == pytest.approx(truth.tilt, abs=1e-3)
+    moved = second.moved(first.updated)
+    assert moved[2] == pytest.approx(0.0, abs=1e-3) and all(abs(d) < 1.0 for d in moved)
+
+
+def test_the_loop_names_the_papers_networks() -> None:
+    import inspect
+
+    src = inspect.getsource(Aligner.step)
+    assert "self.siamese(" in src and "self.cnn_d(" in src and "self.cnn_r(" in src
+    assert "self.cnn_g(" in inspect.getsource(Aligner.coarse)
+    # Only the named wrappers call the runner.
+    body = inspect.getsource(Aligner)
+    assert body.count("self.runner.run(") == 4
 
 
 @dataclass
@@ -324,10 +368,9 @@ def test_mirror_aligns_the_mirrored_photo_too_and_keeps_the_more_confident(
     assert {s.hypothesis for s in res.trajectory} == {res.hypothesis}
     assert [s.hypothesis for s in seen] == [0, 0, 0, 1, 1, 1]
     for a, b in zip(res.trajectory, res.trajectory[1:], strict=False):
-        assert b.rendered_at == a.updated
-        assert a.updated.azimuth == pytest.approx(
-            float(wrap_angle(a.rendered_at.azimuth + a.delta[0])), abs=1e-6
-        )
+        assert b.rendered == as_rendered(a.updated)
+    for a in res.trajectory:
+        assert_updated_is_rendered_plus_delta(a)
     assert res.viewpoint == res.trajectory[-1].updated
     # The relayed steps are the winner's, as returned (mirrored back exactly once).
     assert (seen[3:] if mirror_wins else seen[:3]) == list(res.trajectory)
