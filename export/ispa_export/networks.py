@@ -66,7 +66,7 @@ class Trunk(nn.Module):
     """
 
     def __init__(
-        self, pretrained: bool = True, blocks: int = TRUNK_BLOCKS, top: nn.Module | None = None
+        self, pretrained: bool = True, blocks: int = TRUNK_BLOCKS, top: nn.Sequential | None = None
     ) -> None:
         super().__init__()
         from efficientnet_lite_pytorch import EfficientNet

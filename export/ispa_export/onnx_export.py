@@ -158,7 +158,7 @@ def export(
         heads = Heads(tuned)
         heads.load_state_dict(state["heads"])
         if heads.trunk_top is not None:
-            heads.trunk_top.to(memory_format=torch.contiguous_format)
+            heads.trunk_top.to(memory_format=torch.contiguous_format)  # type: ignore[call-overload]
         template_ids = list(state.get("template_ids", []))
         # Checkpoints from before the field trained on pyrender's own MSAA grid.
         multisample = int(state.get("template_multisample", PYRENDER_MULTISAMPLE))

@@ -113,7 +113,7 @@ class Heads(nn.Module):
         self.direct = N.DirectClassifier()
         if self.trunk_top is not None:
             # Depthwise convolutions run ~1.6× faster channels-last on this CPU (measured).
-            self.trunk_top.to(memory_format=torch.channels_last)
+            self.trunk_top.to(memory_format=torch.channels_last)  # type: ignore[call-overload]  # accepted at run time, absent from the stubs
 
     def train(self, mode: bool = True) -> Heads:
         """As :meth:`nn.Module.train`, but the tuned block's batch norms stay frozen."""

@@ -52,6 +52,8 @@ COARSE_AZIMUTH_BINS = COARSE_BINS.azimuth_bins
 RENDER_ELEVATION_RANGE = (-10.0, 65.0)
 """Elevations the template was rendered at in training; renders are clipped to it."""
 ALIGNED_WINDOW_DEG = 5.0
+OUTLINE_MAX_RENDER = 1024
+"""Largest render the silhouette of a large photo is drawn from, pixels per side."""
 
 
 class AlignmentCancelled(Exception):
@@ -618,12 +620,25 @@ class Aligner:
         """The template's mask at ``vp`` drawn in the photo's pixel frame, (H, W) uint8 0/255.
 
         The render is cropped to its own box as in the loop, and that crop is mapped
-        back through the inverse of the photo's crop (smoothly, at the photo's resolution:
-        :func:`~ispa_server.silhouette.photo_silhouette`).
+        back through the inverse of the photo's crop.  The template is rendered again at
+        about the photo's resolution for this (one render pixel per photo pixel, at most
+        :data:`OUTLINE_MAX_RENDER`²), where the renderer can change size; the mask is
+        then resampled smoothly (:func:`~ispa_server.silhouette.photo_silhouette`).
         """
-        r = render_or_fail(renderer, Viewpoint(vp.azimuth, vp.elevation, vp.tilt, DEFAULT_DISTANCE))
-        b = mask_box(r.alpha) or Box(0, 0, r.alpha.shape[1], r.alpha.shape[0])
+        at = Viewpoint(vp.azimuth, vp.elevation, vp.tilt, DEFAULT_DISTANCE)
+        r = render_or_fail(renderer, at)
+        to_photo = self._render_to_photo(r.alpha, pf)
+        scale = float(np.sqrt(abs(np.linalg.det(to_photo[:, :2]))))  # photo px per render px
+        size = min(OUTLINE_MAX_RENDER, int(np.ceil(r.alpha.shape[0] * scale)))
+        if size > r.alpha.shape[0] and getattr(renderer, "resizable", False):
+            r = render_or_fail(renderer, at, size=size)
+            to_photo = self._render_to_photo(r.alpha, pf)
+        return photo_silhouette(r.alpha, to_photo, pf.shape)
+
+    @staticmethod
+    def _render_to_photo(alpha: np.ndarray, pf: PhotoFeatures) -> np.ndarray:
+        """(2, 3) map from a render's pixels to the photo's, through the loop's crops."""
+        b = mask_box(alpha) or Box(0, 0, alpha.shape[1], alpha.shape[0])
         m_b = np.vstack([square_crop_matrix(b), [0, 0, 1]])
         m_a = np.vstack([pf.matrix, [0, 0, 1]])
-        to_photo = (np.linalg.inv(m_a) @ m_b)[:2]
-        return photo_silhouette(r.alpha, to_photo, pf.shape)
+        return (np.linalg.inv(m_a) @ m_b)[:2]

@@ -380,9 +380,12 @@ class TemplateRenderer:
         configure = inner._configure_main_framebuffer
 
         def configure_with_samples() -> None:
-            if inner._main_fb is not None:  # created already (called every frame)
-                configure()
+            size = (inner.viewport_width, inner.viewport_height)
+            if inner._main_fb is not None and inner._main_fb_dims == size:
+                configure()  # created already at this size (called every frame)
                 return
+            # First frame, or a frame of another size (render(size=...)): pyrender makes
+            # new buffers, which must get our samples too.
             with _MSAA_LOCK:  # the GL function is swapped module-wide while it runs
                 real = pr.glRenderbufferStorageMultisample
                 pr.glRenderbufferStorageMultisample = lambda target, _n, *a: real(
@@ -447,7 +450,15 @@ class TemplateRenderer:
             self._scene.set_pose(self._light_node, pose)
             self._scene.ambient_light = np.full(3, float(light.ambient))
 
-    def render(self, vp: Viewpoint, *, parts: bool = False) -> RenderResult:
+    @property
+    def resizable(self) -> bool:
+        """Whether :meth:`render` can draw one frame at another ``size`` (EGL can; OSMesa
+        would have to rebuild its context, losing this renderer's settings)."""
+        return bool(self._renderer._platform.supports_framebuffers())
+
+    def render(
+        self, vp: Viewpoint, *, parts: bool = False, size: int | None = None
+    ) -> RenderResult:
         """Render the object at a viewpoint.
 
         Parameters
@@ -456,14 +467,27 @@ class TemplateRenderer:
             Camera viewpoint (PASCAL3D+ convention, see :mod:`ispa_server.geometry`).
         parts : bool
             Also compute the part-label image (needs part labels on the object).
+        size : int, optional
+            Render this one frame ``size``×``size`` (same camera, so the same picture at
+            another resolution; the next frame is at :attr:`size` again).  Only where
+            :attr:`resizable`; costs a framebuffer reallocation each way.
         """
         pyrender = self._pyrender
         flags = pyrender.RenderFlags.SKIP_CULL_FACES
+        other = size is not None and int(size) != self.size
+        if other and not self.resizable:
+            raise ValueError("this platform cannot render at another size")
         with self._lock:
             if self._closed:
                 raise RuntimeError("renderer is closed")
             self._scene.set_pose(self._camera, camera_pose(vp))
-            rgb, depth = self._renderer.render(self._scene, flags=flags)
+            if other:
+                self._renderer.viewport_width = self._renderer.viewport_height = int(size)  # type: ignore[arg-type]
+            try:
+                rgb, depth = self._renderer.render(self._scene, flags=flags)
+            finally:
+                if other:
+                    self._renderer.viewport_width = self._renderer.viewport_height = self.size
         depth = np.asarray(depth, dtype=np.float32)
         alpha = (depth > 0).astype(np.float32)
         # With MSAA (synthetic photos) colour is multisampled but the resolved depth is

@@ -1,12 +1,14 @@
 """The template's silhouette drawn in a photo's pixels (``AlignResponse.silhouette_png``).
 
-The template is rendered at the session's ``image_size`` (192² by default), while the
-photo may be thousands of pixels wide: mapped there as it is, the render's binary mask
-becomes a staircase of render-pixel steps (an upscaled, jagged outline).  The mask is
-therefore smoothed a little in render pixels first and resampled with cubic
-interpolation, so that the 0.5 level set -- the outline -- is a smooth curve at the
-photo's own resolution.  The blur is small enough for one-pixel-wide parts (chair legs at
-192²) to survive the threshold.
+The loop renders the template at the session's ``image_size`` (192² by default), while
+the photo may be thousands of pixels wide.  :meth:`~ispa_server.aligner.Aligner.silhouette`
+therefore renders the template once more at about the photo's resolution (one render
+pixel per photo pixel, up to 1024²; where the renderer cannot change size — OSMesa — the
+session's frame is used).  The mask is then smoothed a little in render pixels and
+resampled with cubic interpolation, so that the 0.5 level set -- the outline -- is a
+smooth curve at the photo's own resolution rather than a staircase of render pixels.  The
+blur is small enough for one-pixel-wide parts (chair legs at 192²) to survive the
+threshold.
 """
 
 from __future__ import annotations

@@ -384,3 +384,31 @@ def test_meshes_are_drawn_in_the_order_they_were_added() -> None:
     with TemplateRenderer(_coplanar_scene(colors), 32, warmup=False) as r:
         inner = r._renderer._renderer
         assert inner._sorted_mesh_nodes(r._scene) == r._object.nodes
+
+
+@pytest.mark.parametrize("samples", [TEMPLATE_MULTISAMPLE, PHOTO_MULTISAMPLE])
+def test_one_frame_at_another_size_is_the_same_picture_and_leaves_the_renderer_as_it_was(
+    registry: TemplateRegistry, samples: int
+) -> None:
+    template = registry.for_category("chair")
+    vp = Viewpoint(35.0, 20.0, 0.0)
+    with (
+        TemplateRenderer(template, SIZE, multisample=samples) as r,
+        TemplateRenderer(template, SIZE * 4, multisample=samples) as big_r,
+    ):
+        if not r.resizable:  # OSMesa: the silhouette then keeps the session's size
+            with pytest.raises(ValueError, match="another size"):
+                r.render(vp, size=SIZE * 4)
+            return
+        before = r.render(vp)
+        big = r.render(vp, size=SIZE * 4)
+        after = r.render(vp)
+        native = big_r.render(vp)
+    assert big.alpha.shape == (SIZE * 4, SIZE * 4) and big.rgb.shape == (SIZE * 4, SIZE * 4, 3)
+    # Exactly the frame a renderer of that size draws, MSAA samples included ...
+    assert np.array_equal(big.alpha, native.alpha) and np.array_equal(big.rgb, native.rgb)
+    # ... the same picture as at the renderer's own size, at 4x the resolution ...
+    small = big.alpha.reshape(SIZE, 4, SIZE, 4).mean(axis=(1, 3)) > 0.5
+    assert (small != (before.alpha > 0.5)).sum() < 0.05 * before.alpha.sum()
+    # ... and the next frame is the renderer's own again, pixel for pixel.
+    assert np.array_equal(after.rgb, before.rgb) and np.array_equal(after.depth, before.depth)

@@ -88,3 +88,50 @@ def test_overlay_outline_follows_the_mask_at_the_photos_resolution(size: tuple[i
     y, x = np.nonzero(drawn[h // 4 : 3 * h // 4, w // 4 : 3 * w // 4])
     dist = np.hypot(x + w // 4 - w / 2, y + h // 4 - h / 2) - h / 3
     assert np.abs(dist).max() <= k
+
+
+class _DiscRenderer:
+    """A renderer of a disc filling half its frame, at any size it is asked for."""
+
+    def __init__(self, size: int, resizable: bool) -> None:
+        self.size, self.resizable, self.sizes = size, resizable, []
+
+    def render(self, vp: object, *, parts: bool = False, size: int | None = None) -> object:
+        from ispa_server.rendering import RenderResult
+
+        n = size or self.size
+        self.sizes.append(n)
+        c = n / 2 - 0.5
+        alpha = _disc((n, n), c, c, n / 4).astype(np.float32)
+        rgb = np.repeat((alpha[..., None] * 200).astype(np.uint8), 3, axis=2)
+        return RenderResult(rgb=rgb, alpha=alpha, depth=alpha * 2.0)
+
+
+@pytest.mark.parametrize("resizable", [True, False])
+def test_the_silhouette_of_a_large_photo_is_rendered_again_at_its_resolution(
+    resizable: bool,
+) -> None:
+    from ispa_server.aligner import OUTLINE_MAX_RENDER, Aligner, PhotoFeatures
+    from ispa_server.geometry import Viewpoint
+    from ispa_server.preprocess import Box, square_crop_matrix
+
+    side = 1600
+    pf = PhotoFeatures(
+        descriptors=np.zeros((1, 64, 10, 10), np.float32),
+        features=np.zeros((1, 112, 10, 10), np.float32),
+        matrix=square_crop_matrix(Box(0, 0, side, side)),
+        shape=(side, side),
+    )
+    r = _DiscRenderer(RENDER, resizable)
+    sil = Aligner(runner=None).silhouette(r, Viewpoint(0.0, 20.0, 0.0), pf) > 0  # type: ignore[arg-type]
+    assert sil.shape == (side, side)
+    if not resizable:
+        assert r.sizes == [RENDER]  # the session's frame, resampled
+        return
+    # About one render pixel per photo pixel: the disc fills the crop, 1.16 x the photo.
+    assert r.sizes[0] == RENDER and RENDER * 8 < r.sizes[1] <= OUTLINE_MAX_RENDER
+    ys, xs = np.nonzero(sil)
+    radius = (xs.max() - xs.min() + 1) / 2
+    ideal = _disc((side, side), xs.mean(), ys.mean(), radius)
+    assert (sil & ideal).sum() / (sil | ideal).sum() > 0.99
+    assert _outline_length(sil) / (2 * np.pi * radius) < 1.02
