@@ -37,7 +37,7 @@ import numpy as np
 import trimesh
 
 from ispa_export.synthesis import load_backgrounds, sample_viewpoint, synthesize
-from ispa_server.aligner import Aligner, AlignOptions, softmax
+from ispa_server.aligner import Aligner, AlignOptions, decode_direct
 from ispa_server.geometry import Viewpoint, acc_at, geodesic_error_deg, med_err, symmetric_error_deg
 from ispa_server.limits import DEFAULT_IMAGE_SIZE
 from ispa_server.meshes import load_canonical, to_scene
@@ -107,19 +107,7 @@ class DirectBaseline:
     def predict(self, features: np.ndarray) -> Viewpoint:
         """Absolute viewpoint from trunk features (1, 112, 10, 10)."""
         az, el, tilt = self.session.run(None, {"features": features})
-
-        def centre(logits: np.ndarray, lo: float, circular: bool) -> float:
-            p = softmax(logits[0])
-            i = int(np.argmax(p))
-            n = len(p)
-            idx = np.arange(i - 2, i + 3)
-            valid = idx if circular else idx[(idx >= 0) & (idx < n)]
-            w = p[valid % n]
-            return lo + float((w * (valid + 0.5)).sum() / w.sum())
-
-        return Viewpoint(
-            centre(az, -180.0, True), centre(el, -10.0, False), centre(tilt, -30.0, False)
-        ).wrapped()
+        return decode_direct(az, el, tilt)
 
 
 MISS_DEG = 30.0
@@ -477,6 +465,11 @@ def main(argv: list[str] | None = None) -> None:
         action="store_true",
         help="also refine each start turned by 180° (AlignOptions.flip)",
     )
+    ap.add_argument(
+        "--direct-start",
+        action="store_true",
+        help="also refine from the direct classifier's estimate (AlignOptions.direct_start)",
+    )
     ap.add_argument("--method", choices=["ispa", "direct", "both"], default="both")
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument(
@@ -500,7 +493,11 @@ def main(argv: list[str] | None = None) -> None:
     if a.template_multisample is None:  # render templates as the networks saw them
         a.template_multisample = models.template_multisample
     opts = AlignOptions(
-        tau=(a.tau,) * 3, max_iterations=a.max_iterations, hypotheses=a.hypotheses, flip=a.flip
+        tau=(a.tau,) * 3,
+        max_iterations=a.max_iterations,
+        hypotheses=a.hypotheses,
+        flip=a.flip,
+        direct_start=a.direct_start,
     )
     ev = Evaluation(
         models=models,
@@ -547,6 +544,7 @@ def main(argv: list[str] | None = None) -> None:
         "tau_deg": a.tau,
         "hypotheses": a.hypotheses,
         "flip": a.flip,
+        "direct_start": a.direct_start,
         "backgrounds": [str(b) for b in a.backgrounds or []],
         "source": str(a.index or a.meshes or a.photos),
         "split": a.split,

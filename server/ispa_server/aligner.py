@@ -6,7 +6,8 @@ One alignment of a photo I_a against a session's template, with the paper's netw
 1. crop I_a to its box and compute F_a once (the Siamese correspondence network,
    ``correspondence``);
 2. start from the caller's viewpoint, or from the top-k hypotheses of CNN_G
-   (``coarse``);
+   (``coarse``) and, with ``direct_start``, also from the direct classifier's estimate
+   (``direct``, the RenderForCNN-style baseline on the same trunk features);
 3. per iteration (:meth:`Aligner.step`): render the template at the current (θ, φ)
    with tilt 0 — exactly as in training, where template views were never tilted — and
    the elevation clipped to the trained range (the only place it is clipped); crop it
@@ -15,8 +16,8 @@ One alignment of a photo I_a against a session's template, with the paper's netw
    tilt since the render has none; the estimate becomes v_rendered + Δ;
 4. stop when the estimate moved less than τ on every axis in one iteration, or after
    n iterations;
-5. with several hypotheses (the top-k of CNN_G, and with ``flip`` each one's 180°
-   turn too), keep the one whose last render CNN_R scores as most likely aligned with
+5. with several hypotheses (the top-k of CNN_G, the direct estimate, and with
+   ``flip`` each one's 180° turn too), keep the one whose last render CNN_R scores as most likely aligned with
    the photo: its trained aligned/not-aligned output where the model set has one
    (``aligned``), else the probability mass of Δθ within ±5°;
 6. with ``mirror``, run 1–5 also on the horizontally mirrored photo, mirror its result
@@ -56,6 +57,28 @@ OUTLINE_MAX_RENDER = 1024
 """Largest render the silhouette of a large photo is drawn from, pixels per side."""
 
 
+def decode_direct(azimuth: np.ndarray, elevation: np.ndarray, tilt: np.ndarray) -> Viewpoint:
+    """The direct classifier's (1, n) logits of 1° classes → a viewpoint.
+
+    Each angle is the probability-weighted centre of the five classes around the most
+    likely one (wrapping around for azimuth): sub-degree, and not pulled between two
+    distant modes as a full expectation would be.
+    """
+
+    def centre(logits: np.ndarray, lo: float, circular: bool) -> float:
+        p = softmax(np.asarray(logits, np.float64)[0])
+        i = int(np.argmax(p))
+        n = len(p)
+        idx = np.arange(i - 2, i + 3)
+        valid = idx if circular else idx[(idx >= 0) & (idx < n)]
+        w = p[valid % n]
+        return lo + float((w * (valid + 0.5)).sum() / w.sum())
+
+    return Viewpoint(
+        centre(azimuth, -180.0, True), centre(elevation, -10.0, False), centre(tilt, -30.0, False)
+    ).wrapped()
+
+
 class AlignmentCancelled(Exception):
     """The caller went away; the loop stopped before finishing."""
 
@@ -92,6 +115,10 @@ class AlignOptions:
         Also refine every starting viewpoint turned by 180° in azimuth (numbered after
         the others) and keep the best scored: front/back confusions of CNN_G are the
         commonest gross error (twice the work).
+    direct_start : bool
+        Also refine from the direct classifier's estimate (1° classes of azimuth,
+        elevation and tilt; numbered after CNN_G's hypotheses), where the model set has
+        that network; ignored with ``start``.
     """
 
     tau: tuple[float, float, float] = (1.0, 1.0, 1.0)
@@ -100,6 +127,7 @@ class AlignOptions:
     hypotheses: int = 1
     mirror: bool = False
     flip: bool = False
+    direct_start: bool = False
 
     def validate(self) -> None:
         """Raise :class:`InvalidInput` on out-of-range options."""
@@ -286,6 +314,9 @@ class Aligner:
     tilt_sign : float
         +1, or −1 for model sets trained with the old, opposite tilt sign (the
         manifest's :attr:`~ispa_server.networks.Manifest.tilt_sign`).
+    direct : bool
+        Whether the runner has the direct classifier (``direct``), for
+        :attr:`AlignOptions.direct_start`.
     """
 
     def __init__(
@@ -294,9 +325,11 @@ class Aligner:
         bins: tuple[MuLawBins, MuLawBins, MuLawBins] = (AZIMUTH_BINS, ELEVATION_BINS, TILT_BINS),
         *,
         tilt_sign: float = 1.0,
+        direct: bool = False,
     ) -> None:
         self.runner = runner
         self.tilt_sign = tilt_sign
+        self.has_direct = direct
         self.az_bins, self.el_bins, self.tilt_bins = bins
         centers = self.az_bins.centers_deg()
         self._aligned = np.abs(centers) < ALIGNED_WINDOW_DEG
@@ -335,6 +368,13 @@ class Aligner:
         el = float(p_el @ COARSE_BINS.elevation_centers)
         order = np.argsort(-p_az)[:k]
         return [(Viewpoint(COARSE_BINS.azimuth_center(i), el, 0.0), float(p_az[i])) for i in order]
+
+    def direct(self, pf: PhotoFeatures) -> Viewpoint:
+        """The direct classifier's absolute viewpoint from I_a's trunk features."""
+        if not self.has_direct:
+            raise InvalidInput("this model set has no direct classifier")
+        out = self.runner.run("direct", {"features": pf.features})
+        return decode_direct(out["azimuth"], out["elevation"], out["tilt"])
 
     # -- the networks, by the paper's names ------------------------------------------
     def siamese(self, image: np.ndarray) -> dict[str, np.ndarray]:
@@ -557,6 +597,8 @@ class Aligner:
         else:
             t0 = time.perf_counter()
             starts = [v for v, _ in self.coarse(pf, opts.hypotheses)]
+            if opts.direct_start and self.has_direct:
+                starts.append(self.direct(pf))
             clock.coarse = (time.perf_counter() - t0) * 1000
         if opts.flip:
             starts += [replace(v, azimuth=v.azimuth + 180.0).wrapped() for v in starts]

@@ -68,6 +68,7 @@ class ModelSet:
             runner if runner is not None else self.networks,
             self.bins,
             tilt_sign=self.manifest.tilt_sign,
+            direct="direct" in self.networks.names,
         )
 
     def template_renderer(

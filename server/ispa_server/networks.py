@@ -124,6 +124,10 @@ def sha256(path: Path) -> str:
 class NetworkSet:
     """The four ONNX networks of a model folder, in onnxruntime sessions.
 
+    The manifest's ``baselines`` (the direct classifier, ``direct``) are loaded too when
+    it names them: the aligner can start from the direct classifier's estimate
+    (:attr:`~ispa_server.aligner.AlignOptions.direct_start`).
+
     Parameters
     ----------
     root : Path
@@ -156,8 +160,9 @@ class NetworkSet:
             opts.intra_op_num_threads = threads
             opts.inter_op_num_threads = 1
         self._sessions: dict[str, Any] = {}
-        for name in NETWORK_NAMES:
-            entry = files[name]
+        baselines = dict(self.manifest.raw.get("baselines") or {})
+        for name in (*NETWORK_NAMES, *sorted(baselines)):
+            entry = files[name] if name in files else baselines[name]
             path = self.root / entry["file"]
             if not path.exists():
                 raise ModelSetError(f"missing model file {path}")
@@ -166,6 +171,11 @@ class NetworkSet:
             self._sessions[name] = ort.InferenceSession(
                 str(path), opts, providers=["CPUExecutionProvider"]
             )
+
+    @property
+    def names(self) -> frozenset[str]:
+        """Every network loaded: the four the loop runs and the manifest's baselines."""
+        return frozenset(self._sessions)
 
     def run(self, name: str, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         """Run one network; returns outputs by name."""

@@ -82,6 +82,12 @@ class OracleRunner:
                 "descriptors": np.zeros((1, 64, 10, 10), np.float32),
                 "features": np.zeros((1, 112, 10, 10), np.float32),
             }
+        if name == "direct":
+            return {
+                "azimuth": logits(360, int(np.floor(self.truth.azimuth + 180)) % 360),
+                "elevation": logits(90, int(np.floor(self.truth.elevation + 10))),
+                "tilt": logits(60, int(np.floor(self.truth.tilt + 30))),
+            }
         if name == "coarse":
             az = np.zeros((1, COARSE_AZIMUTH_BINS), np.float32)
             for rank, i in enumerate(self.coarse_order):
@@ -571,3 +577,34 @@ def test_tilt_sign_of_old_model_sets_is_corrected() -> None:
     old = Aligner(OracleRunner(r2, TRUTH), tilt_sign=-1.0).align(r2, PHOTO, options=opts)  # type: ignore[arg-type]
     assert new.viewpoint.tilt == pytest.approx(-old.viewpoint.tilt)
     assert new.viewpoint.azimuth == pytest.approx(old.viewpoint.azimuth)
+
+
+def test_direct_start_adds_the_direct_classifiers_estimate_as_a_hypothesis() -> None:
+    r = FakeRenderer()
+    runner = OracleRunner(r, TRUTH, coarse_order=(0,))  # CNN_G: the far side of the circle
+    opts = AlignOptions(tau=(0.0, 0.0, 0.0), max_iterations=1, hypotheses=1, direct_start=True)
+    res = Aligner(runner, direct=True).align(r, PHOTO, options=opts)  # type: ignore[arg-type]
+    assert runner.calls.count("direct") == 1 and len(res.alternatives) == 2
+    # The second start is the direct estimate, 1° classes decoded to their centres.
+    assert (
+        az_gap(r.rendered[1], TRUTH) < 1.0 and abs(r.rendered[1].elevation - TRUTH.elevation) < 1.0
+    )
+    # Without the network, or without the option, nothing changes.
+    for aligner, o in ((Aligner(runner), opts), (Aligner(runner, direct=True), AlignOptions())):
+        runner.calls.clear()
+        res = aligner.align(r, PHOTO, options=o)  # type: ignore[arg-type]
+        assert "direct" not in runner.calls and len(res.alternatives) == 1
+    with pytest.raises(InvalidInput, match="no direct classifier"):
+        Aligner(runner).direct(Aligner(runner).photo_features(PHOTO))
+
+
+def test_decode_direct_takes_the_centre_of_the_most_likely_classes() -> None:
+    from ispa_server.aligner import decode_direct
+
+    az = np.full((1, 360), -20.0, np.float32)
+    az[0, [0, 359]] = 5.0  # equal mass at -179.5 and 179.5: the mode straddles ±180
+    el = logits(90, 30)
+    tilt = logits(60, 25)
+    v = decode_direct(az, el, tilt)
+    assert abs(abs(v.azimuth) - 180.0) < 1.0
+    assert v.elevation == pytest.approx(20.5, abs=1e-3) and v.tilt == pytest.approx(-4.5, abs=1e-3)

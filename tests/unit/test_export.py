@@ -93,6 +93,18 @@ def test_network_set_loads_the_export_and_runs_it(exported: tuple[Path, dict[str
     assert nets.manifest.template_ids == []
     res = nets.run("coarse", {"features": np.zeros((2, 112, 10, 10), np.float32)})
     assert res["azimuth"].shape == (2, 16) and res["elevation"].shape == (2, 7)
+    # The manifest's baseline comes along, for AlignOptions.direct_start.
+    assert nets.names == {*NETWORK_NAMES, "direct"}
+    d = nets.run("direct", {"features": np.zeros((1, 112, 10, 10), np.float32)})
+    assert d["azimuth"].shape == (1, 360) and d["tilt"].shape == (1, 60)
+
+
+def test_a_network_set_without_baselines_still_loads(copy: Path) -> None:
+    m = json.loads((copy / "manifest.json").read_text())
+    del m["baselines"]
+    (copy / "manifest.json").write_text(json.dumps(m))
+    (copy / "direct.onnx").unlink()
+    assert NetworkSet(copy, threads=1).names == set(NETWORK_NAMES)
 
 
 @pytest.mark.parametrize("name", NETWORK_NAMES)
