@@ -23,7 +23,8 @@ ODD_BINS = {
 
 
 def model_set(raw: dict) -> ModelSet:
-    return ModelSet(SimpleNamespace(manifest=Manifest(raw)))  # type: ignore[arg-type]
+    names = frozenset({"correspondence", "coarse", "disparity", "pose", "direct"})
+    return ModelSet(SimpleNamespace(manifest=Manifest(raw), names=names))  # type: ignore[arg-type]
 
 
 def test_the_aligner_decodes_with_the_manifest_bins() -> None:
@@ -33,6 +34,7 @@ def test_the_aligner_decodes_with_the_manifest_bins() -> None:
     assert al.el_bins == MuLawBins(16, 8.0, 40.0)
     assert al.tilt_bins == MuLawBins(12, 5.0, 30.0)
     assert al.runner is models.networks
+    assert al.has_direct  # the set has the direct classifier, for direct_start
     runner = SimpleNamespace(run=None)
     assert models.aligner(runner).runner is runner  # type: ignore[arg-type]  # e.g. the batcher
 
