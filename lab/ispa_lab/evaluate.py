@@ -89,6 +89,13 @@ class Outcome:
     iterations: int
     direct: Viewpoint | None = None
     ms: float = 0.0
+    hypotheses: list[Viewpoint] = field(default_factory=list)
+    """The final estimate of every hypothesis refined (the winner among them)."""
+
+
+def best_hypothesis_error(o: Outcome) -> float:
+    """Error of the hypothesis closest to the truth (the final estimate when none recorded)."""
+    return min(geodesic_error_deg(v, o.truth) for v in (o.hypotheses or [o.final]))
 
 
 class DirectBaseline:
@@ -246,6 +253,7 @@ class Evaluation:
             per_iteration=[s.updated for s in steps],
             iterations=res.iterations,
             ms=ms,
+            hypotheses=[v for v, _ in res.alternatives] or [res.viewpoint],
         )
         if self.direct is not None:
             out.direct = self.direct.predict(pf.features)
@@ -331,6 +339,9 @@ class Evaluation:
                     "coarse": metrics(serr([o.coarse for o in os_])),
                     "final": metrics(serr([o.final for o in os_])),
                 },
+                # The best of the hypotheses, as if the scorer always chose right: what a
+                # better scorer could gain over "final" with these proposals.
+                "oracle_hypothesis": metrics([best_hypothesis_error(o) for o in os_]),
                 "med_err_by_iteration": [round(x, 3) for x in curve],
                 "ms_per_alignment_median": round(float(np.median([o.ms for o in os_])), 1),
                 "meshes": sorted({o.mesh for o in os_}),
@@ -363,6 +374,7 @@ class Evaluation:
         """Final (and direct) metrics over every photo, not averaged per category."""
         final = [geodesic_error_deg(o.final, o.truth) for o in self.outcomes]
         out: dict[str, Any] = {"count": len(final), "final": metrics(final)}
+        out["oracle_hypothesis"] = metrics([best_hypothesis_error(o) for o in self.outcomes])
         if self.outcomes and all(o.direct is not None for o in self.outcomes):
             out["direct"] = metrics(
                 [geodesic_error_deg(o.direct, o.truth) for o in self.outcomes if o.direct]
@@ -561,8 +573,9 @@ def main(argv: list[str] | None = None) -> None:
         write_model_card(a.model_card, rep, cmd)
     p = rep["pooled"]
     log.info(
-        "\n%s\npooled over %d photos: final MedErr %.1f°, Acc π/6 %.2f%s",
+        "\n%s\npooled over %d photos: final MedErr %.1f°, Acc π/6 %.2f (best hypothesis %.2f)%s",
         model_card_table(rep), p["count"], p["final"]["med_err_deg"], p["final"]["acc_pi_6"],
+        p["oracle_hypothesis"]["acc_pi_6"],
         f"; direct MedErr {p['direct']['med_err_deg']:.1f}°, Acc π/6 {p['direct']['acc_pi_6']:.2f}"
         if "direct" in p else "",
     )  # fmt: skip

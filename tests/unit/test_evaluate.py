@@ -70,6 +70,7 @@ def outcome(
     err_direct: float | None = None,
     iterations: int = 3,
     ms: float = 10.0,
+    err_others: tuple[float, ...] = (),
 ) -> Outcome:
     truth = Viewpoint(30.0, 15.0, 2.0)
     per = [
@@ -88,6 +89,7 @@ def outcome(
         iterations=iterations,
         direct=None if err_direct is None else off(truth, err_direct),
         ms=ms,
+        hypotheses=[off(truth, err_final), *(off(truth, e) for e in err_others)],
     )
 
 
@@ -106,7 +108,15 @@ def report() -> dict:
     outs = [
         outcome("chair", 5.0, err_direct=10.0, iterations=2, ms=10.0),
         outcome("chair", 10.0, err_direct=20.0, iterations=4, ms=30.0),
-        outcome("chair", 120.0, err_k1=150.0, err_direct=170.0, iterations=3, ms=20.0),
+        outcome(
+            "chair",
+            120.0,
+            err_k1=150.0,
+            err_direct=170.0,
+            iterations=3,
+            ms=20.0,
+            err_others=(3.0, 60.0),
+        ),
         outcome("diningtable", 180.0, err_k1=180.0, err_direct=4.0, iterations=1),
         outcome("diningtable", 2.0, err_k1=100.0, err_direct=6.0, iterations=1),
     ]
@@ -121,6 +131,8 @@ def test_report_per_category(report: dict) -> None:
     assert c["coarse"] == metrics([50.0] * 3)
     assert c["first"] == metrics([20.0] * 3)
     assert c["final_k1"] == metrics([5.0, 10.0, 150.0])
+    # The scorer chose the 120° hypothesis over one 3° off: a perfect scorer would not.
+    assert c["oracle_hypothesis"] == metrics([5.0, 10.0, 3.0])
     assert c["direct"] == metrics([10.0, 20.0, 170.0])
     assert c["gross_error_rate"] == round(1 / 3, 4)
     assert c["gross_error_rate_k1"] == round(1 / 3, 4)
