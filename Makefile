@@ -98,9 +98,11 @@ data: sweethome3d generated ## All training and evaluation meshes: Sweet Home 3D
 templates: sweethome3d ## Rebuild the committed template store from the import
 	$(PY) -m ispa_export.make_templates --index data/sweethome3d/index.json --out templates
 
-# Training-only photo folders (backgrounds, surface textures), used when present; never shipped.
-TRAIN_BACKGROUNDS ?= $(wildcard ../shared/backgrounds-indoor)
-TRAIN_TEXTURES ?= $(wildcard ../shared/textures)
+# Training-only photo folders (extra backgrounds, surface textures painted over objects); never
+# shipped. Off by default: with them the session-5 candidate fell from 0.57 to 0.29 Acc pi/6 on
+# real photos (model card). Opt in with e.g. TRAIN_BACKGROUNDS=../shared/backgrounds-indoor.
+TRAIN_BACKGROUNDS ?=
+TRAIN_TEXTURES ?=
 CACHE_ARGS := $(addprefix --backgrounds ,$(TRAIN_BACKGROUNDS)) $(addprefix --textures ,$(TRAIN_TEXTURES))
 
 cache: data ## Render and featurize the training data (two processes, one per core)
