@@ -21,7 +21,7 @@ from typing import Any
 
 import grpc
 
-from ispa_server.metrics import final_code, split_method, wrap_handler
+from ispa_server.metrics import HandlerInterceptor, final_code, split_method, wrap_handler
 
 REQUEST_ID_HEADER = "x-request-id"
 SESSION_HEADER = "x-ispa-session"
@@ -67,7 +67,7 @@ def token_matches(header: str | None, token: str) -> bool:
     return hmac.compare_digest(given.strip().encode(), token.encode())
 
 
-class CallContextInterceptor(grpc.ServerInterceptor):
+class CallContextInterceptor(HandlerInterceptor):
     """Assigns request ids, checks the bearer token, and logs one line per call.
 
     Parameters
@@ -80,15 +80,10 @@ class CallContextInterceptor(grpc.ServerInterceptor):
     def __init__(self, token: str | None = None) -> None:
         self._token = token or None
 
-    def intercept_service(
-        self,
-        continuation: Callable[[grpc.HandlerCallDetails], grpc.RpcMethodHandler | None],
-        handler_call_details: grpc.HandlerCallDetails,
-    ) -> grpc.RpcMethodHandler | None:
+    def wrap(
+        self, handler: grpc.RpcMethodHandler, handler_call_details: grpc.HandlerCallDetails
+    ) -> grpc.RpcMethodHandler:
         """Wrap the handler with the request id, auth check and access log."""
-        handler = continuation(handler_call_details)
-        if handler is None:
-            return None
         full = handler_call_details.method
         service, _ = split_method(full)
         needs_token = self._token is not None and service != HEALTH_SERVICE

@@ -140,21 +140,37 @@ def split_method(full_method: str) -> tuple[str, str]:
     return service or "unknown", method or full_method
 
 
-class MetricsInterceptor(grpc.ServerInterceptor):
-    """Counts and times every RPC by service, method and final status code."""
-
-    def __init__(self, metrics: ServerMetrics) -> None:
-        self._metrics = metrics
+class HandlerInterceptor(grpc.ServerInterceptor):
+    """A server interceptor that wraps the handler of every known method (:meth:`wrap`);
+    calls to unknown methods pass through untouched (grpc answers UNIMPLEMENTED)."""
 
     def intercept_service(
         self,
         continuation: Callable[[grpc.HandlerCallDetails], grpc.RpcMethodHandler | None],
         handler_call_details: grpc.HandlerCallDetails,
     ) -> grpc.RpcMethodHandler | None:
-        """Wrap the method's handler so that it records its outcome."""
         handler = continuation(handler_call_details)
         if handler is None:
             return None
+        return self.wrap(handler, handler_call_details)
+
+    def wrap(
+        self, handler: grpc.RpcMethodHandler, handler_call_details: grpc.HandlerCallDetails
+    ) -> grpc.RpcMethodHandler:
+        """The handler to serve the call with instead of ``handler``."""
+        raise NotImplementedError
+
+
+class MetricsInterceptor(HandlerInterceptor):
+    """Counts and times every RPC by service, method and final status code."""
+
+    def __init__(self, metrics: ServerMetrics) -> None:
+        self._metrics = metrics
+
+    def wrap(
+        self, handler: grpc.RpcMethodHandler, handler_call_details: grpc.HandlerCallDetails
+    ) -> grpc.RpcMethodHandler:
+        """Wrap the method's handler so that it records its outcome."""
         service, method = split_method(handler_call_details.method)
 
         def record(start: float, code: grpc.StatusCode) -> None:
