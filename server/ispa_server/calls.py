@@ -16,12 +16,11 @@ import re
 import secrets
 import sys
 import time
-from collections.abc import Callable, Iterator
 from typing import Any
 
 import grpc
 
-from ispa_server.metrics import HandlerInterceptor, final_code, split_method, wrap_handler
+from ispa_server.metrics import HandlerInterceptor, split_method, status_observers, wrap_handler
 
 REQUEST_ID_HEADER = "x-request-id"
 SESSION_HEADER = "x-ispa-session"
@@ -104,46 +103,12 @@ class CallContextInterceptor(HandlerInterceptor):
                     )
             return reset, time.perf_counter()
 
-        def end(reset: contextvars.Token[str], start: float, code: grpc.StatusCode) -> None:
+        def end(state: tuple[contextvars.Token[str], float], code: grpc.StatusCode) -> None:
+            reset, start = state
             _log_call(full, code, time.perf_counter() - start)
             _reset(reset)
 
-        def unary(behavior: Callable) -> Callable:
-            def wrapped(request: Any, context: grpc.ServicerContext) -> Any:
-                reset, start = begin(context)
-                code = grpc.StatusCode.UNKNOWN
-                try:
-                    _refuse_undecodable(request, context)
-                    response = behavior(request, context)
-                    code = final_code(context, grpc.StatusCode.OK)
-                    return response
-                except BaseException:
-                    code = final_code(context, grpc.StatusCode.UNKNOWN)
-                    raise
-                finally:
-                    end(reset, start, code)
-
-            return wrapped
-
-        def stream(behavior: Callable) -> Callable:
-            def wrapped(request: Any, context: grpc.ServicerContext) -> Iterator[Any]:
-                reset, start = begin(context)
-                code = grpc.StatusCode.UNKNOWN
-                try:
-                    _refuse_undecodable(request, context)
-                    yield from behavior(request, context)
-                    code = final_code(context, grpc.StatusCode.OK)
-                except GeneratorExit:
-                    code = grpc.StatusCode.CANCELLED
-                    raise
-                except BaseException:
-                    code = final_code(context, grpc.StatusCode.UNKNOWN)
-                    raise
-                finally:
-                    end(reset, start, code)
-
-            return wrapped
-
+        unary, stream = status_observers(begin, end, check=_refuse_undecodable)
         wrapped = wrap_handler(handler, unary, stream)
         if handler.request_streaming or handler.request_deserializer is None:
             return wrapped

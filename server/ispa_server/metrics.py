@@ -178,7 +178,10 @@ class MetricsInterceptor(HandlerInterceptor):
             self._metrics.requests.labels(*labels).inc()
             self._metrics.request_seconds.labels(*labels).observe(time.perf_counter() - start)
 
-        return wrap_handler(handler, _unary_recorder(record), _stream_recorder(record))
+        unary, stream = status_observers(
+            lambda _context: time.perf_counter(), record, inactive_is_cancelled=True
+        )
+        return wrap_handler(handler, unary, stream)
 
 
 def final_code(context: grpc.ServicerContext, default: grpc.StatusCode) -> grpc.StatusCode:
@@ -187,12 +190,30 @@ def final_code(context: grpc.ServicerContext, default: grpc.StatusCode) -> grpc.
     return code if isinstance(code, grpc.StatusCode) else default
 
 
-def _unary_recorder(record: Callable[[float, grpc.StatusCode], None]) -> Callable:
-    def around(behavior: Callable) -> Callable:
+def status_observers(
+    begin: Callable[[grpc.ServicerContext], Any],
+    end: Callable[[Any, grpc.StatusCode], None],
+    *,
+    check: Callable[[Any, grpc.ServicerContext], None] | None = None,
+    inactive_is_cancelled: bool = False,
+) -> tuple[Callable, Callable]:
+    """(unary, stream) behaviour wrappers for :func:`wrap_handler` that see every call end.
+
+    Each runs ``state = begin(context)``, then ``check(request, context)`` (which may
+    abort) and the behaviour, and finally ``end(state, code)`` with the call's final
+    status code however it ended: the code the handler set, OK, UNKNOWN for an exception,
+    CANCELLED for a stream the client dropped (and, with ``inactive_is_cancelled``, for
+    one that finished after its client had gone).  ``begin`` may abort; ``end`` then
+    does not run.
+    """
+
+    def unary(behavior: Callable) -> Callable:
         def wrapped(request: Any, context: grpc.ServicerContext) -> Any:
-            start = time.perf_counter()
+            state = begin(context)
             code = grpc.StatusCode.UNKNOWN
             try:
+                if check is not None:
+                    check(request, context)
                 response = behavior(request, context)
                 code = final_code(context, grpc.StatusCode.OK)
                 return response
@@ -200,19 +221,17 @@ def _unary_recorder(record: Callable[[float, grpc.StatusCode], None]) -> Callabl
                 code = final_code(context, grpc.StatusCode.UNKNOWN)
                 raise
             finally:
-                record(start, code)
+                end(state, code)
 
         return wrapped
 
-    return around
-
-
-def _stream_recorder(record: Callable[[float, grpc.StatusCode], None]) -> Callable:
-    def around(behavior: Callable) -> Callable:
+    def stream(behavior: Callable) -> Callable:
         def wrapped(request: Any, context: grpc.ServicerContext) -> Iterator[Any]:
-            start = time.perf_counter()
+            state = begin(context)
             code = grpc.StatusCode.UNKNOWN
             try:
+                if check is not None:
+                    check(request, context)
                 yield from behavior(request, context)
                 code = final_code(context, grpc.StatusCode.OK)
             except GeneratorExit:
@@ -222,13 +241,13 @@ def _stream_recorder(record: Callable[[float, grpc.StatusCode], None]) -> Callab
                 code = final_code(context, grpc.StatusCode.UNKNOWN)
                 raise
             finally:
-                if code is grpc.StatusCode.OK and not context.is_active():
+                if inactive_is_cancelled and code is grpc.StatusCode.OK and not context.is_active():
                     code = grpc.StatusCode.CANCELLED
-                record(start, code)
+                end(state, code)
 
         return wrapped
 
-    return around
+    return unary, stream
 
 
 def wrap_handler(
