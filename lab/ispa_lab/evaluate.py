@@ -37,7 +37,7 @@ import numpy as np
 import trimesh
 
 from ispa_export.synthesis import load_backgrounds, sample_viewpoint, synthesize
-from ispa_server.aligner import Aligner, AlignOptions, decode_direct
+from ispa_server.aligner import Aligner, AlignOptions
 from ispa_server.geometry import Viewpoint, acc_at, geodesic_error_deg, med_err, symmetric_error_deg
 from ispa_server.limits import DEFAULT_IMAGE_SIZE
 from ispa_server.meshes import load_canonical, to_scene
@@ -96,25 +96,6 @@ class Outcome:
 def best_hypothesis_error(o: Outcome) -> float:
     """Error of the hypothesis closest to the truth (the final estimate when none recorded)."""
     return min(geodesic_error_deg(v, o.truth) for v in (o.hypotheses or [o.final]))
-
-
-class DirectBaseline:
-    """The RenderForCNN-style classifier exported as ``direct.onnx``."""
-
-    def __init__(self, models: Path, threads: int | None) -> None:
-        import onnxruntime as ort
-
-        manifest = json.loads((models / "manifest.json").read_text())
-        opts = ort.SessionOptions()
-        if threads:
-            opts.intra_op_num_threads = threads
-        path = models / manifest["baselines"]["direct"]["file"]
-        self.session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
-
-    def predict(self, features: np.ndarray) -> Viewpoint:
-        """Absolute viewpoint from trunk features (1, 112, 10, 10)."""
-        az, el, tilt = self.session.run(None, {"features": features})
-        return decode_direct(az, el, tilt)
 
 
 MISS_DEG = 30.0
@@ -215,7 +196,8 @@ class Evaluation:
     templates: TemplateRegistry
     backgrounds: list[np.ndarray]
     options: AlignOptions
-    direct: DirectBaseline | None = None
+    direct: bool = False
+    """Also run the direct-classification baseline (the model set's ``direct``)."""
     template_multisample: int | None = None
     """Override of the manifest's template MSAA (``--template-multisample``); None = as trained."""
     outcomes: list[Outcome] = field(default_factory=list)
@@ -255,8 +237,8 @@ class Evaluation:
             ms=ms,
             hypotheses=[v for v, _ in res.alternatives] or [res.viewpoint],
         )
-        if self.direct is not None:
-            out.direct = self.direct.predict(pf.features)
+        if self.direct:
+            out.direct = self.aligner.direct(pf)
         self.outcomes.append(out)
         return out
 
@@ -516,7 +498,7 @@ def main(argv: list[str] | None = None) -> None:
         templates=TemplateRegistry.load(a.templates),
         backgrounds=load_backgrounds(a.backgrounds) if a.photos is None else [],
         options=opts,
-        direct=DirectBaseline(a.models, a.threads) if a.method in ("direct", "both") else None,
+        direct=a.method in ("direct", "both"),
         template_multisample=a.template_multisample,
     )
     rng = np.random.default_rng(a.seed)
