@@ -91,6 +91,31 @@ class Outcome:
     ms: float = 0.0
     hypotheses: list[Viewpoint] = field(default_factory=list)
     """The final estimate of every hypothesis refined (the winner among them)."""
+    confidences: list[float] = field(default_factory=list)
+    """CNN_R's confidence at every step of the winner (``per_iteration``'s)."""
+    scores: list[float] = field(default_factory=list)
+    """The scorer's score of every hypothesis (``hypotheses``'s)."""
+
+    def record(self) -> dict[str, Any]:
+        """This outcome as one JSON-able record (``ispa-eval --records``)."""
+
+        def vp(v: Viewpoint | None) -> list[float] | None:
+            return None if v is None else [round(float(x), 3) for x in v.angles()]
+
+        return {
+            "category": self.category,
+            "mesh": self.mesh,
+            "truth": vp(self.truth),
+            "coarse": vp(self.coarse),
+            "final": vp(self.final),
+            "final_k1": vp(self.final_k1),
+            "per_iteration": [vp(v) for v in self.per_iteration],
+            "confidences": [round(float(c), 5) for c in self.confidences],
+            "hypotheses": [vp(v) for v in self.hypotheses],
+            "scores": [round(float(c), 5) for c in self.scores],
+            "direct": vp(self.direct),
+            "error_deg": round(geodesic_error_deg(self.final, self.truth), 3),
+        }
 
 
 def best_hypothesis_error(o: Outcome) -> float:
@@ -236,6 +261,8 @@ class Evaluation:
             iterations=res.iterations,
             ms=ms,
             hypotheses=[v for v, _ in res.alternatives] or [res.viewpoint],
+            confidences=[s.confidence for s in steps],
+            scores=[c for _, c in res.alternatives] or [res.score],
         )
         if self.direct:
             out.direct = self.aligner.direct(pf)
@@ -316,10 +343,13 @@ class Evaluation:
                 "gross_error_rate": round(float(np.mean(final > GROSS_DEG)), 4),
                 "final_k1": metrics(k1),
                 "gross_error_rate_k1": round(float(np.mean(k1 > GROSS_DEG)), 4),
+                # Errors modulo the template's symmetry (tables: 180°), the figures the
+                # protocol's bars apply to for a symmetric category.
                 "symmetric": {
                     "symmetry": sym,
                     "coarse": metrics(serr([o.coarse for o in os_])),
-                    "final": metrics(serr([o.final for o in os_])),
+                    "final": metrics(sfinal := serr([o.final for o in os_])),
+                    "gross_error_rate": round(float(np.mean(sfinal > GROSS_DEG)), 4),
                 },
                 # The best of the hypotheses, as if the scorer always chose right: what a
                 # better scorer could gain over "final" with these proposals.
@@ -349,6 +379,15 @@ class Evaluation:
         mean["mean_iterations"] = round(
             float(np.mean([rep[c]["mean_iterations"] for c in cats])), 3
         )
+        mean["symmetric"] = {
+            "final": {
+                m: round(float(np.mean([rep[c]["symmetric"]["final"][m] for c in cats])), 4)
+                for m in rep[cats[0]]["symmetric"]["final"]
+            },
+            "gross_error_rate": round(
+                float(np.mean([rep[c]["symmetric"]["gross_error_rate"] for c in cats])), 4
+            ),
+        }
         rep["mean"] = mean
         return rep
 
@@ -356,6 +395,14 @@ class Evaluation:
         """Final (and direct) metrics over every photo, not averaged per category."""
         final = [geodesic_error_deg(o.final, o.truth) for o in self.outcomes]
         out: dict[str, Any] = {"count": len(final), "final": metrics(final)}
+        sym = {
+            c: self.templates.for_category(c).symmetry for c in {o.category for o in self.outcomes}
+        }
+        out["symmetric"] = {
+            "final": metrics(
+                [symmetric_error_deg(o.final, o.truth, sym[o.category]) for o in self.outcomes]
+            )
+        }
         out["oracle_hypothesis"] = metrics([best_hypothesis_error(o) for o in self.outcomes])
         if self.outcomes and all(o.direct is not None for o in self.outcomes):
             out["direct"] = metrics(
@@ -400,19 +447,25 @@ def model_card_table(rep: dict[str, Any]) -> str:
     """Markdown table of a report."""
     cats = [c for c in rep if c not in NOT_CATEGORIES]
     rows = [
-        "| category | n | coarse MedErr | iter-1 MedErr | final MedErr | final Acc π/6 | Acc π/8 | Acc π/12 | gross >90° (k=1 → k) | symmetric final MedErr | direct MedErr | direct Acc π/6 | mean iters |",
+        "| category | n | coarse MedErr | iter-1 MedErr | final MedErr | final Acc π/6 | Acc π/8 | Acc π/12 | gross >90° (k=1 → k) | symmetric MedErr · Acc π/6 · gross | direct MedErr | direct Acc π/6 | mean iters |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for c in [*cats, "mean"]:
         r = rep[c]
         n = r.get("count", sum(rep[x]["count"] for x in cats))
-        sym = r["symmetric"]["final"]["med_err_deg"] if "symmetric" in r else "—"
+        sy = r.get("symmetric")
+        sym = (
+            f"{sy['final']['med_err_deg']:.1f}° · {sy['final']['acc_pi_6']:.2f} · "
+            f"{100 * sy['gross_error_rate']:.1f}%"
+            if sy and "gross_error_rate" in sy
+            else "—"
+        )
         d = r.get("direct", {})
         rows.append(
             f"| {c} | {n} | {r['coarse']['med_err_deg']:.1f}° | {r['first']['med_err_deg']:.1f}° | "
             f"**{r['final']['med_err_deg']:.1f}°** | {r['final']['acc_pi_6']:.2f} | {r['final']['acc_pi_8']:.2f} | "
             f"{r['final']['acc_pi_12']:.2f} | {100 * r['gross_error_rate_k1']:.1f}% → {100 * r['gross_error_rate']:.1f}% | "
-            f"{sym if isinstance(sym, str) else f'{sym:.1f}°'} | "
+            f"{sym} | "
             f"{d.get('med_err_deg', float('nan')):.1f}° | {d.get('acc_pi_6', float('nan')):.2f} | {r['mean_iterations']:.2f} |"
         )
     return "\n".join(rows)
@@ -464,6 +517,10 @@ def main(argv: list[str] | None = None) -> None:
         action="store_true",
         help="also refine from the direct classifier's estimate (AlignOptions.direct_start)",
     )
+    ap.add_argument(
+        "--max-azimuth-step", type=float, default=AlignOptions.max_azimuth_step,
+        help="clip every iteration's azimuth change to ± this (AlignOptions.max_azimuth_step)",
+    )  # fmt: skip
     ap.add_argument("--method", choices=["ispa", "direct", "both"], default="both")
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument(
@@ -471,6 +528,11 @@ def main(argv: list[str] | None = None) -> None:
         help="MSAA samples of template renders (default: the models' manifest)",
     )  # fmt: skip
     ap.add_argument("--json", type=Path)
+    ap.add_argument(
+        "--records", type=Path,
+        help="also write every photo's outcome (truth, estimates per iteration, "
+        "hypotheses, scores) as JSON lines",
+    )  # fmt: skip
     ap.add_argument("--plot", type=Path)
     ap.add_argument("--model-card", type=Path)
     a = ap.parse_args(argv)
@@ -492,6 +554,7 @@ def main(argv: list[str] | None = None) -> None:
         hypotheses=a.hypotheses,
         flip=a.flip,
         direct_start=a.direct_start,
+        max_azimuth_step=a.max_azimuth_step,
     )
     ev = Evaluation(
         models=models,
@@ -539,6 +602,7 @@ def main(argv: list[str] | None = None) -> None:
         "hypotheses": a.hypotheses,
         "flip": a.flip,
         "direct_start": a.direct_start,
+        "max_azimuth_step": a.max_azimuth_step,
         "backgrounds": [str(b) for b in a.backgrounds or []],
         "source": str(a.index or a.meshes or a.photos),
         "split": a.split,
@@ -548,6 +612,9 @@ def main(argv: list[str] | None = None) -> None:
     if a.json:
         a.json.parent.mkdir(parents=True, exist_ok=True)
         a.json.write_text(text)
+    if a.records:
+        a.records.parent.mkdir(parents=True, exist_ok=True)
+        a.records.write_text("".join(json.dumps(o.record()) + "\n" for o in ev.outcomes))
     if a.plot:
         plot(ev, rep, a.plot)
     if a.model_card and a.photos is None:
@@ -555,8 +622,10 @@ def main(argv: list[str] | None = None) -> None:
         write_model_card(a.model_card, rep, cmd)
     p = rep["pooled"]
     log.info(
-        "\n%s\npooled over %d photos: final MedErr %.1f°, Acc π/6 %.2f (best hypothesis %.2f)%s",
+        "\n%s\npooled over %d photos: final MedErr %.1f°, Acc π/6 %.2f (modulo symmetry %.1f°, "
+        "%.2f; best hypothesis %.2f)%s",
         model_card_table(rep), p["count"], p["final"]["med_err_deg"], p["final"]["acc_pi_6"],
+        p["symmetric"]["final"]["med_err_deg"], p["symmetric"]["final"]["acc_pi_6"],
         p["oracle_hypothesis"]["acc_pi_6"],
         f"; direct MedErr {p['direct']['med_err_deg']:.1f}°, Acc π/6 {p['direct']['acc_pi_6']:.2f}"
         if "direct" in p else "",

@@ -119,6 +119,9 @@ class AlignOptions:
         Also refine from the direct classifier's estimate (1° classes of azimuth,
         elevation and tilt; numbered after CNN_G's hypotheses), where the model set has
         that network; ignored with ``start``.
+    max_azimuth_step : float
+        A trust region: the largest azimuth change one iteration may make (degrees);
+        CNN_R's Δθ is clipped to ±this. 180 leaves it unclipped.
     """
 
     tau: tuple[float, float, float] = (1.0, 1.0, 1.0)
@@ -128,6 +131,7 @@ class AlignOptions:
     mirror: bool = False
     flip: bool = False
     direct_start: bool = False
+    max_azimuth_step: float = 180.0
 
     def validate(self) -> None:
         """Raise :class:`InvalidInput` on out-of-range options."""
@@ -138,6 +142,8 @@ class AlignOptions:
             raise InvalidInput(f"max_iterations must be in {lo}..{hi}")
         if not 1 <= self.hypotheses <= MAX_HYPOTHESES:
             raise InvalidInput(f"hypotheses must be in 1..{MAX_HYPOTHESES}")
+        if not (np.isfinite(self.max_azimuth_step) and 0 < self.max_azimuth_step <= 180):
+            raise InvalidInput("max_azimuth_step must be in (0, 180] degrees")
         if self.start is not None and not all(np.isfinite(self.start.angles())):
             raise InvalidInput("start viewpoint must be finite")
 
@@ -165,8 +171,8 @@ class AlignStep:
         The viewpoint the template was actually rendered at: the estimate's azimuth, its
         elevation clipped to :data:`RENDER_ELEVATION_RANGE`, tilt 0, the template distance.
     delta : (3,) float
-        CNN_R's Δ = v_a − v_rendered (Δθ, Δφ, Δψ) in degrees; Δψ is the photo's tilt,
-        the render having none.
+        CNN_R's Δ = v_a − v_rendered (Δθ, Δφ, Δψ) in degrees, Δθ clipped to the
+        options' ``max_azimuth_step``; Δψ is the photo's tilt, the render having none.
     updated : Viewpoint
         The estimate after this iteration: ``wrap(rendered + delta)`` at the estimate's
         distance.
@@ -434,8 +440,10 @@ class Aligner:
         *,
         index: int = 0,
         hypothesis: int = 0,
+        max_azimuth_step: float = 180.0,
     ) -> AlignStep:
-        """One render-and-compare from ``estimate`` (step 3 of the module docstring)."""
+        """One render-and-compare from ``estimate`` (step 3 of the module docstring);
+        CNN_R's Δθ is clipped to ±``max_azimuth_step``."""
         t0 = time.perf_counter()
         rendered, r = self.render_template(renderer, estimate)
         t1 = time.perf_counter()
@@ -444,6 +452,7 @@ class Aligner:
         t2 = time.perf_counter()
         d_feat = self.cnn_d(prep.disparity)
         delta, conf = self.cnn_r(pf.descriptors, fb["descriptors"], prep.alpha[None], d_feat)
+        delta[0] = np.clip(delta[0], -max_azimuth_step, max_azimuth_step)
         t3 = time.perf_counter()
         updated = Viewpoint(
             rendered.azimuth + delta[0],
@@ -642,7 +651,10 @@ class Aligner:
         for i in range(opts.max_iterations):
             if cancelled is not None and cancelled():
                 raise AlignmentCancelled()
-            s = self.step(renderer, pf, estimate, index=i, hypothesis=index)
+            s = self.step(
+                renderer, pf, estimate, index=i, hypothesis=index,
+                max_azimuth_step=opts.max_azimuth_step,
+            )  # fmt: skip
             clock.render += s.timings.render_ms
             clock.features += s.timings.features_ms
             clock.inference += s.timings.inference_ms

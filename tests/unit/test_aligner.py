@@ -163,6 +163,25 @@ def test_loop_converges_to_the_truth_and_stops_below_tau() -> None:
     assert t.total_ms >= t.render_ms + t.inference_ms
 
 
+def test_max_azimuth_step_clips_every_iterations_azimuth_change() -> None:
+    truth = Viewpoint(150.0, 12.0, 4.0)
+    start = Viewpoint(10.0, 12.0, 0.0)
+    aligner, r, _ = setup(truth)
+    opts = AlignOptions(start=start, max_iterations=10, max_azimuth_step=30.0)
+    res = aligner.align(r, PHOTO, options=opts)  # type: ignore[arg-type]
+    moves = [s.delta[0] for s in res.trajectory]
+    # 140° to go at ≤ 30° a step: four clipped steps, then the rest, then convergence.
+    assert moves[:4] == [30.0] * 4
+    assert abs(moves[4]) < 30.0
+    assert res.converged and az_gap(res.viewpoint, truth) < 1.0
+    for s in res.trajectory:
+        assert_updated_is_rendered_plus_delta(s)
+    # Unclipped, the oracle jumps there in one step.
+    aligner, r, _ = setup(truth)
+    res = aligner.align(r, PHOTO, options=AlignOptions(start=start, max_iterations=10))  # type: ignore[arg-type]
+    assert abs(res.trajectory[0].delta[0]) > 100.0
+
+
 def test_tau_zero_runs_exactly_max_iterations() -> None:
     aligner, r, _ = setup()
     res = aligner.align(r, PHOTO, options=AlignOptions(tau=(0.0, 0.0, 0.0), max_iterations=7))  # type: ignore[arg-type]
@@ -435,6 +454,9 @@ def test_mirror_of_a_start_is_mirrored_and_the_mirrored_run_sees_the_mirrored_cr
         AlignOptions(hypotheses=0),
         AlignOptions(hypotheses=COARSE_AZIMUTH_BINS + 1),
         AlignOptions(start=Viewpoint(math.nan, 0.0, 0.0)),
+        AlignOptions(max_azimuth_step=0.0),
+        AlignOptions(max_azimuth_step=180.5),
+        AlignOptions(max_azimuth_step=math.nan),
     ],
 )
 def test_validate_rejects_out_of_range_options(opts: AlignOptions) -> None:
@@ -453,6 +475,8 @@ def test_validate_rejects_out_of_range_options(opts: AlignOptions) -> None:
         AlignOptions(tau=(0.0, 0.0, 0.0), max_iterations=1),
         AlignOptions(max_iterations=50, hypotheses=COARSE_AZIMUTH_BINS),
         AlignOptions(start=Viewpoint(540.0, 10.0, 0.0)),
+        AlignOptions(max_azimuth_step=0.5),
+        AlignOptions(max_azimuth_step=180.0),
     ],
 )
 def test_validate_accepts_the_limits(opts: AlignOptions) -> None:

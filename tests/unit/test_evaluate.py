@@ -6,6 +6,7 @@ the azimuth difference whatever the elevation.
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -155,6 +156,9 @@ def test_report_forgives_the_tables_half_turn(report: dict) -> None:
     assert t["symmetric"]["symmetry"] == 2
     assert t["symmetric"]["final"]["med_err_deg"] == pytest.approx(1.0, abs=1e-6)
     assert t["symmetric"]["final"]["acc_pi_12"] == 1.0
+    # The half-turn is no gross error modulo the symmetry; the chair's 120° still is.
+    assert t["symmetric"]["gross_error_rate"] == 0.0
+    assert report["chair"]["symmetric"]["gross_error_rate"] == round(1 / 3, 4)
 
 
 def test_report_mean_averages_the_categories(report: dict) -> None:
@@ -165,6 +169,15 @@ def test_report_mean_averages_the_categories(report: dict) -> None:
             assert mean[key][m] == pytest.approx(want, abs=1e-4), (key, m)
     assert mean["gross_error_rate"] == pytest.approx((1 / 3 + 0.5) / 2, abs=1e-4)
     assert mean["mean_iterations"] == pytest.approx(2.0)
+    # The protocol's bars for a symmetric category apply modulo its symmetry.
+    for m in ("med_err_deg", "acc_pi_6"):
+        want = (
+            report["chair"]["symmetric"]["final"][m]
+            + report["diningtable"]["symmetric"]["final"][m]
+        ) / 2
+        assert mean["symmetric"]["final"][m] == pytest.approx(want, abs=1e-4), m
+    assert mean["symmetric"]["final"]["acc_pi_6"] > mean["final"]["acc_pi_6"]
+    assert mean["symmetric"]["gross_error_rate"] == pytest.approx((1 / 3 + 0.0) / 2, abs=1e-4)
 
 
 def test_report_without_the_baseline_has_no_direct_entries() -> None:
@@ -187,7 +200,23 @@ def test_model_card_table_has_a_row_per_category_and_the_mean(report: dict) -> N
     assert chair[1] == "3" and mean[1] == "5"
     assert chair[4] == "**10.0°**"
     assert chair[8] == "33.3% → 33.3%"
-    assert mean[9] == "—"  # no symmetric figure for the mean
+    table, mean_sym = rows[1][9], mean[9]
+    assert table == "1.0° · 1.00 · 0.0%"
+    assert mean_sym.startswith(f"{report['mean']['symmetric']['final']['med_err_deg']:.1f}° · ")
+
+
+def test_records_are_json_lines_of_every_estimate() -> None:
+    o = outcome("chair", 120.0, iterations=3, err_others=(3.0,))
+    o.confidences = [0.2, 0.5, 0.9]
+    o.scores = [0.9, 0.4]
+    r = json.loads(json.dumps(o.record()))
+    assert r["category"] == "chair" and r["mesh"] == "chair-mesh"
+    assert r["truth"] == [30.0, 15.0, 2.0]
+    assert len(r["per_iteration"]) == 3 == len(r["confidences"])
+    assert r["per_iteration"][-1] == r["final"]
+    assert len(r["hypotheses"]) == 2 == len(r["scores"])
+    assert r["error_deg"] == pytest.approx(120.0, abs=1e-3)
+    assert r["direct"] is None
 
 
 def test_write_model_card_replaces_only_between_the_markers(report: dict, tmp_path: Path) -> None:
