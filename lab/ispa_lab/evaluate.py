@@ -357,6 +357,17 @@ class Evaluation:
                 "med_err_by_iteration": [round(x, 3) for x in curve],
                 "ms_per_alignment_median": round(float(np.median([o.ms for o in os_])), 1),
                 "meshes": sorted({o.mesh for o in os_}),
+                # Per instance, modulo symmetry: a few hard instances can make a
+                # category's figures; this says which.
+                "by_mesh": {
+                    m: {
+                        "count": int(sel.sum()),
+                        **metrics(sfinal[sel]),
+                        "gross_error_rate": round(float(np.mean(sfinal[sel] > GROSS_DEG)), 4),
+                    }
+                    for m in sorted({o.mesh for o in os_})
+                    if (sel := np.array([o.mesh == m for o in os_])).any()
+                },
             }
             if all(o.direct is not None for o in os_):
                 d = err([o.direct for o in os_ if o.direct is not None])

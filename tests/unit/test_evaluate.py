@@ -141,6 +141,13 @@ def test_report_per_category(report: dict) -> None:
     assert c["mean_iterations"] == 3.0
     assert c["ms_per_alignment_median"] == 20.0
     assert c["meshes"] == ["chair-mesh"]
+    assert c["by_mesh"] == {
+        "chair-mesh": {
+            "count": 3,
+            **metrics([5.0, 10.0, 120.0]),
+            "gross_error_rate": round(1 / 3, 4),
+        }
+    }
     assert c["symmetric"]["symmetry"] == 1
     assert c["symmetric"]["final"] == c["final"]
     assert len(c["med_err_by_iteration"]) == 4
@@ -158,6 +165,7 @@ def test_report_forgives_the_tables_half_turn(report: dict) -> None:
     assert t["symmetric"]["final"]["acc_pi_12"] == 1.0
     # The half-turn is no gross error modulo the symmetry; the chair's 120° still is.
     assert t["symmetric"]["gross_error_rate"] == 0.0
+    assert t["by_mesh"]["diningtable-mesh"]["med_err_deg"] == pytest.approx(1.0, abs=1e-6)
     assert report["chair"]["symmetric"]["gross_error_rate"] == round(1 / 3, 4)
 
 
