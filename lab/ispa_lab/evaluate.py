@@ -96,8 +96,9 @@ class Outcome:
     scores: list[float] = field(default_factory=list)
     """The scorer's score of every hypothesis (``hypotheses``'s)."""
 
-    def record(self) -> dict[str, Any]:
-        """This outcome as one JSON-able record (``ispa-eval --records``)."""
+    def record(self, symmetry: int = 1) -> dict[str, Any]:
+        """This outcome as one JSON-able record (``ispa-eval --records``); ``symmetry``
+        is the template's (for ``symmetric_error_deg``)."""
 
         def vp(v: Viewpoint | None) -> list[float] | None:
             return None if v is None else [round(float(x), 3) for x in v.angles()]
@@ -115,6 +116,10 @@ class Outcome:
             "scores": [round(float(c), 5) for c in self.scores],
             "direct": vp(self.direct),
             "error_deg": round(geodesic_error_deg(self.final, self.truth), 3),
+            "symmetric_error_deg": round(symmetric_error_deg(self.final, self.truth, symmetry), 3),
+            "direct_symmetric_error_deg": None
+            if self.direct is None
+            else round(symmetric_error_deg(self.direct, self.truth, symmetry), 3),
         }
 
 
@@ -402,6 +407,13 @@ class Evaluation:
         rep["mean"] = mean
         return rep
 
+    def records(self) -> list[dict[str, Any]]:
+        """Every outcome as a record (:meth:`Outcome.record`), in evaluation order."""
+        sym = {
+            c: self.templates.for_category(c).symmetry for c in {o.category for o in self.outcomes}
+        }
+        return [o.record(sym[o.category]) for o in self.outcomes]
+
     def pooled(self) -> dict[str, Any]:
         """Final (and direct) metrics over every photo, not averaged per category."""
         final = [geodesic_error_deg(o.final, o.truth) for o in self.outcomes]
@@ -625,7 +637,7 @@ def main(argv: list[str] | None = None) -> None:
         a.json.write_text(text)
     if a.records:
         a.records.parent.mkdir(parents=True, exist_ok=True)
-        a.records.write_text("".join(json.dumps(o.record()) + "\n" for o in ev.outcomes))
+        a.records.write_text("".join(json.dumps(r) + "\n" for r in ev.records()))
     if a.plot:
         plot(ev, rep, a.plot)
     if a.model_card and a.photos is None:

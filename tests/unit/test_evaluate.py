@@ -225,6 +225,13 @@ def test_records_are_json_lines_of_every_estimate() -> None:
     assert len(r["hypotheses"]) == 2 == len(r["scores"])
     assert r["error_deg"] == pytest.approx(120.0, abs=1e-3)
     assert r["direct"] is None
+    # Through the evaluation, errors modulo the template's symmetry come with it.
+    t = outcome("diningtable", 178.0, err_direct=5.0)
+    rs = evaluation([o, t], {"chair": 1, "diningtable": 2}).records()
+    assert rs[0]["symmetric_error_deg"] == pytest.approx(120.0, abs=1e-3)
+    assert rs[1]["error_deg"] == pytest.approx(178.0, abs=1e-3)
+    assert rs[1]["symmetric_error_deg"] == pytest.approx(2.0, abs=1e-3)
+    assert rs[1]["direct_symmetric_error_deg"] == pytest.approx(5.0, abs=1e-3)
 
 
 def test_write_model_card_replaces_only_between_the_markers(report: dict, tmp_path: Path) -> None:
