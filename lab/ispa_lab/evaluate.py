@@ -275,9 +275,15 @@ class Evaluation:
         return out
 
     def run_category(
-        self, category: str, meshes: list[tuple[str, trimesh.Scene]], count: int, seed: int
+        self,
+        category: str,
+        meshes: list[tuple[str, trimesh.Scene]],
+        count: int,
+        seed: int,
+        misses: Path | None = None,
     ) -> None:
-        """Evaluate ``count`` photos of ``meshes`` (cycled) for one category."""
+        """Evaluate ``count`` photos of ``meshes`` (cycled) for one category; with
+        ``misses``, picture every photo more than 30° off (modulo the template's symmetry)."""
         rng = np.random.default_rng(seed)
         template = self.templates.for_category(category)
         tr = self.models.template_renderer(
@@ -291,7 +297,14 @@ class Evaluation:
                 v = sample_viewpoint(rng)
                 truth = Viewpoint(v.azimuth, v.elevation, v.tilt, PHOTO_DISTANCE)
                 photo = synthesize(rng, pr, self.backgrounds, truth)
-                self.evaluate_one(tr, category, name, truth, photo.full, photo.box)
+                out = self.evaluate_one(tr, category, name, truth, photo.full, photo.box)
+                if (
+                    misses is not None
+                    and symmetric_error_deg(out.final, truth, template.symmetry) > MISS_DEG
+                ):
+                    stem = f"{category}-{i:03d}-{name.replace('/', '_')}"
+                    ph = LabelledPhoto(stem, category, photo.full, truth, photo.box)
+                    write_miss(misses / f"{stem}.png", ph, out, tr)
         finally:
             tr.close()
             pr.close()
@@ -514,7 +527,10 @@ def main(argv: list[str] | None = None) -> None:
     src.add_argument("--meshes", type=Path, help="folder of OBJ/PLY/GLB/OFF meshes of one category")
     src.add_argument("--photos", type=Path, help="folder of real photos with labels.json")
     ap.add_argument(
-        "--misses", type=Path, help="with --photos: write a picture of every miss (> 30°) here"
+        "--misses",
+        type=Path,
+        help="write a picture of every miss (> 30°, modulo symmetry) here (the photo, the "
+        "template at the truth and at the estimate)",
     )
     ap.add_argument("--split", default="test")
     ap.add_argument(
@@ -609,7 +625,7 @@ def main(argv: list[str] | None = None) -> None:
         ap.error("no meshes found")
     for k, (cat, meshes) in enumerate(sorted(groups.items())):
         t0 = time.perf_counter()
-        ev.run_category(cat, meshes, a.count, a.seed * 100 + k)
+        ev.run_category(cat, meshes, a.count, a.seed * 100 + k, a.misses)
         log.info("%s: %d photos in %.0f s", cat, a.count, time.perf_counter() - t0)
     rep = ev.report(a.max_iterations)
     rep["pooled"] = ev.pooled()

@@ -107,3 +107,37 @@ def test_categories_filter_and_tilt_default(photo_dir: Path) -> None:
     assert [p.name for p in got] == ["sofa.jpg"]
     assert got[0].truth == Viewpoint(140.0, 20.0, 0.0) and got[0].box is None
     assert got[0].image.shape == (320, 320, 3)
+
+
+def test_meshes_eval_pictures_its_misses_and_writes_records(tmp_path: Path) -> None:
+    """``ispa-eval --meshes`` on the chair template read with the wrong front (+y): every
+    photo's truth is then the network's answer turned by ~180°, i.e. a miss to picture."""
+    meshes = tmp_path / "meshes"
+    meshes.mkdir()
+    (meshes / "chair.glb").write_bytes((TEMPLATES / "chair-chair" / "mesh.glb").read_bytes())
+    bgs = tmp_path / "bg"
+    bgs.mkdir()
+    for i, colour in enumerate(((200, 190, 170), (90, 110, 130))):
+        cv2.imwrite(str(bgs / f"bg{i}.png"), np.full((200, 260, 3), colour, np.uint8))
+    out, rec, misses = tmp_path / "e.json", tmp_path / "e.jsonl", tmp_path / "misses"
+    try:
+        main(["--models", str(MODELS), "--templates", str(TEMPLATES), "--meshes", str(meshes),
+              "--category", "chair", "--up", "z", "--front=y", "--backgrounds", str(bgs),
+              "--count", "3", "--max-iterations", "2", "--hypotheses", "1", "--threads", "1",
+              "--json", str(out), "--records", str(rec), "--misses", str(misses)])  # fmt: skip
+    except RendererUnavailable as exc:
+        pytest.skip(f"no offscreen OpenGL: {exc}")
+    records = [json.loads(line) for line in rec.read_text().splitlines()]
+    assert len(records) == 3 and {r["mesh"] for r in records} == {"chair.glb"}
+    missed = [r for r in records if r["symmetric_error_deg"] > 30]
+    assert len(missed) >= 2  # turned by 180°: at most a lucky one is not a miss
+    pictures = sorted(p.name for p in misses.iterdir())
+    assert len(pictures) == len(missed)
+    assert all(p.startswith("chair-") and p.endswith("-chair.glb.png") for p in pictures)
+    strip = cv2.imread(str(misses / pictures[0]))
+    assert strip is not None and strip.shape[0] == 240
+    rep = json.loads(out.read_text())
+    assert rep["chair"]["by_mesh"]["chair.glb"]["count"] == 3
+    assert rep["pooled"]["symmetric"]["final"]["acc_pi_6"] == pytest.approx(
+        1 - len(missed) / 3, abs=1e-3
+    )
