@@ -94,6 +94,10 @@ class TrainConfig:
     tune_trunk: bool = False
     """Fine-tune the trunk's last block (the cache must hold the activations below it)."""
     trunk_lr_scale: float = 0.3
+    source_weights: tuple[tuple[str, float], ...] = ()
+    """(instance-name prefix, weight) pairs: a training photo of an instance whose name
+    starts with the prefix is drawn that much more (or less) often than one of weight 1
+    (e.g. ``("generated/", 0.2)``); the first matching prefix counts."""
     history: list[dict[str, float]] = field(default_factory=list)
 
 
@@ -135,6 +139,23 @@ class Heads(nn.Module):
         return fa, fb
 
 
+def source_probabilities(
+    names: list[str], photo_instance: np.ndarray, weights: tuple[tuple[str, float], ...]
+) -> np.ndarray | None:
+    """Sampling probability of each photo (of instance ``names[photo_instance[i]]``) under
+    ``weights`` (see :attr:`TrainConfig.source_weights`); None = uniform."""
+    if not weights:
+        return None
+
+    def weight(name: str) -> float:
+        return next((w for prefix, w in weights if name.startswith(prefix)), 1.0)
+
+    w = np.array([weight(n) for n in names], dtype=np.float64)[photo_instance]
+    if not (np.isfinite(w).all() and (w >= 0).all() and w.sum() > 0):
+        raise ValueError(f"source weights {weights} leave no photo to draw")
+    return w / w.sum()
+
+
 class PairSource:
     """In-memory feature cache and the pair sampler."""
 
@@ -158,14 +179,17 @@ class PairSource:
             if not is_val.any():
                 # A single training instance: validate on it rather than on nothing.
                 is_val = np.ones_like(is_val)
+            train_idx = np.nonzero(~is_val | (n_inst == 1))[0]
+            names = [str(x) for x in z["instances"]]
             self.cats.append(
                 {
                     "name": c,
+                    "train_p": source_probabilities(names, inst[train_idx], cfg.source_weights),
                     "photo_feats": torch.from_numpy(z["photo_feats"]),
                     "photo_vp": z["photo_vp"].astype(np.float64),
                     "photo_nocs": torch.from_numpy(z["photo_nocs"]),
                     "photo_mask": torch.from_numpy(z["photo_mask"]),
-                    "train_idx": np.nonzero(~is_val | (n_inst == 1))[0],
+                    "train_idx": train_idx,
                     "val_idx": np.nonzero(is_val)[0],
                     "grid_feats": torch.from_numpy(z["grid_feats"]),
                     "grid_vp": z["grid_vp"].astype(np.float64),
@@ -202,7 +226,8 @@ class PairSource:
             cat = self.cats[c]
             n = int((ci == c).sum())
             pool = cat[f"{split}_idx"]
-            a = pool[rng.integers(len(pool), size=n)]
+            p = cat["train_p"] if split == "train" else None
+            a = pool[rng.integers(len(pool), size=n)] if p is None else rng.choice(pool, n, p=p)
             va = cat["photo_vp"][a]
             d_az = AZIMUTH_BINS.expand(rng.uniform(-1, 1, n))
             d_el = ELEVATION_BINS.expand(rng.uniform(-1, 1, n))
@@ -495,7 +520,15 @@ def main(argv: list[str] | None = None) -> None:
         "--tune-trunk", action="store_true",
         help="fine-tune the trunk's last block (cache made with dataset --below-tuned)",
     )  # fmt: skip
+    ap.add_argument(
+        "--source-weight", action="append", default=[], metavar="PREFIX=W",
+        help="draw training photos of instances named PREFIX… W times as often (repeatable)",
+    )  # fmt: skip
     a = ap.parse_args(argv)
+    try:
+        weights = tuple((p, float(w)) for p, w in (x.rsplit("=", 1) for x in a.source_weight))
+    except ValueError:
+        ap.error("--source-weight takes PREFIX=WEIGHT")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     cfg = TrainConfig(
         categories=tuple(a.categories.split(",")),
@@ -511,6 +544,7 @@ def main(argv: list[str] | None = None) -> None:
         val_every=a.val_every,
         ckpt_every=a.ckpt_every,
         tune_trunk=a.tune_trunk,
+        source_weights=weights,
     )
     train(cfg)
 

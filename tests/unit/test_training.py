@@ -225,6 +225,27 @@ def test_val_instances_setting_moves_the_split(cache: Path) -> None:
     assert src.cats[0]["template_id"] == "chair-template"
 
 
+def test_source_weights_set_how_often_each_instances_photos_are_drawn(cache: Path) -> None:
+    inst = np.repeat(np.arange(INSTANCES), PHOTOS // INSTANCES)
+    cfg = T.TrainConfig(
+        categories=("chair",), cache=str(cache), val_instances=1,
+        source_weights=(("chair/i1", 3.0), ("chair/", 0.5)),
+    )  # fmt: skip
+    src = T.PairSource(cfg)
+    photos = decode(src.sample(np.random.default_rng(0), 6000, "train"))[0]
+    share = np.bincount(inst[photos], minlength=INSTANCES) / len(photos)
+    # Training instances 0, 1, 2 at weights 0.5, 3 (the first matching prefix), 0.5.
+    assert share == pytest.approx([0.125, 0.75, 0.125, 0.0], abs=0.03)
+    val = decode(src.sample(np.random.default_rng(0), 200, "val"))[0]
+    assert set(inst[val]) == {3}  # validation is not reweighted
+    uniform = T.PairSource(T.TrainConfig(categories=("chair",), cache=str(cache), val_instances=1))
+    assert uniform.cats[0]["train_p"] is None
+    with pytest.raises(ValueError, match="no photo"):
+        T.PairSource(
+            T.TrainConfig(categories=("chair",), cache=str(cache), source_weights=(("", 0.0),))
+        )
+
+
 def test_a_cache_without_grid_multisample_was_rendered_with_4x_msaa(cache: Path) -> None:
     with np.load(cache / "chair.npz") as z:
         assert D.grid_multisample(z) == 4
