@@ -26,13 +26,13 @@ from typing import Any
 
 import numpy as np
 
-ACC_DEG = 30.0
-GROSS_DEG = 90.0
+from ispa_lab.evaluate import GROSS_DEG
+from ispa_server.geometry import acc_at, med_err
 
 Statistic = Callable[[np.ndarray], float]
-STATISTICS: dict[str, Statistic] = {
-    "acc_pi_6": lambda e: float(np.mean(e < ACC_DEG)),
-    "med_err_deg": lambda e: float(np.median(e)),
+STATISTICS: dict[str, Statistic] = {  # as ispa-eval's report counts them
+    "acc_pi_6": lambda e: acc_at(e, 30.0),
+    "med_err_deg": med_err,
     "gross_error_rate": lambda e: float(np.mean(e > GROSS_DEG)),
 }
 
@@ -68,13 +68,12 @@ def pair(a: list[dict[str, Any]], b: list[dict[str, Any]]) -> Paired:
     )
 
 
-def bootstrap_indices(p: Paired, rng: np.random.Generator) -> np.ndarray:
-    """Photo indices of one resample: instances drawn with replacement per category."""
+def bootstrap_indices(members: dict[str, list[np.ndarray]], rng: np.random.Generator) -> np.ndarray:
+    """Photo indices of one resample: per category (``members``: the photo indices of each
+    of its instances), as many instances as it has, drawn with replacement."""
     out = []
-    for c in np.unique(p.category):
-        insts = np.unique(p.instance[p.category == c])
-        for inst in rng.choice(insts, size=len(insts), replace=True):
-            out.append(np.flatnonzero(p.instance == inst))
+    for insts in members.values():
+        out += [insts[i] for i in rng.integers(len(insts), size=len(insts))]
     return np.concatenate(out)
 
 
@@ -83,7 +82,11 @@ def compare(p: Paired, resamples: int = 2000, seed: int = 0) -> dict[str, Any]:
     rng = np.random.default_rng(seed)
     groups = {str(c): p.category == c for c in np.unique(p.category)}
     groups["pooled"] = np.ones(len(p.a), dtype=bool)
-    draws = [bootstrap_indices(p, rng) for _ in range(resamples)]
+    members = {
+        c: [np.flatnonzero(p.instance == i) for i in np.unique(p.instance[p.category == c])]
+        for c in np.unique(p.category)
+    }
+    draws = [bootstrap_indices(members, rng) for _ in range(resamples)]
     report: dict[str, Any] = {}
     for g, sel in groups.items():
         entry: dict[str, Any] = {"count": int(sel.sum())}

@@ -422,18 +422,20 @@ class Evaluation:
 
     def records(self) -> list[dict[str, Any]]:
         """Every outcome as a record (:meth:`Outcome.record`), in evaluation order."""
-        sym = {
+        sym = self.symmetries()
+        return [o.record(sym[o.category]) for o in self.outcomes]
+
+    def symmetries(self) -> dict[str, int]:
+        """Each evaluated category's template symmetry (see ``symmetric_error_deg``)."""
+        return {
             c: self.templates.for_category(c).symmetry for c in {o.category for o in self.outcomes}
         }
-        return [o.record(sym[o.category]) for o in self.outcomes]
 
     def pooled(self) -> dict[str, Any]:
         """Final (and direct) metrics over every photo, not averaged per category."""
         final = [geodesic_error_deg(o.final, o.truth) for o in self.outcomes]
         out: dict[str, Any] = {"count": len(final), "final": metrics(final)}
-        sym = {
-            c: self.templates.for_category(c).symmetry for c in {o.category for o in self.outcomes}
-        }
+        sym = self.symmetries()
         out["symmetric"] = {
             "final": metrics(
                 [symmetric_error_deg(o.final, o.truth, sym[o.category]) for o in self.outcomes]
