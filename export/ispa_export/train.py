@@ -71,6 +71,9 @@ class TrainConfig:
 
     categories: tuple[str, ...] = CATEGORIES
     cache: str = "data/cache/features"
+    more_caches: tuple[str, ...] = ()
+    """Further cache folders pooled with ``cache``, category by category (see
+    :func:`load_category`); e.g. one cache per mesh source, each rendered once."""
     out: str = "runs/train"
     steps: int = 8000
     horizon: int | None = None
@@ -156,6 +159,52 @@ def source_probabilities(
     return w / w.sum()
 
 
+PHOTO_KEYS = ("photo_feats", "photo_vp", "photo_nocs", "photo_mask")
+
+
+def load_category(
+    caches: list[str], category: str, blocks: int, tune_trunk: bool = False
+) -> dict[str, np.ndarray]:
+    """One category's cache arrays, pooled over cache folders.
+
+    The template grid comes from the first folder; every folder's grid must be of the
+    same template with the same MSAA samples.  Photos are concatenated and instances
+    pooled by name (an instance cached in two folders is one instance, so it cannot be
+    both trained and validated on); the order of first appearance is kept, so the
+    validation instances are the last new ones of the last folder.
+    """
+    out: dict[str, np.ndarray] = {}
+    ids: dict[str, int] = {}
+    photos: dict[str, list[np.ndarray]] = {k: [] for k in (*PHOTO_KEYS, "photo_instance")}
+    for folder in caches:
+        path = Path(folder) / f"{category}.npz"
+        with np.load(path) as z:
+            if feature_blocks(z) != blocks:
+                raise ValueError(
+                    f"{path} holds features from {feature_blocks(z)} trunk blocks; "
+                    f"{'--tune-trunk needs' if tune_trunk else 'training needs'} {blocks} "
+                    f"(python -m ispa_export.dataset {'--below-tuned ' if tune_trunk else ''}"
+                    "--cache <another folder>)"
+                )
+            if not out:
+                out = {k: z[k] for k in z.files if k not in (*PHOTO_KEYS, "photo_instance")}
+                out["grid_multisample"] = np.asarray(grid_multisample(z))
+            elif str(z["template_id"]) != str(out["template_id"]) or grid_multisample(z) != int(
+                out["grid_multisample"]
+            ):
+                raise ValueError(
+                    f"{path}: template grid of {z['template_id']} ({grid_multisample(z)}× MSAA), "
+                    f"but {caches[0]} has {out['template_id']} ({out['grid_multisample']}× MSAA)"
+                )
+            remap = np.asarray([ids.setdefault(str(n), len(ids)) for n in z["instances"]])
+            photos["photo_instance"].append(remap[z["photo_instance"]])
+            for k in PHOTO_KEYS:
+                photos[k].append(z[k])
+    out.update({k: np.concatenate(v) for k, v in photos.items()})
+    out["instances"] = np.asarray(list(ids))
+    return out
+
+
 class PairSource:
     """In-memory feature cache and the pair sampler."""
 
@@ -164,14 +213,7 @@ class PairSource:
         self.cats = []
         want = N.TRUNK_BLOCKS - (N.TUNED_BLOCKS if cfg.tune_trunk else 0)
         for c in cfg.categories:
-            z = np.load(Path(cfg.cache) / f"{c}.npz")
-            if feature_blocks(z) != want:
-                raise ValueError(
-                    f"{cfg.cache}/{c}.npz holds features from {feature_blocks(z)} trunk blocks; "
-                    f"{'--tune-trunk needs' if cfg.tune_trunk else 'training needs'} {want} "
-                    f"(python -m ispa_export.dataset {'--below-tuned ' if cfg.tune_trunk else ''}"
-                    "--cache <another folder>)"
-                )
+            z = load_category([cfg.cache, *cfg.more_caches], c, want, cfg.tune_trunk)
             inst = z["photo_instance"]
             n_inst = int(inst.max()) + 1
             val_ids = set(range(n_inst - min(cfg.val_instances, n_inst - 1), n_inst))
@@ -503,7 +545,10 @@ def main(argv: list[str] | None = None) -> None:
     """CLI of ``ispa-train``."""
     ap = argparse.ArgumentParser(prog="ispa-train", description=__doc__)
     d = TrainConfig()
-    ap.add_argument("--cache", default=d.cache)
+    ap.add_argument(
+        "--cache", action="append", default=None,
+        help=f"feature cache folder (repeatable: pooled; default {d.cache})",
+    )  # fmt: skip
     ap.add_argument("--out", default=d.out)
     ap.add_argument("--steps", type=int, default=d.steps)
     # The defaults reproduce the committed models' run (see lr_at).
@@ -532,7 +577,8 @@ def main(argv: list[str] | None = None) -> None:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     cfg = TrainConfig(
         categories=tuple(a.categories.split(",")),
-        cache=a.cache,
+        cache=(a.cache or [d.cache])[0],
+        more_caches=tuple((a.cache or [])[1:]),
         out=a.out,
         steps=a.steps,
         horizon=a.horizon or None,

@@ -246,6 +246,48 @@ def test_source_weights_set_how_often_each_instances_photos_are_drawn(cache: Pat
         )
 
 
+def test_caches_are_pooled_by_instance_name_and_validate_on_the_last_new_ones(
+    cache: Path, tmp_path: Path
+) -> None:
+    # A second cache of chairs: two instances the first one has, two new ones.
+    write_cache(tmp_path, 0, "chair")
+    with np.load(tmp_path / "chair.npz") as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays["instances"] = np.asarray(["chair/i2", "chair/i3", "extra/i0", "extra/i1"])
+    arrays["photo_feats"][:, 0, 0, 0] += PHOTOS  # photos PHOTOS.. of the pool
+    np.savez(tmp_path / "chair.npz", **arrays)
+    cfg = T.TrainConfig(categories=("chair",), cache=str(cache), more_caches=(str(tmp_path),))
+    src = T.PairSource(cfg)
+    cat = src.cats[0]
+    per = PHOTOS // INSTANCES
+    pooled = T.load_category([str(cache), str(tmp_path)], "chair", N.TRUNK_BLOCKS)
+    assert list(pooled["instances"]) == [
+        "chair/i0", "chair/i1", "chair/i2", "chair/i3", "extra/i0", "extra/i1"
+    ]  # fmt: skip
+    expected = np.concatenate([np.repeat(np.arange(4), per), np.repeat([2, 3, 4, 5], per)])
+    assert np.array_equal(pooled["photo_instance"], expected)
+    # The validation instances are the last new ones: extra/i0 and extra/i1.
+    assert set(expected[cat["val_idx"]]) == {4, 5}
+    assert set(expected[cat["train_idx"]]) == {0, 1, 2, 3}
+    photos = decode(src.sample(np.random.default_rng(0), 2000, "train"))[0]
+    assert photos.max() >= PHOTOS  # the second cache's chair/i2, i3 photos are drawn
+    assert set(expected[photos]) == {0, 1, 2, 3}
+    # Another template's grid cannot be pooled.
+    arrays["template_id"] = np.asarray("other-template")
+    np.savez(tmp_path / "chair.npz", **arrays)
+    with pytest.raises(ValueError, match="other-template"):
+        T.PairSource(cfg)
+
+
+def test_cli_cache_is_repeatable(monkeypatch: pytest.MonkeyPatch) -> None:
+    seen: list[T.TrainConfig] = []
+    monkeypatch.setattr(T, "train", seen.append)
+    T.main(["--cache", "a", "--cache", "b", "--cache", "c"])
+    T.main([])
+    assert (seen[0].cache, seen[0].more_caches) == ("a", ("b", "c"))
+    assert (seen[1].cache, seen[1].more_caches) == (T.TrainConfig().cache, ())
+
+
 def test_a_cache_without_grid_multisample_was_rendered_with_4x_msaa(cache: Path) -> None:
     with np.load(cache / "chair.npz") as z:
         assert D.grid_multisample(z) == 4
