@@ -50,7 +50,12 @@ from ispa_client.localization import (
 )
 from ispa_export.importer import read_index
 from ispa_export.synthesis import load_backgrounds, sample_viewpoint, synthesize
-from ispa_lab.evaluate import PHOTO_DISTANCE, PHOTO_SIZE, randomize_untextured
+from ispa_lab.evaluate import (
+    PHOTO_DISTANCE,
+    PHOTO_SIZE,
+    randomize_untextured,
+    rotational_symmetry,
+)
 from ispa_lab.localization import (
     CameraSimulator,
     CoreLocalizer,
@@ -124,29 +129,6 @@ def load_setup(a: argparse.Namespace) -> Setup:
         index=a.index,
         trained=bool(models.manifest.raw.get("training", {}).get("trained", False)),
     )
-
-
-def rotational_symmetry(scene: trimesh.Scene, points: int = 4000, ratio: float = 1.5) -> int:
-    """Order of a mesh's rotational symmetry about +z among 4, 2 and 1 (geometry only).
-
-    The mesh is symmetric under a rotation when its surface, rotated, lies as close to
-    itself as a second random sample of the same surface does (mean nearest-neighbour
-    distance within ``ratio`` times that noise floor).
-    """
-    from scipy.spatial import cKDTree
-
-    mesh = merged_mesh(scene)
-    a, _ = trimesh.sample.sample_surface(mesh, points, seed=0)
-    b, _ = trimesh.sample.sample_surface(mesh, points, seed=1)
-    tree = cKDTree(a)
-    floor = float(np.mean(tree.query(b)[0]))
-
-    def close(deg: float) -> bool:
-        t = np.radians(deg)
-        rot = np.array([[np.cos(t), -np.sin(t), 0.0], [np.sin(t), np.cos(t), 0.0], [0, 0, 1]])
-        return float(np.mean(tree.query(b @ rot.T)[0])) < ratio * floor
-
-    return 4 if close(90.0) and close(180.0) else 2 if close(180.0) else 1
 
 
 def instance_error_deg(final: Viewpoint, reference: Viewpoint, orders: Sequence[int]) -> float:

@@ -27,6 +27,7 @@ import argparse
 import functools
 import json
 import logging
+import math
 import os
 import time
 from dataclasses import dataclass, field
@@ -40,7 +41,7 @@ from ispa_export.synthesis import load_backgrounds, sample_viewpoint, synthesize
 from ispa_server.aligner import Aligner, AlignOptions
 from ispa_server.geometry import Viewpoint, acc_at, geodesic_error_deg, med_err, symmetric_error_deg
 from ispa_server.limits import DEFAULT_IMAGE_SIZE
-from ispa_server.meshes import load_canonical, to_scene
+from ispa_server.meshes import load_canonical, merged_mesh, to_scene
 from ispa_server.model_set import ModelSet
 from ispa_server.preprocess import Box
 from ispa_server.rendering import TemplateRenderer
@@ -74,6 +75,67 @@ def randomize_untextured(scene: trimesh.Scene, rng: np.random.Generator) -> trim
     return scene
 
 
+def rotational_symmetry(scene: trimesh.Scene, points: int = 4000, ratio: float = 1.5) -> int:
+    """Order of a mesh's rotational symmetry about +z among 4, 2 and 1 (geometry only).
+
+    The mesh is symmetric under a rotation when its surface, rotated, lies as close to
+    itself as a second random sample of the same surface does (mean nearest-neighbour
+    distance within ``ratio`` times that noise floor).
+    """
+    from scipy.spatial import cKDTree
+
+    mesh = merged_mesh(scene)
+    a, _ = trimesh.sample.sample_surface(mesh, points, seed=0)
+    b, _ = trimesh.sample.sample_surface(mesh, points, seed=1)
+    tree = cKDTree(a)
+    floor = float(np.mean(tree.query(b)[0]))
+
+    def close(deg: float) -> bool:
+        t = np.radians(deg)
+        rot = np.array([[np.cos(t), -np.sin(t), 0.0], [np.sin(t), np.cos(t), 0.0], [0, 0, 1]])
+        return float(np.mean(tree.query(b @ rot.T)[0])) < ratio * floor
+
+    return 4 if close(90.0) and close(180.0) else 2 if close(180.0) else 1
+
+
+SYMMETRY_IOU = 0.95
+SYMMETRY_COLOUR = 0.03
+"""A turn is a symmetry of an instance's appearance when its renders, turned, overlap
+their unturned silhouettes by this IoU and differ by at most this mean colour (0–1)."""
+
+
+def appearance_symmetry(renderer: TemplateRenderer) -> int:
+    """Order of the symmetry about +z (4, 2 or 1) of how the renderer's object *looks*.
+
+    The object is rendered at 16 views (elevations 10° and 30°, every 45° of azimuth)
+    and again turned by 90° and by 180°: a turn whose renders match (silhouette IoU ≥
+    :data:`SYMMETRY_IOU`, mean colour difference inside the silhouettes ≤
+    :data:`SYMMETRY_COLOUR`) is one no photo can tell apart.  Unlike
+    :func:`rotational_symmetry` (geometry only), a bed whose headboard is a little taller
+    than its footboard, or whose pillows lie at one end, is not symmetric here.
+    """
+
+    def matches(turn: float) -> bool:
+        ious, diffs = [], []
+        for el in (10.0, 30.0):
+            for az in range(0, 360, 45):
+                a, b = (renderer.render(Viewpoint(az + d, el, 0.0)) for d in (0.0, turn))
+                ma, mb = a.alpha > 0.5, b.alpha > 0.5
+                union = ma | mb
+                ious.append((ma & mb).sum() / max(1, union.sum()))
+                diff = np.abs(a.rgb.astype(np.float32) - b.rgb.astype(np.float32)).mean(-1)
+                diffs.append(float(diff[union].mean()) / 255.0 if union.any() else 0.0)
+        return bool(np.mean(ious) >= SYMMETRY_IOU and np.mean(diffs) <= SYMMETRY_COLOUR)
+
+    return 4 if matches(90.0) and matches(180.0) else 2 if matches(180.0) else 1
+
+
+def combined_symmetry(template: int, instance: int) -> int:
+    """Symmetry order of a photo of an instance (``instance``: :func:`appearance_symmetry`)
+    judged against a template of symmetry ``template`` (0 = continuous wins)."""
+    return 0 if 0 in (template, instance) else math.lcm(max(1, template), max(1, instance))
+
+
 @dataclass
 class Outcome:
     """One evaluated photo."""
@@ -95,6 +157,8 @@ class Outcome:
     """CNN_R's confidence at every step of the winner (``per_iteration``'s)."""
     scores: list[float] = field(default_factory=list)
     """The scorer's score of every hypothesis (``hypotheses``'s)."""
+    instance_symmetry: int = 1
+    """The photographed instance's own symmetry order about +z (real photos: 1)."""
 
     def record(self, symmetry: int = 1) -> dict[str, Any]:
         """This outcome as one JSON-able record (``ispa-eval --records``); ``symmetry``
@@ -120,6 +184,13 @@ class Outcome:
             "direct_symmetric_error_deg": None
             if self.direct is None
             else round(symmetric_error_deg(self.direct, self.truth, symmetry), 3),
+            "instance_symmetry": self.instance_symmetry,
+            "instance_symmetric_error_deg": round(
+                symmetric_error_deg(
+                    self.final, self.truth, combined_symmetry(symmetry, self.instance_symmetry)
+                ),
+                3,
+            ),
         }
 
 
@@ -290,6 +361,10 @@ class Evaluation:
             template, TEMPLATE_SIZE, multisample=self.template_multisample
         )
         pr = TemplateRenderer(meshes[0][1], PHOTO_SIZE)
+        orders = {}
+        for name, scene in meshes:
+            pr.set_object(scene)
+            orders[name] = appearance_symmetry(pr)
         try:
             for i in range(count):
                 name, scene = meshes[i % len(meshes)]
@@ -298,6 +373,7 @@ class Evaluation:
                 truth = Viewpoint(v.azimuth, v.elevation, v.tilt, PHOTO_DISTANCE)
                 photo = synthesize(rng, pr, self.backgrounds, truth)
                 out = self.evaluate_one(tr, category, name, truth, photo.full, photo.box)
+                out.instance_symmetry = orders[name]
                 if (
                     misses is not None
                     and symmetric_error_deg(out.final, truth, template.symmetry) > MISS_DEG
@@ -345,6 +421,15 @@ class Evaluation:
                     [symmetric_error_deg(v, o.truth, sym) for v, o in zip(vs, os_, strict=True)]
                 )
 
+            ifinal = np.array(
+                [
+                    symmetric_error_deg(
+                        o.final, o.truth, combined_symmetry(sym, o.instance_symmetry)
+                    )
+                    for o in os_
+                ]
+            )
+
             final = err([o.final for o in os_])
             k1 = err([o.final_k1 for o in os_])
             curve = []
@@ -368,6 +453,17 @@ class Evaluation:
                     "coarse": metrics(serr([o.coarse for o in os_])),
                     "final": metrics(sfinal := serr([o.final for o in os_])),
                     "gross_error_rate": round(float(np.mean(sfinal > GROSS_DEG)), 4),
+                },
+                # Errors modulo the photographed instance's own symmetry too (a folding
+                # stool looks the same turned 180°): what no template could tell apart.
+                "instance_symmetric": {
+                    "final": metrics(ifinal),
+                    "gross_error_rate": round(float(np.mean(ifinal > GROSS_DEG)), 4),
+                    "symmetric_instances": {
+                        m: o.instance_symmetry
+                        for o in os_
+                        if o.instance_symmetry != 1 and (m := o.mesh)
+                    },
                 },
                 # The best of the hypotheses, as if the scorer always chose right: what a
                 # better scorer could gain over "final" with these proposals.
@@ -415,6 +511,18 @@ class Evaluation:
             },
             "gross_error_rate": round(
                 float(np.mean([rep[c]["symmetric"]["gross_error_rate"] for c in cats])), 4
+            ),
+        }
+        mean["instance_symmetric"] = {
+            "final": {
+                m: round(
+                    float(np.mean([rep[c]["instance_symmetric"]["final"][m] for c in cats])), 4
+                )
+                for m in rep[cats[0]]["instance_symmetric"]["final"]
+            },
+            "gross_error_rate": round(
+                float(np.mean([rep[c]["instance_symmetric"]["gross_error_rate"] for c in cats])),
+                4,
             ),
         }
         rep["mean"] = mean
@@ -485,8 +593,8 @@ def model_card_table(rep: dict[str, Any]) -> str:
     """Markdown table of a report."""
     cats = [c for c in rep if c not in NOT_CATEGORIES]
     rows = [
-        "| category | n | coarse MedErr | iter-1 MedErr | final MedErr | final Acc π/6 | Acc π/8 | Acc π/12 | gross >90° (k=1 → k) | symmetric MedErr · Acc π/6 · gross | direct MedErr | direct Acc π/6 | mean iters |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| category | n | coarse MedErr | iter-1 MedErr | final MedErr | final Acc π/6 | Acc π/8 | Acc π/12 | gross >90° (k=1 → k) | symmetric MedErr · Acc π/6 · gross | mod instance symmetry Acc π/6 · gross | direct MedErr | direct Acc π/6 | mean iters |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for c in [*cats, "mean"]:
         r = rep[c]
@@ -498,12 +606,16 @@ def model_card_table(rep: dict[str, Any]) -> str:
             if sy and "gross_error_rate" in sy
             else "—"
         )
+        isy = r.get("instance_symmetric")
+        inst = (
+            f"{isy['final']['acc_pi_6']:.2f} · {100 * isy['gross_error_rate']:.1f}%" if isy else "—"
+        )
         d = r.get("direct", {})
         rows.append(
             f"| {c} | {n} | {r['coarse']['med_err_deg']:.1f}° | {r['first']['med_err_deg']:.1f}° | "
             f"**{r['final']['med_err_deg']:.1f}°** | {r['final']['acc_pi_6']:.2f} | {r['final']['acc_pi_8']:.2f} | "
             f"{r['final']['acc_pi_12']:.2f} | {100 * r['gross_error_rate_k1']:.1f}% → {100 * r['gross_error_rate']:.1f}% | "
-            f"{sym} | "
+            f"{sym} | {inst} | "
             f"{d.get('med_err_deg', float('nan')):.1f}° | {d.get('acc_pi_6', float('nan')):.2f} | {r['mean_iterations']:.2f} |"
         )
     return "\n".join(rows)

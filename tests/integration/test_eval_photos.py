@@ -141,3 +141,56 @@ def test_meshes_eval_pictures_its_misses_and_writes_records(tmp_path: Path) -> N
     assert rep["pooled"]["symmetric"]["final"]["acc_pi_6"] == pytest.approx(
         1 - len(missed) / 3, abs=1e-3
     )
+    # The chair template has a backrest: no symmetry of its own forgives the half-turn.
+    assert {r["instance_symmetry"] for r in records} == {1}
+    assert (
+        rep["chair"]["instance_symmetric"]["gross_error_rate"]
+        == rep["chair"]["symmetric"]["gross_error_rate"]
+    )
+
+
+def test_appearance_symmetry_sees_what_a_photo_can_tell_apart() -> None:
+    import trimesh
+
+    from ispa_lab.evaluate import appearance_symmetry, rotational_symmetry
+
+    def painted(mesh: trimesh.Trimesh, rgb: tuple[int, int, int]) -> trimesh.Trimesh:
+        mesh.visual = trimesh.visual.ColorVisuals(mesh, face_colors=[*rgb, 255])
+        return mesh
+
+    def box(extents: tuple[float, ...], at: tuple[float, ...] = (0.0, 0.0, 0.0)) -> trimesh.Trimesh:
+        return trimesh.creation.box(
+            extents, transform=trimesh.transformations.translation_matrix(at)
+        )
+
+    grey = (150, 150, 150)
+    shapes = {
+        "square": (trimesh.Scene([painted(box((1.0, 1.0, 0.5)), grey)]), 4),
+        "slab": (trimesh.Scene([painted(box((1.6, 0.8, 0.5)), grey)]), 2),
+        # Geometrically the slab, but one half is red: a photo tells the ends apart.
+        "two-tone slab": (
+            trimesh.Scene([
+                painted(box((0.8, 0.8, 0.5), (-0.4, 0.0, 0.0)), grey),
+                painted(box((0.8, 0.8, 0.5), (0.4, 0.0, 0.0)), (200, 40, 40)),
+            ]),
+            1,
+        ),
+        "chair": (
+            trimesh.Scene([
+                painted(box((0.8, 0.8, 0.1)), grey),
+                painted(box((0.8, 0.1, 0.8), (0.0, 0.4, 0.4)), grey),
+            ]),
+            1,
+        ),
+    }  # fmt: skip
+    try:
+        r = TemplateRenderer(shapes["square"][0], 128)
+    except RendererUnavailable as exc:
+        pytest.skip(f"no offscreen OpenGL: {exc}")
+    try:
+        for name, (scene, order) in shapes.items():
+            r.set_object(scene)
+            assert appearance_symmetry(r) == order, name
+    finally:
+        r.close()
+    assert rotational_symmetry(shapes["two-tone slab"][0]) == 2  # what geometry alone says

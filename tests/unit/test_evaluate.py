@@ -18,6 +18,7 @@ from ispa_lab.evaluate import (
     GROSS_DEG,
     Evaluation,
     Outcome,
+    combined_symmetry,
     metrics,
     model_card_table,
     write_model_card,
@@ -211,6 +212,33 @@ def test_model_card_table_has_a_row_per_category_and_the_mean(report: dict) -> N
     table, mean_sym = rows[1][9], mean[9]
     assert table == "1.0° · 1.00 · 0.0%"
     assert mean_sym.startswith(f"{report['mean']['symmetric']['final']['med_err_deg']:.1f}° · ")
+    assert chair[10] == "0.67 · 33.3%"  # no symmetric instance: as modulo the template
+
+
+def test_report_forgives_an_instances_own_symmetry() -> None:
+    stool = outcome("chair", 178.0)
+    stool.instance_symmetry = 2
+    stool.mesh = "stool"
+    outs = [stool, outcome("chair", 178.0), outcome("chair", 5.0)]
+    rep = evaluation(outs, {"chair": 1}).report(3)
+    c = rep["chair"]
+    assert c["symmetric"]["gross_error_rate"] == round(2 / 3, 4)
+    assert c["instance_symmetric"]["gross_error_rate"] == round(1 / 3, 4)
+    assert c["instance_symmetric"]["final"] == metrics([2.0, 178.0, 5.0])
+    assert c["instance_symmetric"]["symmetric_instances"] == {"stool": 2}
+    assert rep["mean"]["instance_symmetric"]["final"]["acc_pi_6"] == round(2 / 3, 4)
+    r = evaluation(outs, {"chair": 1}).records()
+    assert r[0]["instance_symmetry"] == 2 and r[1]["instance_symmetry"] == 1
+    assert r[0]["instance_symmetric_error_deg"] == pytest.approx(2.0, abs=1e-3)
+    assert r[0]["symmetric_error_deg"] == pytest.approx(178.0, abs=1e-3)
+    assert r[1]["instance_symmetric_error_deg"] == pytest.approx(178.0, abs=1e-3)
+
+
+def test_combined_symmetry() -> None:
+    assert combined_symmetry(1, 1) == 1
+    assert combined_symmetry(2, 1) == combined_symmetry(1, 2) == 2
+    assert combined_symmetry(2, 4) == 4
+    assert combined_symmetry(0, 2) == combined_symmetry(2, 0) == 0
 
 
 def test_records_are_json_lines_of_every_estimate() -> None:
@@ -263,3 +291,30 @@ def test_write_model_card_creates_or_appends_the_section(report: dict, tmp_path:
     text = plain.read_text()
     assert text.startswith("# Card\nNo markers yet.\n")
     assert text.count("<!-- eval:begin -->") == text.count("<!-- eval:end -->") == 1
+
+
+def test_rotational_symmetry_of_known_shapes() -> None:
+    import trimesh
+
+    from ispa_lab.evaluate import rotational_symmetry
+
+    def scene(*meshes: trimesh.Trimesh) -> trimesh.Scene:
+        return trimesh.Scene(list(meshes))
+
+    square = trimesh.creation.box((1.0, 1.0, 0.5))
+    slab = trimesh.creation.box((1.6, 0.8, 0.5))
+    # A stool-like frame: a seat on two crossed legs at each end, the same at either end.
+    x_legs = [
+        trimesh.creation.box((0.05, 0.05, 1.0), transform=trimesh.transformations.compose_matrix(
+            angles=(0.0, a, 0.0), translate=(0.0, y, -0.5)))
+        for y in (-0.35, 0.35) for a in (-0.5, 0.5)
+    ]  # fmt: skip
+    seat = trimesh.creation.box((0.8, 0.8, 0.05))
+    # A chair: the same seat with a backrest at one end.
+    back = trimesh.creation.box(
+        (0.8, 0.05, 0.8), transform=trimesh.transformations.translation_matrix((0, 0.4, 0.4))
+    )
+    assert rotational_symmetry(scene(square)) == 4
+    assert rotational_symmetry(scene(slab)) == 2
+    assert rotational_symmetry(scene(seat, *x_legs)) == 2
+    assert rotational_symmetry(scene(seat, *x_legs, back)) == 1
