@@ -14,7 +14,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ispa_server.geometry import Viewpoint
+from ispa_server.geometry import YFOV_DEG, Viewpoint
 from ispa_server.preprocess import GRID, INPUT_SIZE, Box, mask_box, square_crop_matrix, warp
 from ispa_server.rendering import LightConfig, TemplateRenderer, backproject
 
@@ -202,11 +202,12 @@ class SyntheticPhoto:
 
 
 def nocs_grid(
-    depth: np.ndarray, vp: Viewpoint, matrix: np.ndarray
+    depth: np.ndarray, vp: Viewpoint, matrix: np.ndarray, yfov_deg: float = YFOV_DEG
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Object-frame points at the descriptor-grid cell centres of a crop, and their mask."""
+    """Object-frame points at the descriptor-grid cell centres of a crop, and their mask
+    (of a render with field of view ``yfov_deg``)."""
     size = depth.shape[0]
-    pts, m = backproject(depth, vp)
+    pts, m = backproject(depth, vp, yfov_deg)
     xyz = np.zeros((size, size, 3), dtype=np.float32)
     xyz[m] = pts
     valid = m.astype(np.float32)
@@ -277,5 +278,5 @@ def synthesize(
         box = truncate_box(rng, box)
     m = square_crop_matrix(box)
     crop = warp(photo, m)
-    nocs, mask = nocs_grid(r.depth, vp, m)
+    nocs, mask = nocs_grid(r.depth, vp, m, renderer.yfov_deg)
     return SyntheticPhoto(crop=crop, full=photo, box=box, viewpoint=vp, nocs=nocs, mask=mask)

@@ -39,7 +39,15 @@ import trimesh
 
 from ispa_export.synthesis import load_backgrounds, sample_viewpoint, synthesize
 from ispa_server.aligner import Aligner, AlignOptions
-from ispa_server.geometry import Viewpoint, acc_at, geodesic_error_deg, med_err, symmetric_error_deg
+from ispa_server.geometry import (
+    YFOV_DEG,
+    Viewpoint,
+    acc_at,
+    distance_for_fov,
+    geodesic_error_deg,
+    med_err,
+    symmetric_error_deg,
+)
 from ispa_server.limits import DEFAULT_IMAGE_SIZE
 from ispa_server.meshes import load_canonical, merged_mesh, to_scene
 from ispa_server.model_set import ModelSet
@@ -301,6 +309,9 @@ class Evaluation:
     """Also run the direct-classification baseline (the model set's ``direct``)."""
     template_multisample: int | None = None
     """Override of the manifest's template MSAA (``--template-multisample``); None = as trained."""
+    photo_fov_deg: float = YFOV_DEG
+    """Field of view of the synthetic photos (``--photo-fov``); the camera moves closer
+    for a wider one so the object keeps its size (:func:`distance_for_fov`)."""
     outcomes: list[Outcome] = field(default_factory=list)
 
     @functools.cached_property
@@ -360,7 +371,8 @@ class Evaluation:
         tr = self.models.template_renderer(
             template, TEMPLATE_SIZE, multisample=self.template_multisample
         )
-        pr = TemplateRenderer(meshes[0][1], PHOTO_SIZE)
+        pr = TemplateRenderer(meshes[0][1], PHOTO_SIZE, yfov_deg=self.photo_fov_deg)
+        distance = distance_for_fov(PHOTO_DISTANCE, self.photo_fov_deg)
         orders = {}
         for name, scene in meshes:
             pr.set_object(scene)
@@ -370,7 +382,7 @@ class Evaluation:
                 name, scene = meshes[i % len(meshes)]
                 pr.set_object(scene)
                 v = sample_viewpoint(rng)
-                truth = Viewpoint(v.azimuth, v.elevation, v.tilt, PHOTO_DISTANCE)
+                truth = Viewpoint(v.azimuth, v.elevation, v.tilt, distance)
                 photo = synthesize(rng, pr, self.backgrounds, truth)
                 out = self.evaluate_one(tr, category, name, truth, photo.full, photo.box)
                 out.instance_symmetry = orders[name]
@@ -674,6 +686,11 @@ def main(argv: list[str] | None = None) -> None:
         "--max-azimuth-step", type=float, default=AlignOptions.max_azimuth_step,
         help="clip every iteration's azimuth change to ± this (AlignOptions.max_azimuth_step)",
     )  # fmt: skip
+    ap.add_argument(
+        "--photo-fov", type=float, default=YFOV_DEG,
+        help="vertical field of view of the synthetic photos, degrees (a phone's: ~50); the "
+        "camera moves closer so the object keeps its size",
+    )  # fmt: skip
     ap.add_argument("--method", choices=["ispa", "direct", "both"], default="both")
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument(
@@ -716,6 +733,7 @@ def main(argv: list[str] | None = None) -> None:
         options=opts,
         direct=a.method in ("direct", "both"),
         template_multisample=a.template_multisample,
+        photo_fov_deg=a.photo_fov,
     )
     rng = np.random.default_rng(a.seed)
     groups: dict[str, list[tuple[str, trimesh.Scene]]] = {}
@@ -756,6 +774,7 @@ def main(argv: list[str] | None = None) -> None:
         "flip": a.flip,
         "direct_start": a.direct_start,
         "max_azimuth_step": a.max_azimuth_step,
+        "photo_fov_deg": a.photo_fov,
         "backgrounds": [str(b) for b in a.backgrounds or []],
         "source": str(a.index or a.meshes or a.photos),
         "split": a.split,

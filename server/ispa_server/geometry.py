@@ -155,7 +155,14 @@ def viewpoint_from_rotation(rot: np.ndarray, distance: float = DEFAULT_DISTANCE)
 
 
 YFOV_DEG = 30.0
-"""Vertical field of view: a unit-diagonal object at distance 2.2 fills ~85% of the frame."""
+"""Vertical field of view: a unit-diagonal object at distance 2.2 fills ~85% of the frame.
+Templates are always rendered so; synthetic photos may take another (a phone's is ~50°)."""
+
+
+def distance_for_fov(distance: float, yfov_deg: float) -> float:
+    """The distance at which an object looks as large under ``yfov_deg`` as it does at
+    ``distance`` under :data:`YFOV_DEG` (a wider lens, closer: stronger perspective)."""
+    return distance * np.tan(np.radians(YFOV_DEG) / 2.0) / np.tan(np.radians(yfov_deg) / 2.0)
 
 
 def camera_center(vp: Viewpoint) -> np.ndarray:
@@ -179,14 +186,17 @@ def camera_pose(vp: Viewpoint) -> np.ndarray:
     return pose
 
 
-def intrinsics(size: int) -> np.ndarray:
+def intrinsics(size: int, yfov_deg: float = YFOV_DEG) -> np.ndarray:
     """(3, 3) pinhole intrinsics of a square ``size``² render (pixels, y down)."""
-    f = size / 2.0 / np.tan(np.radians(YFOV_DEG) / 2.0)
+    f = size / 2.0 / np.tan(np.radians(yfov_deg) / 2.0)
     return np.array([[f, 0.0, size / 2.0], [0.0, f, size / 2.0], [0.0, 0.0, 1.0]])
 
 
-def backproject(depth: np.ndarray, vp: Viewpoint) -> tuple[np.ndarray, np.ndarray]:
-    """Object-frame 3D points of the pixels with depth > 0.
+def backproject(
+    depth: np.ndarray, vp: Viewpoint, yfov_deg: float = YFOV_DEG
+) -> tuple[np.ndarray, np.ndarray]:
+    """Object-frame 3D points of the pixels with depth > 0 (a render with field of view
+    ``yfov_deg``).
 
     Returns
     -------
@@ -195,7 +205,7 @@ def backproject(depth: np.ndarray, vp: Viewpoint) -> tuple[np.ndarray, np.ndarra
         Which pixels the points belong to (row-major order).
     """
     h, w = depth.shape
-    k = intrinsics(w)
+    k = intrinsics(w, yfov_deg)
     mask = depth > 0
     v, u = np.nonzero(mask)
     z = depth[mask].astype(np.float64)
@@ -207,11 +217,11 @@ def backproject(depth: np.ndarray, vp: Viewpoint) -> tuple[np.ndarray, np.ndarra
     return cam @ pose[:3, :3].T + pose[:3, 3], mask
 
 
-def project(points: np.ndarray, vp: Viewpoint, size: int) -> np.ndarray:
+def project(points: np.ndarray, vp: Viewpoint, size: int, yfov_deg: float = YFOV_DEG) -> np.ndarray:
     """Project (n, 3) object-frame points to (n, 2) pixel coordinates (x right, y down)."""
     pose = camera_pose(vp)
     cam = (np.asarray(points, dtype=np.float64) - pose[:3, 3]) @ pose[:3, :3]
-    k = intrinsics(size)
+    k = intrinsics(size, yfov_deg)
     z = -cam[:, 2]
     u = k[0, 0] * cam[:, 0] / z + k[0, 2]
     v = -k[1, 1] * cam[:, 1] / z + k[1, 2]

@@ -270,6 +270,9 @@ class TemplateRenderer:
         MSAA samples (0 = off).  Default: :data:`TEMPLATE_MULTISAMPLE` for a
         :class:`~ispa_server.templates.Template`, :data:`PHOTO_MULTISAMPLE` for a bare
         scene (a synthetic photo).
+    yfov_deg : float
+        Vertical field of view.  Templates are rendered (and trained) at
+        :data:`YFOV_DEG`; a synthetic photo may take a wider lens, as a phone has.
     """
 
     def __init__(
@@ -281,6 +284,7 @@ class TemplateRenderer:
         background: tuple[int, int, int] = TEMPLATE_BACKGROUND,
         warmup: bool = True,
         multisample: int | None = None,
+        yfov_deg: float = YFOV_DEG,
     ) -> None:
         select_platform()
         # pyrender imports pyglet, which otherwise looks for X11 libraries.
@@ -293,8 +297,10 @@ class TemplateRenderer:
         self._closed = False
         self._background = np.asarray(background, dtype=np.uint8)
         self._scene = pyrender.Scene(bg_color=np.array([*background, 0], dtype=np.float64) / 255.0)
+        self.yfov_deg = float(yfov_deg)
+        """Vertical field of view (degrees); templates keep :data:`YFOV_DEG`."""
         self._camera = self._scene.add(
-            pyrender.PerspectiveCamera(yfov=np.radians(YFOV_DEG), znear=0.05, zfar=20.0),
+            pyrender.PerspectiveCamera(yfov=np.radians(self.yfov_deg), znear=0.05, zfar=20.0),
             pose=np.eye(4),
         )
         self._ambient = 0.0
@@ -507,7 +513,7 @@ class TemplateRenderer:
             from scipy.spatial import cKDTree
 
             obj.tree = cKDTree(obj.face_centroids)
-        points, mask = backproject(depth, vp)
+        points, mask = backproject(depth, vp, self.yfov_deg)
         labels = np.zeros(depth.shape, dtype=np.uint8)
         if len(points):
             _, idx = obj.tree.query(points)

@@ -20,7 +20,7 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from ispa_lab import bench_render
-from ispa_server.geometry import Viewpoint, backproject, camera_pose, project
+from ispa_server.geometry import Viewpoint, backproject, camera_pose, distance_for_fov, project
 from ispa_server.meshes import merged_mesh
 from ispa_server.parts import CATEGORIES
 from ispa_server.rendering import (
@@ -412,3 +412,42 @@ def test_one_frame_at_another_size_is_the_same_picture_and_leaves_the_renderer_a
     assert (small != (before.alpha > 0.5)).sum() < 0.05 * before.alpha.sum()
     # ... and the next frame is the renderer's own again, pixel for pixel.
     assert np.array_equal(after.rgb, before.rgb) and np.array_equal(after.depth, before.depth)
+
+
+def test_a_wider_lens_keeps_projection_and_backprojection_consistent(
+    registry: TemplateRegistry,
+) -> None:
+    """A photo renderer with a phone-like 55° lens: project() and backproject() given the
+    same field of view agree with its pixels, and distance_for_fov keeps the object's size."""
+    template = registry.for_category("chair")
+    vertices = merged_mesh(template.load_scene()).vertices
+    wide = TemplateRenderer(template, SIZE, yfov_deg=55.0)
+    narrow = TemplateRenderer(template, SIZE)
+    try:
+        vp = Viewpoint(33.0, 21.0, 7.0, 3.0)
+        close = Viewpoint(33.0, 21.0, 7.0, distance_for_fov(3.0, 55.0))
+        assert close.distance < 2.0
+        res = wide.render(close)
+        ys, xs = np.nonzero(res.alpha)
+        uv = project(vertices, close, SIZE, 55.0)
+        np.testing.assert_allclose(
+            [xs.min(), xs.max() + 1, ys.min(), ys.max() + 1],
+            [uv[:, 0].min(), uv[:, 0].max(), uv[:, 1].min(), uv[:, 1].max()],
+            atol=1.5,
+        )
+        # Projected with the templates' lens instead, the box would be off by far more.
+        uv30 = project(vertices, close, SIZE)
+        assert abs((uv30[:, 0].max() - uv30[:, 0].min()) - (xs.max() + 1 - xs.min())) > 10
+        points, mask = backproject(res.depth, close, 55.0)
+        np.testing.assert_allclose(
+            project(points, close, SIZE, 55.0), np.stack(np.nonzero(mask)[::-1], 1) + 0.5,
+            atol=1e-6,
+        )  # fmt: skip
+        lo, hi = template.load_scene().bounds
+        assert np.all(points >= lo - 0.01) and np.all(points <= hi + 0.01)
+        # Same apparent size as the narrow lens from farther away (within perspective).
+        area_wide, area_narrow = res.alpha.sum(), narrow.render(vp).alpha.sum()
+        assert 0.8 < area_wide / area_narrow < 1.25
+    finally:
+        wide.close()
+        narrow.close()

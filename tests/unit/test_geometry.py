@@ -522,3 +522,15 @@ def test_positive_tilt_turns_the_image_counter_clockwise() -> None:
     u1 = _our_projection(p, Viewpoint(0.0, 0.0, 20.0, 3.0), 100.0)[0]
     assert u0[0] > 0 and abs(u0[1]) < 1e-9
     assert u1[1] < -1.0  # up on screen
+
+
+def test_distance_for_fov_keeps_the_apparent_size() -> None:
+    from ispa_server.geometry import YFOV_DEG, distance_for_fov
+
+    assert distance_for_fov(3.0, YFOV_DEG) == 3.0
+    d = distance_for_fov(3.0, 55.0)
+    # A sphere of radius r at distance d spans 2·atan(r/d) of a frame of the lens's fov.
+    r = 0.1
+    span = lambda dist, fov: np.tan(np.arcsin(r / dist)) / np.tan(np.radians(fov) / 2)  # noqa: E731
+    assert span(d, 55.0) == pytest.approx(span(3.0, YFOV_DEG), rel=0.01)
+    assert d < 1.6
