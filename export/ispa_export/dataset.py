@@ -9,8 +9,9 @@ budget (render ~10–25 ms + trunk ~20 ms per image, versus ~1 ms per pair for t
 Cache layout (one ``.npz`` per category under ``--cache``):
 
 * ``photo_feats`` (N, 112, 10, 10) float16, ``photo_vp`` (N, 3) float32 (az, el, tilt),
-  ``photo_nocs`` (N, 3, 10, 10), ``photo_mask`` (N, 1, 10, 10), ``photo_instance`` (N,) int
-  and ``instances`` (names; a few are kept for validation);
+  ``photo_nocs`` (N, 3, 10, 10), ``photo_mask`` (N, 1, 10, 10), ``photo_instance`` (N,) int,
+  ``photo_yfov`` (N,) the lens of each photo (absent: all 30°, caches made before
+  ``--photo-fov``) and ``instances`` (names; a few are kept for validation);
 * ``grid_feats`` (V, 112, 10, 10) float16, ``grid_vp`` (V, 3), ``grid_alpha`` (V, 1, 10, 10),
   ``grid_disp`` (V, 2, 40, 40) float16, ``grid_nocs``, ``grid_mask`` and
   ``grid_multisample`` (the MSAA samples of the grid renders; absent = 4, the caches
@@ -39,7 +40,7 @@ from tqdm import tqdm
 from ispa_export.importer import read_index
 from ispa_export.networks import TRUNK_BLOCKS, TUNED_BLOCKS, Trunk
 from ispa_export.synthesis import Augment, load_backgrounds, nocs_grid, synthesize
-from ispa_server.geometry import Viewpoint
+from ispa_server.geometry import Viewpoint, distance_for_fov
 from ispa_server.meshes import to_scene
 from ispa_server.preprocess import normalize, prepare_render
 from ispa_server.rendering import PYRENDER_MULTISAMPLE, TEMPLATE_MULTISAMPLE, TemplateRenderer
@@ -105,6 +106,10 @@ class CacheConfig:
     textures: tuple[Path, ...] = ()
     shape_variants: int = SHAPE_VARIANTS
     feature_blocks: int = TRUNK_BLOCKS
+    photo_fov: tuple[float, float] | None = None
+    """Draw each photo's field of view uniformly in this range (degrees), the camera
+    moved so the object keeps its size (:func:`~ispa_server.geometry.distance_for_fov`);
+    None = the templates' :data:`~ispa_server.geometry.YFOV_DEG`."""
 
 
 def scaled_variant(scene: Any, rng: np.random.Generator) -> Any:
@@ -218,19 +223,27 @@ def build_photos(
     r = TemplateRenderer(template, PHOTO_RENDER_SIZE)
     variants = max(1, cfg.shape_variants)
     per = int(np.ceil(cfg.photos / len(entries) / variants)) * variants
-    feats, vps, nocs, mask, inst, pending = [], [], [], [], [], []
+    feats, vps, nocs, mask, inst, fovs, pending = [], [], [], [], [], [], []
     bar = tqdm(total=per * len(entries), desc=f"{cfg.category} photos", unit="img", mininterval=5)
     for i, (path, _e) in enumerate(entries):
         for k in range(per):
             if k % (per // variants) == 0:
                 scene = to_scene(trimesh.load(str(path), process=False))
                 r.set_object(scene if k == 0 else scaled_variant(scene, rng))
-            ph = synthesize(rng, r, backgrounds, synthesize_vp(rng), augment=augment)
+            vp = synthesize_vp(rng)
+            if cfg.photo_fov is not None:
+                fov = float(rng.uniform(*cfg.photo_fov))
+                r.set_yfov(fov)
+                vp = Viewpoint(
+                    vp.azimuth, vp.elevation, vp.tilt, distance_for_fov(vp.distance, fov)
+                )
+            ph = synthesize(rng, r, backgrounds, vp, augment=augment)
             pending.append(normalize(ph.crop))
             vps.append(ph.viewpoint.angles().astype(np.float32))
             nocs.append(ph.nocs)
             mask.append(ph.mask)
             inst.append(i)
+            fovs.append(r.yfov_deg)
             if len(pending) == cfg.batch:
                 feats.append(trunk(pending))
                 pending = []
@@ -245,6 +258,7 @@ def build_photos(
         "photo_nocs": np.stack(nocs).astype(np.float16),
         "photo_mask": np.stack(mask).astype(np.float16),
         "photo_instance": np.asarray(inst),
+        "photo_yfov": np.asarray(fovs, dtype=np.float32),
         "instances": np.asarray([e.id for _, e in entries]),
         "seed": np.asarray(cfg.seed),
     }
@@ -305,6 +319,11 @@ def main(argv: list[str] | None = None) -> None:
         help="surface texture photo folder painted over objects (repeatable)",
     )  # fmt: skip
     ap.add_argument("--shape-variants", type=int, default=SHAPE_VARIANTS)
+    ap.add_argument(
+        "--photo-fov", type=float, nargs=2, metavar=("MIN", "MAX"), default=None,
+        help="draw each photo's field of view in this range (degrees; default: the "
+        "templates' 30°); the camera moves closer for a wider lens",
+    )  # fmt: skip
     ap.add_argument("--templates", type=Path, default=Path("templates"))
     ap.add_argument("--cache", type=Path, default=Path("data/cache/features"))
     ap.add_argument("--threads", type=int, default=1)
@@ -347,6 +366,7 @@ def main(argv: list[str] | None = None) -> None:
             textures=tuple(args.textures),
             shape_variants=args.shape_variants,
             feature_blocks=blocks,
+            photo_fov=tuple(args.photo_fov) if args.photo_fov else None,
         )
         p = build_category(cfg, args.index, reg, args.cache, grid_only)
         log.info("wrote %s", p)

@@ -52,6 +52,7 @@ from ispa_server.geometry import (
     COARSE_BINS,
     ELEVATION_BINS,
     TILT_BINS,
+    YFOV_DEG,
     Viewpoint,
     geodesic_error_deg,
     soft_class_labels,
@@ -175,7 +176,9 @@ def load_category(
     """
     out: dict[str, np.ndarray] = {}
     ids: dict[str, int] = {}
-    photos: dict[str, list[np.ndarray]] = {k: [] for k in (*PHOTO_KEYS, "photo_instance")}
+    photos: dict[str, list[np.ndarray]] = {
+        k: [] for k in (*PHOTO_KEYS, "photo_instance", "photo_yfov")
+    }
     for folder in caches:
         path = Path(folder) / f"{category}.npz"
         with np.load(path) as z:
@@ -187,7 +190,7 @@ def load_category(
                     "--cache <another folder>)"
                 )
             if not out:
-                out = {k: z[k] for k in z.files if k not in (*PHOTO_KEYS, "photo_instance")}
+                out = {k: z[k] for k in z.files if not k.startswith("photo_")}
                 out["grid_multisample"] = np.asarray(grid_multisample(z))
             elif str(z["template_id"]) != str(out["template_id"]) or grid_multisample(z) != int(
                 out["grid_multisample"]
@@ -200,6 +203,10 @@ def load_category(
             photos["photo_instance"].append(remap[z["photo_instance"]])
             for k in PHOTO_KEYS:
                 photos[k].append(z[k])
+            n = len(z["photo_vp"])
+            photos["photo_yfov"].append(
+                z["photo_yfov"] if "photo_yfov" in z.files else np.full(n, YFOV_DEG, np.float32)
+            )
     out.update({k: np.concatenate(v) for k, v in photos.items()})
     out["instances"] = np.asarray(list(ids))
     return out

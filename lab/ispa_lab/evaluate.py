@@ -472,9 +472,7 @@ class Evaluation:
                     "final": metrics(ifinal),
                     "gross_error_rate": round(float(np.mean(ifinal > GROSS_DEG)), 4),
                     "symmetric_instances": {
-                        m: o.instance_symmetry
-                        for o in os_
-                        if o.instance_symmetry != 1 and (m := o.mesh)
+                        o.mesh: o.instance_symmetry for o in os_ if o.instance_symmetry != 1
                     },
                 },
                 # The best of the hypotheses, as if the scorer always chose right: what a

@@ -456,6 +456,14 @@ class TemplateRenderer:
             self._scene.set_pose(self._light_node, pose)
             self._scene.ambient_light = np.full(3, float(light.ambient))
 
+    def set_yfov(self, yfov_deg: float) -> None:
+        """Change the vertical field of view (degrees) for the next frames."""
+        if not 1.0 <= yfov_deg <= 120.0:
+            raise ValueError(f"field of view {yfov_deg}° outside [1, 120]")
+        with self._lock:
+            self.yfov_deg = float(yfov_deg)
+            self._camera.camera.yfov = np.radians(self.yfov_deg)
+
     @property
     def resizable(self) -> bool:
         """Whether :meth:`render` can draw one frame at another ``size`` (EGL can; OSMesa

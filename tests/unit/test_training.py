@@ -266,6 +266,8 @@ def test_caches_are_pooled_by_instance_name_and_validate_on_the_last_new_ones(
     ]  # fmt: skip
     expected = np.concatenate([np.repeat(np.arange(4), per), np.repeat([2, 3, 4, 5], per)])
     assert np.array_equal(pooled["photo_instance"], expected)
+    # Caches made before the lens was recorded were all rendered at 30°.
+    assert pooled["photo_yfov"].shape == (2 * PHOTOS,) and np.all(pooled["photo_yfov"] == 30.0)
     # The validation instances are the last new ones: extra/i0 and extra/i1.
     assert set(expected[cat["val_idx"]]) == {4, 5}
     assert set(expected[cat["train_idx"]]) == {0, 1, 2, 3}
