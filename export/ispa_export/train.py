@@ -573,6 +573,15 @@ def main(argv: list[str] | None = None) -> None:
         help="fine-tune the trunk's last block (cache made with dataset --below-tuned)",
     )  # fmt: skip
     ap.add_argument(
+        "--trunk-lr-scale", type=float, default=d.trunk_lr_scale,
+        help="the tuned block's learning rate relative to the heads' (0: it stays ImageNet's, "
+        "so a --below-tuned cache trains the frozen-trunk recipe)",
+    )  # fmt: skip
+    ap.add_argument(
+        "--hard-negatives", type=float, default=d.hard_negatives,
+        help="share of pairs whose template view is turned ±90° or 180°",
+    )  # fmt: skip
+    ap.add_argument(
         "--source-weight", action="append", default=[], metavar="PREFIX=W",
         help="draw training photos of instances named PREFIX… W times as often (repeatable)",
     )  # fmt: skip
@@ -597,6 +606,8 @@ def main(argv: list[str] | None = None) -> None:
         val_every=a.val_every,
         ckpt_every=a.ckpt_every,
         tune_trunk=a.tune_trunk,
+        trunk_lr_scale=a.trunk_lr_scale,
+        hard_negatives=a.hard_negatives,
         source_weights=weights,
     )
     train(cfg)

@@ -547,6 +547,31 @@ def test_tuning_the_trunk_trains_its_last_block_through_the_photo_branch_only(
     assert lrs[0] == pytest.approx(lrs[1] * cfg.trunk_lr_scale)
 
 
+def test_a_zero_trunk_rate_keeps_imagenets_block_on_a_below_tuned_cache(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(T, "validate", quick_validate)
+    below = below_tuned_cache(tmp_path / "below")
+    cfg = config(below, tmp_path / "run", steps=3, tune_trunk=True, warmup=1, trunk_lr_scale=0.0)
+    torch.manual_seed(cfg.seed)  # train() initializes the heads after the same seeding
+    start = T.Heads(tune_trunk=True).state_dict()
+    state = torch.load(T.train(cfg), map_location="cpu", weights_only=False)
+    top = [k for k in state["heads"] if k.startswith("trunk_top.")]
+    assert top and all(torch.equal(state["heads"][k], start[k]) for k in top)
+    heads = [k for k in state["heads"] if k.startswith("pose.") and k.endswith("weight")]
+    assert any(not torch.equal(state["heads"][k], start[k]) for k in heads)
+
+
+def test_cli_trunk_rate_and_hard_negatives(monkeypatch: pytest.MonkeyPatch) -> None:
+    seen: list[T.TrainConfig] = []
+    monkeypatch.setattr(T, "train", seen.append)
+    T.main(["--tune-trunk", "--trunk-lr-scale", "0", "--hard-negatives", "0.1"])
+    T.main([])
+    assert (seen[0].trunk_lr_scale, seen[0].hard_negatives) == (0.0, 0.1)
+    d = T.TrainConfig()
+    assert (seen[1].trunk_lr_scale, seen[1].hard_negatives) == (d.trunk_lr_scale, d.hard_negatives)
+
+
 # -- the cache builder ------------------------------------------------------------------
 
 
