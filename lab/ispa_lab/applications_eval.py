@@ -53,8 +53,8 @@ from ispa_export.synthesis import load_backgrounds, sample_viewpoint, synthesize
 from ispa_lab.evaluate import (
     PHOTO_DISTANCE,
     PHOTO_SIZE,
+    appearance_symmetry,
     randomize_untextured,
-    rotational_symmetry,
 )
 from ispa_lab.localization import (
     CameraSimulator,
@@ -196,13 +196,16 @@ def localize_category(
     if len(meshes) < 2:
         raise ValueError(f"{category}: need two test instances, found {len(meshes)}")
     template = setup.registry.for_category(category)
-    orders = [rotational_symmetry(scene) for _, scene in meshes]
     out: list[dict[str, Any]] = []
     with (
         setup.models.template_renderer(template, setup.image_size) as tr,
         TemplateRenderer(meshes[0][1], PHOTO_SIZE) as ref_r,
         TemplateRenderer(meshes[0][1], PHOTO_SIZE) as cam_r,
     ):
+        orders = []  # each instance's symmetry as photos show it (evaluate.appearance_symmetry)
+        for _, scene in meshes:
+            ref_r.set_object(scene)
+            orders.append(appearance_symmetry(ref_r))
         for e in range(episodes):
             i = e % len(meshes)
             j = (i + 1 + int(rng.integers(len(meshes) - 1))) % len(meshes)
