@@ -52,8 +52,16 @@ def read_records(path: Path) -> list[dict[str, Any]]:
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
-def pair(a: list[dict[str, Any]], b: list[dict[str, Any]]) -> Paired:
-    """Line up two runs; raise ValueError unless they saw the same photos."""
+ERRORS = {"template": "symmetric_error_deg", "instance": "instance_symmetric_error_deg"}
+"""``--errors``: modulo the template's symmetry (the protocol's), or modulo each
+photographed instance's own too (what no estimator can tell apart)."""
+
+
+def pair(
+    a: list[dict[str, Any]], b: list[dict[str, Any]], field: str = ERRORS["template"]
+) -> Paired:
+    """Line up two runs; raise ValueError unless they saw the same photos, KeyError when
+    a record has no ``field``."""
     if len(a) != len(b):
         raise ValueError(f"the runs have {len(a)} and {len(b)} photos: not the same protocol")
     for i, (x, y) in enumerate(zip(a, b, strict=True)):
@@ -63,8 +71,8 @@ def pair(a: list[dict[str, Any]], b: list[dict[str, Any]]) -> Paired:
     return Paired(
         category=np.array([x["category"] for x in a]),
         instance=np.array([f"{x['category']}/{x['mesh']}" for x in a]),
-        a=np.array([x["symmetric_error_deg"] for x in a], dtype=np.float64),
-        b=np.array([y["symmetric_error_deg"] for y in b], dtype=np.float64),
+        a=np.array([x[field] for x in a], dtype=np.float64),
+        b=np.array([y[field] for y in b], dtype=np.float64),
     )
 
 
@@ -143,10 +151,16 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--resamples", type=int, default=2000)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", type=Path)
+    ap.add_argument(
+        "--errors", choices=sorted(ERRORS), default="template",
+        help="errors modulo the template's symmetry (default) or each instance's own too",
+    )  # fmt: skip
     args = ap.parse_args(argv)
     try:
-        p = pair(read_records(args.a), read_records(args.b))
-    except (OSError, ValueError, KeyError) as exc:
+        p = pair(read_records(args.a), read_records(args.b), ERRORS[args.errors])
+    except KeyError as exc:
+        ap.error(f"a record has no {exc}: made by an older ispa-eval; run it again")
+    except (OSError, ValueError) as exc:
         ap.error(str(exc))
     rep = compare(p, args.resamples, args.seed)
     if args.json:

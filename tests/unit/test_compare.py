@@ -101,3 +101,26 @@ def test_cli_prints_the_table_and_writes_json(
     )
     with pytest.raises(SystemExit):
         main([str(fa), str(tmp_path / "missing.jsonl")])
+
+
+def test_errors_modulo_the_instances_symmetry_are_a_choice(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    a, b = run(BASE), run(BASE)
+    for r in a:
+        r["instance_symmetric_error_deg"] = r["symmetric_error_deg"]
+    for r in b:  # the 150° miss on sofa e is a half-turn of a 2-fold symmetric instance
+        r["instance_symmetric_error_deg"] = min(r["symmetric_error_deg"], 30.0 - 1.0)
+    assert pair(a, b).b.max() == 150.0
+    assert pair(a, b, "instance_symmetric_error_deg").b.max() == 29.0
+    fa, fb = tmp_path / "a.jsonl", tmp_path / "b.jsonl"
+    fa.write_text("".join(json.dumps(r) + "\n" for r in a))
+    fb.write_text("".join(json.dumps(r) + "\n" for r in b))
+    main([str(fa), str(fb), "--resamples", "50", "--errors", "instance"])
+    pooled = next(x for x in capsys.readouterr().out.splitlines() if x.startswith("| pooled |"))
+    assert "→ 1.00" in pooled.split("|")[3]
+    old = tmp_path / "old.jsonl"
+    old.write_text("".join(json.dumps(r) + "\n" for r in run(BASE)))
+    with pytest.raises(SystemExit):
+        main([str(old), str(fb), "--errors", "instance"])
+    assert "older ispa-eval" in capsys.readouterr().err
