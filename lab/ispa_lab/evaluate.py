@@ -49,7 +49,7 @@ from ispa_server.geometry import (
     symmetric_error_deg,
 )
 from ispa_server.limits import DEFAULT_IMAGE_SIZE
-from ispa_server.meshes import load_canonical, merged_mesh, to_scene
+from ispa_server.meshes import load_canonical, to_scene
 from ispa_server.model_set import ModelSet
 from ispa_server.preprocess import Box
 from ispa_server.rendering import TemplateRenderer
@@ -83,29 +83,6 @@ def randomize_untextured(scene: trimesh.Scene, rng: np.random.Generator) -> trim
     return scene
 
 
-def rotational_symmetry(scene: trimesh.Scene, points: int = 4000, ratio: float = 1.5) -> int:
-    """Order of a mesh's rotational symmetry about +z among 4, 2 and 1 (geometry only).
-
-    The mesh is symmetric under a rotation when its surface, rotated, lies as close to
-    itself as a second random sample of the same surface does (mean nearest-neighbour
-    distance within ``ratio`` times that noise floor).
-    """
-    from scipy.spatial import cKDTree
-
-    mesh = merged_mesh(scene)
-    a, _ = trimesh.sample.sample_surface(mesh, points, seed=0)
-    b, _ = trimesh.sample.sample_surface(mesh, points, seed=1)
-    tree = cKDTree(a)
-    floor = float(np.mean(tree.query(b)[0]))
-
-    def close(deg: float) -> bool:
-        t = np.radians(deg)
-        rot = np.array([[np.cos(t), -np.sin(t), 0.0], [np.sin(t), np.cos(t), 0.0], [0, 0, 1]])
-        return float(np.mean(tree.query(b @ rot.T)[0])) < ratio * floor
-
-    return 4 if close(90.0) and close(180.0) else 2 if close(180.0) else 1
-
-
 SYMMETRY_IOU = 0.95
 SYMMETRY_COLOUR = 0.03
 """A turn is a symmetry of an instance's appearance when its renders, turned, overlap
@@ -118,9 +95,9 @@ def appearance_symmetry(renderer: TemplateRenderer) -> int:
     The object is rendered at 16 views (elevations 10° and 30°, every 45° of azimuth)
     and again turned by 90° and by 180°: a turn whose renders match (silhouette IoU ≥
     :data:`SYMMETRY_IOU`, mean colour difference inside the silhouettes ≤
-    :data:`SYMMETRY_COLOUR`) is one no photo can tell apart.  Unlike
-    :func:`rotational_symmetry` (geometry only), a bed whose headboard is a little taller
-    than its footboard, or whose pillows lie at one end, is not symmetric here.
+    :data:`SYMMETRY_COLOUR`) is one no photo can tell apart.  Renders, not geometry: a
+    bed whose headboard is a little taller than its footboard, or whose pillows lie at
+    one end, has a nearly symmetric surface, but a photo tells its ends apart.
     """
 
     def matches(turn: float) -> bool:
@@ -373,11 +350,11 @@ class Evaluation:
         )
         pr = TemplateRenderer(meshes[0][1], PHOTO_SIZE, yfov_deg=self.photo_fov_deg)
         distance = distance_for_fov(PHOTO_DISTANCE, self.photo_fov_deg)
-        orders = {}
-        for name, scene in meshes:
-            pr.set_object(scene)
-            orders[name] = appearance_symmetry(pr)
         try:
+            orders = {}
+            for name, scene in meshes:
+                pr.set_object(scene)
+                orders[name] = appearance_symmetry(pr)
             for i in range(count):
                 name, scene = meshes[i % len(meshes)]
                 pr.set_object(scene)

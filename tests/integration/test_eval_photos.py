@@ -152,7 +152,7 @@ def test_meshes_eval_pictures_its_misses_and_writes_records(tmp_path: Path) -> N
 def test_appearance_symmetry_sees_what_a_photo_can_tell_apart() -> None:
     import trimesh
 
-    from ispa_lab.evaluate import appearance_symmetry, rotational_symmetry
+    from ispa_lab.evaluate import appearance_symmetry
 
     def painted(mesh: trimesh.Trimesh, rgb: tuple[int, int, int]) -> trimesh.Trimesh:
         mesh.visual = trimesh.visual.ColorVisuals(mesh, face_colors=[*rgb, 255])
@@ -193,4 +193,3 @@ def test_appearance_symmetry_sees_what_a_photo_can_tell_apart() -> None:
             assert appearance_symmetry(r) == order, name
     finally:
         r.close()
-    assert rotational_symmetry(shapes["two-tone slab"][0]) == 2  # what geometry alone says

@@ -291,30 +291,3 @@ def test_write_model_card_creates_or_appends_the_section(report: dict, tmp_path:
     text = plain.read_text()
     assert text.startswith("# Card\nNo markers yet.\n")
     assert text.count("<!-- eval:begin -->") == text.count("<!-- eval:end -->") == 1
-
-
-def test_rotational_symmetry_of_known_shapes() -> None:
-    import trimesh
-
-    from ispa_lab.evaluate import rotational_symmetry
-
-    def scene(*meshes: trimesh.Trimesh) -> trimesh.Scene:
-        return trimesh.Scene(list(meshes))
-
-    square = trimesh.creation.box((1.0, 1.0, 0.5))
-    slab = trimesh.creation.box((1.6, 0.8, 0.5))
-    # A stool-like frame: a seat on two crossed legs at each end, the same at either end.
-    x_legs = [
-        trimesh.creation.box((0.05, 0.05, 1.0), transform=trimesh.transformations.compose_matrix(
-            angles=(0.0, a, 0.0), translate=(0.0, y, -0.5)))
-        for y in (-0.35, 0.35) for a in (-0.5, 0.5)
-    ]  # fmt: skip
-    seat = trimesh.creation.box((0.8, 0.8, 0.05))
-    # A chair: the same seat with a backrest at one end.
-    back = trimesh.creation.box(
-        (0.8, 0.05, 0.8), transform=trimesh.transformations.translation_matrix((0, 0.4, 0.4))
-    )
-    assert rotational_symmetry(scene(square)) == 4
-    assert rotational_symmetry(scene(slab)) == 2
-    assert rotational_symmetry(scene(seat, *x_legs)) == 2
-    assert rotational_symmetry(scene(seat, *x_legs, back)) == 1
