@@ -24,6 +24,7 @@ from ispa_lab.applications_eval import (
     PartsScore,
     build_parser,
     category_seed,
+    instance_error_deg,
     iou_counts,
     strategy_label,
     tuning_candidates,
@@ -309,3 +310,14 @@ def test_grabcut_silhouette_is_deterministic_and_stays_in_the_box() -> None:
     # Nothing to seed: the prior comes back as it is.
     empty = np.zeros_like(prior)
     assert not grabcut_silhouette(img, empty).any()
+
+
+def test_instance_error_forgives_either_instances_turns() -> None:
+    from ispa_server.geometry import Viewpoint as V
+
+    ref = V(30.0, 15.0, 0.0)
+    assert instance_error_deg(V(210.0, 15.0, 0.0), ref, (1, 1)) == pytest.approx(180.0)
+    assert instance_error_deg(V(210.0, 15.0, 0.0), ref, (2, 1)) == pytest.approx(0.0, abs=1e-6)
+    assert instance_error_deg(V(120.0, 15.0, 0.0), ref, (1, 2)) == pytest.approx(90.0)
+    assert instance_error_deg(V(120.0, 15.0, 0.0), ref, (4, 1)) == pytest.approx(0.0, abs=1e-6)
+    assert instance_error_deg(V(35.0, 15.0, 0.0), ref, (2, 2)) == pytest.approx(5.0, abs=1e-6)
