@@ -100,19 +100,23 @@ def appearance_symmetry(renderer: TemplateRenderer) -> int:
     one end, has a nearly symmetric surface, but a photo tells its ends apart.
     """
 
+    views = [Viewpoint(float(az), el, 0.0) for el in (10.0, 30.0) for az in range(0, 360, 45)]
+    base = [renderer.render(v) for v in views]
+
     def matches(turn: float) -> bool:
         ious, diffs = [], []
-        for el in (10.0, 30.0):
-            for az in range(0, 360, 45):
-                a, b = (renderer.render(Viewpoint(az + d, el, 0.0)) for d in (0.0, turn))
-                ma, mb = a.alpha > 0.5, b.alpha > 0.5
-                union = ma | mb
-                ious.append((ma & mb).sum() / max(1, union.sum()))
-                diff = np.abs(a.rgb.astype(np.float32) - b.rgb.astype(np.float32)).mean(-1)
-                diffs.append(float(diff[union].mean()) / 255.0 if union.any() else 0.0)
+        for v, a in zip(views, base, strict=True):
+            b = renderer.render(v.moved((turn, 0.0, 0.0)))
+            ma, mb = a.alpha > 0.5, b.alpha > 0.5
+            union = ma | mb
+            ious.append((ma & mb).sum() / max(1, union.sum()))
+            diff = np.abs(a.rgb.astype(np.float32) - b.rgb.astype(np.float32)).mean(-1)
+            diffs.append(float(diff[union].mean()) / 255.0 if union.any() else 0.0)
         return bool(np.mean(ious) >= SYMMETRY_IOU and np.mean(diffs) <= SYMMETRY_COLOUR)
 
-    return 4 if matches(90.0) and matches(180.0) else 2 if matches(180.0) else 1
+    if not matches(180.0):
+        return 1
+    return 4 if matches(90.0) else 2
 
 
 def combined_symmetry(template: int, instance: int) -> int:
@@ -145,6 +149,12 @@ class Outcome:
     instance_symmetry: int = 1
     """The photographed instance's own symmetry order about +z (real photos: 1)."""
 
+    def instance_error_deg(self, symmetry: int = 1) -> float:
+        """Final error modulo the template's ``symmetry`` and the instance's own."""
+        return symmetric_error_deg(
+            self.final, self.truth, combined_symmetry(symmetry, self.instance_symmetry)
+        )
+
     def record(self, symmetry: int = 1) -> dict[str, Any]:
         """This outcome as one JSON-able record (``ispa-eval --records``); ``symmetry``
         is the template's (for ``symmetric_error_deg``)."""
@@ -170,12 +180,7 @@ class Outcome:
             if self.direct is None
             else round(symmetric_error_deg(self.direct, self.truth, symmetry), 3),
             "instance_symmetry": self.instance_symmetry,
-            "instance_symmetric_error_deg": round(
-                symmetric_error_deg(
-                    self.final, self.truth, combined_symmetry(symmetry, self.instance_symmetry)
-                ),
-                3,
-            ),
+            "instance_symmetric_error_deg": round(self.instance_error_deg(symmetry), 3),
         }
 
 
@@ -410,14 +415,7 @@ class Evaluation:
                     [symmetric_error_deg(v, o.truth, sym) for v, o in zip(vs, os_, strict=True)]
                 )
 
-            ifinal = np.array(
-                [
-                    symmetric_error_deg(
-                        o.final, o.truth, combined_symmetry(sym, o.instance_symmetry)
-                    )
-                    for o in os_
-                ]
-            )
+            ifinal = np.array([o.instance_error_deg(sym) for o in os_])
 
             final = err([o.final for o in os_])
             k1 = err([o.final_k1 for o in os_])
@@ -443,8 +441,8 @@ class Evaluation:
                     "final": metrics(sfinal := serr([o.final for o in os_])),
                     "gross_error_rate": round(float(np.mean(sfinal > GROSS_DEG)), 4),
                 },
-                # Errors modulo the photographed instance's own symmetry too (a folding
-                # stool looks the same turned 180°): what no template could tell apart.
+                # Errors modulo the photographed instance's own symmetry too (a cradle
+                # looks the same from either end): what no photo can tell apart.
                 "instance_symmetric": {
                     "final": metrics(ifinal),
                     "gross_error_rate": round(float(np.mean(ifinal > GROSS_DEG)), 4),
@@ -491,27 +489,16 @@ class Evaluation:
         mean["mean_iterations"] = round(
             float(np.mean([rep[c]["mean_iterations"] for c in cats])), 3
         )
-        mean["symmetric"] = {
-            "final": {
-                m: round(float(np.mean([rep[c]["symmetric"]["final"][m] for c in cats])), 4)
-                for m in rep[cats[0]]["symmetric"]["final"]
-            },
-            "gross_error_rate": round(
-                float(np.mean([rep[c]["symmetric"]["gross_error_rate"] for c in cats])), 4
-            ),
-        }
-        mean["instance_symmetric"] = {
-            "final": {
-                m: round(
-                    float(np.mean([rep[c]["instance_symmetric"]["final"][m] for c in cats])), 4
-                )
-                for m in rep[cats[0]]["instance_symmetric"]["final"]
-            },
-            "gross_error_rate": round(
-                float(np.mean([rep[c]["instance_symmetric"]["gross_error_rate"] for c in cats])),
-                4,
-            ),
-        }
+        for block in ("symmetric", "instance_symmetric"):
+            mean[block] = {
+                "final": {
+                    m: round(float(np.mean([rep[c][block]["final"][m] for c in cats])), 4)
+                    for m in rep[cats[0]][block]["final"]
+                },
+                "gross_error_rate": round(
+                    float(np.mean([rep[c][block]["gross_error_rate"] for c in cats])), 4
+                ),
+            }
         rep["mean"] = mean
         return rep
 
