@@ -52,14 +52,49 @@ GRID_AZ_STEP = 2.5
 GRID_ELEVATIONS = tuple(float(e) for e in range(-10, 70, 5))  # 16 values
 PHOTO_RENDER_SIZE = 256
 TEMPLATE_RENDER_SIZE = 192
-PHOTO_DISTANCES = (2.4, 3.8)
-"""Training photos are taken from a random distance in this range (perspective variety)."""
-PHOTOS_PER_CATEGORY = {"chair": 8000, "sofa": 8000, "diningtable": 6000, "bed": 6000}
-"""Synthetic photos per category (tables: a 180°-symmetric template, fewer distinct views)."""
-SHAPE_VARIANTS = 4
-"""Photos of one instance are split over this many anisotropically scaled copies."""
 SHAPE_SCALE_SIGMA = 0.15
 """Width, depth and height are scaled independently by exp(N(0, σ)), clipped to [0.7, 1.4]."""
+
+
+@dataclass(frozen=True)
+class PhotoRecipe:
+    """How the training photos of a cache are drawn, beyond the viewpoint prior.
+
+    Attributes
+    ----------
+    photos : dict
+        Photos per category.
+    distances : (float, float)
+        Each photo's camera distance is uniform in this range (equal ends: fixed).
+    shape_variants : int
+        Photos of one instance are split over this many copies, all but the first
+        scaled anisotropically (:func:`scaled_variant`).
+    jpeg, truncation : float
+        Probabilities of a JPEG round trip and of a truncated crop box
+        (:class:`~ispa_export.synthesis.Augment`).
+    """
+
+    photos: Mapping[str, int]
+    distances: tuple[float, float]
+    shape_variants: int
+    jpeg: float
+    truncation: float
+
+
+RECIPES = {
+    "shipped": PhotoRecipe(
+        photos={"chair": 6000, "sofa": 6000, "diningtable": 6000, "bed": 3000},
+        distances=(3.0, 3.0), shape_variants=1, jpeg=0.0, truncation=0.0,
+    ),
+    "varied": PhotoRecipe(
+        photos={"chair": 8000, "sofa": 8000, "diningtable": 6000, "bed": 6000},
+        distances=(2.4, 3.8), shape_variants=4, jpeg=0.5, truncation=0.15,
+    ),
+}  # fmt: skip
+"""``shipped``: the photos the shipped networks were trained on (session 3). ``varied``:
+session 5's additions (more photos, distances, scaled shapes, JPEG, truncation), which
+measured worse on their own (model card, session 8, candidate G)."""
+DEFAULT_RECIPE = "varied"
 
 
 def default_backgrounds() -> list[Path]:
@@ -104,7 +139,10 @@ class CacheConfig:
     batch: int = 64
     backgrounds: tuple[Path, ...] = ()
     textures: tuple[Path, ...] = ()
-    shape_variants: int = SHAPE_VARIANTS
+    shape_variants: int = RECIPES["varied"].shape_variants
+    distances: tuple[float, float] = RECIPES["varied"].distances
+    jpeg: float = RECIPES["varied"].jpeg
+    truncation: float = RECIPES["varied"].truncation
     feature_blocks: int = TRUNK_BLOCKS
     photo_fov: tuple[float, float] | None = None
     """Draw each photo's field of view uniformly in this range (degrees), the camera
@@ -219,7 +257,11 @@ def build_photos(
     if not entries:
         raise RuntimeError(f"no training instances for {cfg.category}")
     backgrounds = load_backgrounds([*default_backgrounds(), *cfg.backgrounds])
-    augment = Augment(textures=load_backgrounds(cfg.textures) if cfg.textures else ())
+    augment = Augment(
+        textures=load_backgrounds(cfg.textures) if cfg.textures else (),
+        jpeg=cfg.jpeg,
+        truncation=cfg.truncation,
+    )
     r = TemplateRenderer(template, PHOTO_RENDER_SIZE)
     variants = max(1, cfg.shape_variants)
     per = int(np.ceil(cfg.photos / len(entries) / variants)) * variants
@@ -230,7 +272,7 @@ def build_photos(
             if k % (per // variants) == 0:
                 scene = to_scene(trimesh.load(str(path), process=False))
                 r.set_object(scene if k == 0 else scaled_variant(scene, rng))
-            vp = synthesize_vp(rng)
+            vp = synthesize_vp(rng, cfg.distances)
             if cfg.photo_fov is not None:
                 fov = float(rng.uniform(*cfg.photo_fov))
                 r.set_yfov(fov)
@@ -292,19 +334,33 @@ def build_category(
     return path
 
 
-def synthesize_vp(rng: np.random.Generator) -> Viewpoint:
-    """A training-photo viewpoint at a random distance in :data:`PHOTO_DISTANCES`."""
+def synthesize_vp(
+    rng: np.random.Generator, distances: tuple[float, float] = RECIPES["varied"].distances
+) -> Viewpoint:
+    """A training-photo viewpoint at a random distance in ``distances``."""
     from ispa_export.synthesis import sample_viewpoint
 
     v = sample_viewpoint(rng)
-    return Viewpoint(v.azimuth, v.elevation, v.tilt, float(rng.uniform(*PHOTO_DISTANCES)))
+    lo, hi = distances
+    d = lo if lo == hi else float(rng.uniform(lo, hi))
+    return Viewpoint(v.azimuth, v.elevation, v.tilt, d)
+
+
+def _given(value: Any, default: Any) -> Any:
+    """A command-line override, or the recipe's value where the option was not given."""
+    return default if value is None else value
 
 
 def main(argv: list[str] | None = None) -> None:
     """``python -m ispa_export.dataset --category chair --photos 6000``."""
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--category", action="append", required=True)
-    ap.add_argument("--photos", type=int, default=None, help="default: PHOTOS_PER_CATEGORY")
+    ap.add_argument(
+        "--recipe", choices=sorted(RECIPES), default=DEFAULT_RECIPE,
+        help=f"photo recipe (default {DEFAULT_RECIPE}; see PhotoRecipe); the options "
+        "below override its parts",
+    )  # fmt: skip
+    ap.add_argument("--photos", type=int, default=None, help="per category (default: the recipe's)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument(
         "--index", type=Path, action="append", default=None,
@@ -318,7 +374,16 @@ def main(argv: list[str] | None = None) -> None:
         "--textures", type=Path, action="append", default=[],
         help="surface texture photo folder painted over objects (repeatable)",
     )  # fmt: skip
-    ap.add_argument("--shape-variants", type=int, default=SHAPE_VARIANTS)
+    ap.add_argument("--shape-variants", type=int, default=None, help="default: the recipe's")
+    ap.add_argument(
+        "--distances", type=float, nargs=2, metavar=("MIN", "MAX"), default=None,
+        help="camera distance range of the photos (default: the recipe's)",
+    )  # fmt: skip
+    ap.add_argument("--jpeg", type=float, default=None, help="JPEG probability (default: recipe's)")
+    ap.add_argument(
+        "--truncation", type=float, default=None,
+        help="truncated-crop probability (default: the recipe's)",
+    )  # fmt: skip
     ap.add_argument(
         "--photo-fov", type=float, nargs=2, metavar=("MIN", "MAX"), default=None,
         help="draw each photo's field of view in this range (degrees; default: the "
@@ -342,6 +407,7 @@ def main(argv: list[str] | None = None) -> None:
         if Path("data/generated/index.json").exists():
             args.index.append(Path("data/generated/index.json"))
     blocks = TRUNK_BLOCKS - TUNED_BLOCKS if args.below_tuned else TRUNK_BLOCKS
+    recipe = RECIPES[args.recipe]
     for c in args.category:
         path = args.cache / f"{c}.npz"
         grid_only = args.grid_only
@@ -360,11 +426,14 @@ def main(argv: list[str] | None = None) -> None:
             grid_only = True
         cfg = CacheConfig(
             category=c,
-            photos=args.photos or PHOTOS_PER_CATEGORY.get(c, 6000),
+            photos=args.photos or recipe.photos.get(c, 6000),
             seed=args.seed * 1000 + zlib.crc32(c.encode()) % 1000,
             backgrounds=tuple(args.backgrounds),
             textures=tuple(args.textures),
-            shape_variants=args.shape_variants,
+            shape_variants=_given(args.shape_variants, recipe.shape_variants),
+            distances=tuple(_given(args.distances, recipe.distances)),
+            jpeg=_given(args.jpeg, recipe.jpeg),
+            truncation=_given(args.truncation, recipe.truncation),
             feature_blocks=blocks,
             photo_fov=tuple(args.photo_fov) if args.photo_fov else None,
         )

@@ -475,9 +475,48 @@ def test_another_seed_gives_other_weights(
 
 def test_synthesize_vp_spans_the_photo_distances() -> None:
     rng = np.random.default_rng(0)
-    d = np.array([D.synthesize_vp(rng).distance for _ in range(200)])
-    lo, hi = D.PHOTO_DISTANCES
+    lo, hi = D.RECIPES["varied"].distances
+    d = np.array([D.synthesize_vp(rng, (lo, hi)).distance for _ in range(200)])
     assert d.min() >= lo and d.max() <= hi and d.max() - d.min() > 0.8 * (hi - lo)
+    fixed = {D.synthesize_vp(rng, D.RECIPES["shipped"].distances).distance for _ in range(20)}
+    assert fixed == {3.0}
+
+
+def run_dataset_cli(monkeypatch: pytest.MonkeyPatch, tmp_path: Path, *args: str) -> list[Any]:
+    """``python -m ispa_export.dataset ARGS`` up to the point it would render: the
+    configurations it hands to :func:`~ispa_export.dataset.build_category`."""
+    cfgs: list[Any] = []
+    monkeypatch.setattr(D, "build_category", lambda cfg, *a, **k: cfgs.append(cfg) or tmp_path)
+    templates = Path(__file__).resolve().parents[2] / "templates"
+    D.main(["--templates", str(templates), "--cache", str(tmp_path), *args])
+    return cfgs
+
+
+def test_dataset_recipes_and_their_overrides(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    shipped, varied = D.RECIPES["shipped"], D.RECIPES["varied"]
+    assert shipped != varied
+    (bed,) = run_dataset_cli(monkeypatch, tmp_path, "--category", "bed", "--recipe", "shipped")
+    assert bed.photos == shipped.photos["bed"] and bed.shape_variants == shipped.shape_variants
+    assert (bed.distances, bed.jpeg, bed.truncation) == (
+        shipped.distances, shipped.jpeg, shipped.truncation,
+    )  # fmt: skip
+    (chair,) = run_dataset_cli(monkeypatch, tmp_path, "--category", "chair", "--recipe", "varied")
+    assert chair.photos == varied.photos["chair"] and chair.shape_variants == varied.shape_variants
+    assert (chair.distances, chair.jpeg, chair.truncation) == (
+        varied.distances, varied.jpeg, varied.truncation,
+    )  # fmt: skip
+    (over,) = run_dataset_cli(
+        monkeypatch, tmp_path, "--category", "sofa", "--recipe", "shipped", "--jpeg", "0.3",
+        "--truncation", "0.1", "--distances", "2", "3", "--shape-variants", "2", "--photos", "7",
+    )  # fmt: skip
+    assert (over.photos, over.shape_variants, over.distances, over.jpeg, over.truncation) == (
+        7, 2, (2.0, 3.0), 0.3, 0.1,
+    )  # fmt: skip
+    (default,) = run_dataset_cli(monkeypatch, tmp_path, "--category", "sofa")
+    recipe = D.RECIPES[D.DEFAULT_RECIPE]
+    assert (default.photos, default.distances) == (recipe.photos["sofa"], recipe.distances)
 
 
 def test_a_category_with_one_instance_can_be_validated(tmp_path: Path) -> None:
