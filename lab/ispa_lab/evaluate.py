@@ -30,7 +30,7 @@ import logging
 import math
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -148,6 +148,9 @@ class Outcome:
     """The scorer's score of every hypothesis (``hypotheses``'s)."""
     instance_symmetry: int = 1
     """The photographed instance's own symmetry order about +z (real photos: 1)."""
+    start: Viewpoint | None = None
+    """Where the winning hypothesis started (CNN_G's azimuth, the direct estimate, or the
+    truth with ``--start-at-truth``)."""
 
     def instance_error_deg(self, symmetry: int = 1) -> float:
         """Final error modulo the template's ``symmetry`` and the instance's own."""
@@ -167,6 +170,7 @@ class Outcome:
             "mesh": self.mesh,
             "truth": vp(self.truth),
             "coarse": vp(self.coarse),
+            "start": vp(self.start),
             "final": vp(self.final),
             "final_k1": vp(self.final_k1),
             "per_iteration": [vp(v) for v in self.per_iteration],
@@ -294,6 +298,9 @@ class Evaluation:
     photo_fov_deg: float = YFOV_DEG
     """Field of view of the synthetic photos (``--photo-fov``); the camera moves closer
     for a wider one so the object keeps its size (:func:`distance_for_fov`)."""
+    start_at_truth: bool = False
+    """Start the loop at each photo's true viewpoint (``--start-at-truth``), a diagnostic:
+    how far CNN_R walks away from a perfect start is the loop's floor on these shapes."""
     outcomes: list[Outcome] = field(default_factory=list)
 
     @functools.cached_property
@@ -313,7 +320,10 @@ class Evaluation:
         """Align one photo as the server does, record and return its :class:`Outcome`."""
         t0 = time.perf_counter()
         pf = self.aligner.photo_features(rgb, box)
-        res = self.aligner.align_features(tr, pf, self.options)
+        opts = self.options
+        if self.start_at_truth:
+            opts = replace(opts, start=Viewpoint(truth.azimuth, truth.elevation, truth.tilt))
+        res = self.aligner.align_features(tr, pf, opts)
         ms = (time.perf_counter() - t0) * 1000
         steps = res.trajectory
         # The k = 1 answer is hypothesis 0; its first step is not kept when
@@ -332,6 +342,7 @@ class Evaluation:
             hypotheses=[v for v, _ in res.alternatives] or [res.viewpoint],
             confidences=[s.confidence for s in steps],
             scores=[c for _, c in res.alternatives] or [res.score],
+            start=res.coarse,
         )
         if self.direct:
             out.direct = self.aligner.direct(pf)
@@ -653,6 +664,11 @@ def main(argv: list[str] | None = None) -> None:
         help="vertical field of view of the synthetic photos, degrees (a phone's: ~50); the "
         "camera moves closer so the object keeps its size",
     )  # fmt: skip
+    ap.add_argument(
+        "--start-at-truth", action="store_true",
+        help="diagnostic: start the loop at each photo's true viewpoint (how far CNN_R "
+        "walks away from a perfect start)",
+    )  # fmt: skip
     ap.add_argument("--method", choices=["ispa", "direct", "both"], default="both")
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument(
@@ -696,6 +712,7 @@ def main(argv: list[str] | None = None) -> None:
         direct=a.method in ("direct", "both"),
         template_multisample=a.template_multisample,
         photo_fov_deg=a.photo_fov,
+        start_at_truth=a.start_at_truth,
     )
     rng = np.random.default_rng(a.seed)
     groups: dict[str, list[tuple[str, trimesh.Scene]]] = {}
@@ -737,6 +754,7 @@ def main(argv: list[str] | None = None) -> None:
         "direct_start": a.direct_start,
         "max_azimuth_step": a.max_azimuth_step,
         "photo_fov_deg": a.photo_fov,
+        "start_at_truth": a.start_at_truth,
         "backgrounds": [str(b) for b in a.backgrounds or []],
         "source": str(a.index or a.meshes or a.photos),
         "split": a.split,

@@ -17,7 +17,7 @@ import pytest
 from conftest import MODELS, TEMPLATES
 
 from ispa_lab.evaluate import main, read_labelled_photos
-from ispa_server.geometry import Viewpoint
+from ispa_server.geometry import Viewpoint, geodesic_error_deg
 from ispa_server.rendering import RendererUnavailable, TemplateRenderer
 from ispa_server.templates import TemplateRegistry
 
@@ -77,6 +77,25 @@ def test_photos_report_counts_errors_and_pictures_the_misses(
     assert sorted(p.name for p in misses.iterdir()) == ["sofa.png"]
     strip = cv2.imread(str(misses / "sofa.png"))
     assert strip is not None and strip.shape[1] > strip.shape[0]
+
+
+def test_start_at_truth_starts_every_photo_at_its_label(photo_dir: Path, tmp_path: Path) -> None:
+    """``--start-at-truth`` (the loop's fixed point): the start is the label, even where
+    CNN_G would start elsewhere (the sofa's label is its photo turned by 180°)."""
+
+    def starts(*extra: str) -> dict[str, dict]:
+        rec = tmp_path / "r.jsonl"
+        main(["--photos", str(photo_dir), "--models", str(MODELS), "--templates", str(TEMPLATES),
+              "--records", str(rec), "--hypotheses", "1", "--max-iterations", "1",
+              "--threads", "1", *extra])  # fmt: skip
+        return {r["mesh"]: r for r in map(json.loads, rec.read_text().splitlines())}
+
+    plain, at_truth = starts(), starts("--start-at-truth")
+    for r in at_truth.values():
+        assert r["start"] == r["truth"]
+    sofa = plain["sofa.jpg"]
+    assert geodesic_error_deg(Viewpoint(*sofa["start"]), Viewpoint(*sofa["truth"])) > 90
+    assert sofa["start"] == sofa["coarse"]  # the default start is CNN_G's
 
 
 def test_labels_are_validated(tmp_path: Path) -> None:
