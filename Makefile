@@ -103,9 +103,15 @@ templates: sweethome3d ## Rebuild the committed template store from the import
 # real photos (model card). Opt in with e.g. TRAIN_BACKGROUNDS=../shared/backgrounds-indoor.
 TRAIN_BACKGROUNDS ?=
 TRAIN_TEXTURES ?=
-CACHE_ARGS := $(addprefix --backgrounds ,$(TRAIN_BACKGROUNDS)) $(addprefix --textures ,$(TRAIN_TEXTURES))
+# The shipped set's photos and meshes by default (python -m ispa_export.dataset --help); e.g.
+# RECIPE=varied, or TRAIN_INDEXES="data/sweethome3d/index.json data/generated/index.json"
+# (make generated first) for the candidates of the model card.
+RECIPE ?= shipped
+TRAIN_INDEXES ?= data/sweethome3d/index.json
+CACHE_ARGS := --recipe $(RECIPE) $(addprefix --index ,$(TRAIN_INDEXES)) \
+              $(addprefix --backgrounds ,$(TRAIN_BACKGROUNDS)) $(addprefix --textures ,$(TRAIN_TEXTURES))
 
-cache: data ## Render and featurize the training data (two processes, one per core)
+cache: sweethome3d ## Render and featurize the training data (two processes, one per core)
 	$(PY) -m ispa_export.dataset --category chair --category bed $(CACHE_ARGS) & \
 	$(PY) -m ispa_export.dataset --category sofa --category diningtable $(CACHE_ARGS) & wait
 

@@ -94,7 +94,9 @@ RECIPES = {
 """``shipped``: the photos the shipped networks were trained on (session 3). ``varied``:
 session 5's additions (more photos, distances, scaled shapes, JPEG, truncation), which
 measured worse on their own (model card, session 8, candidate G)."""
-DEFAULT_RECIPE = "varied"
+DEFAULT_RECIPE = "shipped"
+DEFAULT_INDEX = Path("data/sweethome3d/index.json")
+"""The meshes of the shipped set; others (``data/generated``) are added with ``--index``."""
 
 
 def default_backgrounds() -> list[Path]:
@@ -139,10 +141,10 @@ class CacheConfig:
     batch: int = 64
     backgrounds: tuple[Path, ...] = ()
     textures: tuple[Path, ...] = ()
-    shape_variants: int = RECIPES["varied"].shape_variants
-    distances: tuple[float, float] = RECIPES["varied"].distances
-    jpeg: float = RECIPES["varied"].jpeg
-    truncation: float = RECIPES["varied"].truncation
+    shape_variants: int = RECIPES[DEFAULT_RECIPE].shape_variants
+    distances: tuple[float, float] = RECIPES[DEFAULT_RECIPE].distances
+    jpeg: float = RECIPES[DEFAULT_RECIPE].jpeg
+    truncation: float = RECIPES[DEFAULT_RECIPE].truncation
     feature_blocks: int = TRUNK_BLOCKS
     photo_fov: tuple[float, float] | None = None
     """Draw each photo's field of view uniformly in this range (degrees), the camera
@@ -335,7 +337,7 @@ def build_category(
 
 
 def synthesize_vp(
-    rng: np.random.Generator, distances: tuple[float, float] = RECIPES["varied"].distances
+    rng: np.random.Generator, distances: tuple[float, float] = RECIPES[DEFAULT_RECIPE].distances
 ) -> Viewpoint:
     """A training-photo viewpoint at a random distance in ``distances``."""
     from ispa_export.synthesis import sample_viewpoint
@@ -364,7 +366,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument(
         "--index", type=Path, action="append", default=None,
-        help="dataset index (repeatable; default: data/sweethome3d and, if present, data/generated)",
+        help=f"dataset index (repeatable; default: {DEFAULT_INDEX}, the shipped set's meshes)",
     )  # fmt: skip
     ap.add_argument(
         "--backgrounds", type=Path, action="append", default=[],
@@ -403,9 +405,7 @@ def main(argv: list[str] | None = None) -> None:
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
     reg = TemplateRegistry.load(args.templates)
     if args.index is None:
-        args.index = [Path("data/sweethome3d/index.json")]
-        if Path("data/generated/index.json").exists():
-            args.index.append(Path("data/generated/index.json"))
+        args.index = [DEFAULT_INDEX]
     blocks = TRUNK_BLOCKS - TUNED_BLOCKS if args.below_tuned else TRUNK_BLOCKS
     recipe = RECIPES[args.recipe]
     for c in args.category:
