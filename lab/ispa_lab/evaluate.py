@@ -656,6 +656,11 @@ def main(argv: list[str] | None = None) -> None:
         help="also refine from the direct classifier's estimate (AlignOptions.direct_start)",
     )
     ap.add_argument(
+        "--mirror", action="store_true",
+        help="also align the horizontally mirrored photo, keep the more confident result "
+        "(AlignOptions.mirror; twice the work)",
+    )  # fmt: skip
+    ap.add_argument(
         "--max-azimuth-step", type=float, default=AlignOptions.max_azimuth_step,
         help="clip every iteration's azimuth change to ± this (AlignOptions.max_azimuth_step)",
     )  # fmt: skip
@@ -703,6 +708,7 @@ def main(argv: list[str] | None = None) -> None:
         flip=a.flip,
         direct_start=a.direct_start,
         max_azimuth_step=a.max_azimuth_step,
+        mirror=a.mirror,
     )
     ev = Evaluation(
         models=models,
@@ -753,6 +759,7 @@ def main(argv: list[str] | None = None) -> None:
         "flip": a.flip,
         "direct_start": a.direct_start,
         "max_azimuth_step": a.max_azimuth_step,
+        "mirror": a.mirror,
         "photo_fov_deg": a.photo_fov,
         "start_at_truth": a.start_at_truth,
         "backgrounds": [str(b) for b in a.backgrounds or []],

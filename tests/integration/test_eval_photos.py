@@ -98,6 +98,26 @@ def test_start_at_truth_starts_every_photo_at_its_label(photo_dir: Path, tmp_pat
     assert sofa["start"] == sofa["coarse"]  # the default start is CNN_G's
 
 
+def test_mirror_aligns_the_mirrored_photo_too_and_answers_in_the_photos_frame(
+    photo_dir: Path, tmp_path: Path
+) -> None:
+    """``--mirror``: every photo is refined twice (the photo, then its mirror image); the
+    mirror run's estimate comes back mirrored into the photo's frame, so on a render of
+    the (left-right symmetric) template both estimates sit at the label."""
+    rec, out = tmp_path / "m.jsonl", tmp_path / "m.json"
+    main(["--photos", str(photo_dir), "--models", str(MODELS), "--templates", str(TEMPLATES),
+          "--records", str(rec), "--json", str(out), "--hypotheses", "1", "--mirror",
+          "--threads", "1"])  # fmt: skip
+    assert json.loads(out.read_text())["config"]["mirror"] is True
+    records = {r["mesh"]: r for r in map(json.loads, rec.read_text().splitlines())}
+    chair = records["chair.png"]
+    assert len(chair["hypotheses"]) == 2  # the photo's and the mirror's
+    truth = Viewpoint(*chair["truth"])
+    for h in chair["hypotheses"]:
+        assert geodesic_error_deg(Viewpoint(*h), truth) < 30
+    assert geodesic_error_deg(Viewpoint(*chair["final"]), truth) < 30
+
+
 def test_labels_are_validated(tmp_path: Path) -> None:
     cv2.imwrite(str(tmp_path / "a.png"), np.zeros((32, 32, 3), np.uint8))
     (tmp_path / "labels.json").write_text(
