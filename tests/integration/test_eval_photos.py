@@ -8,7 +8,9 @@ an explicit box, and ignored ``_`` keys.
 
 from __future__ import annotations
 
+import importlib.util
 import json
+import sys
 from pathlib import Path
 
 import cv2
@@ -16,10 +18,13 @@ import numpy as np
 import pytest
 from conftest import MODELS, TEMPLATES
 
-from ispa_lab.evaluate import main, read_labelled_photos
+import ispa_lab.evaluate
+from ispa_lab.evaluate import Evaluation, main, read_labelled_photos
 from ispa_server.geometry import Viewpoint, geodesic_error_deg
 from ispa_server.rendering import RendererUnavailable, TemplateRenderer
 from ispa_server.templates import TemplateRegistry
+
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def _render(category: str, vp: Viewpoint, size: int = 320) -> np.ndarray:
@@ -116,6 +121,27 @@ def test_mirror_aligns_the_mirrored_photo_too_and_answers_in_the_photos_frame(
     for h in chair["hypotheses"]:
         assert geodesic_error_deg(Viewpoint(*h), truth) < 30
     assert geodesic_error_deg(Viewpoint(*chair["final"]), truth) < 30
+
+
+def test_scorer_probe_scores_the_labelled_view_against_its_turns(photo_dir: Path) -> None:
+    """tools/scorer_probe.py scores the labelled view and its turns in order (0°, 90°,
+    180°, 270°): CNN_R prefers a template render's labelled view to its 180° turn, and for
+    the sofa, whose label is its photo turned by 180°, the turn to the label."""
+    spec = importlib.util.spec_from_file_location("scorer_probe", ROOT / "tools/scorer_probe.py")
+    assert spec is not None and spec.loader is not None
+    probe = importlib.util.module_from_spec(spec)
+    sys.modules["scorer_probe"] = probe  # dataclasses look their module up
+    spec.loader.exec_module(probe)
+    scores = probe.main(["--photos", str(photo_dir), "--models", str(MODELS),
+                         "--templates", str(TEMPLATES), "--hypotheses", "1",
+                         "--max-iterations", "1", "--threads", "1"])  # fmt: skip
+    assert len(scores["chair"]) == 2 and len(scores["sofa"]) == 1
+    for photo in scores["chair"]:
+        assert set(photo) == set(probe.SCORERS) and len(photo["cnn_r"]) == 4
+        assert photo["cnn_r"][0] > photo["cnn_r"][2]
+    sofa = scores["sofa"][0]["cnn_r"]
+    assert sofa[2] > sofa[0]
+    assert ispa_lab.evaluate.Evaluation is Evaluation  # the probe restored ispa-eval's class
 
 
 def test_labels_are_validated(tmp_path: Path) -> None:
