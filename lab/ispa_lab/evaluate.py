@@ -151,6 +151,8 @@ class Outcome:
     start: Viewpoint | None = None
     """Where the winning hypothesis started (CNN_G's azimuth, the direct estimate, or the
     truth with ``--start-at-truth``)."""
+    guarded: bool = False
+    """The consensus guard (``--guard``) answered the direct estimate instead of the loop's."""
 
     def instance_error_deg(self, symmetry: int = 1) -> float:
         """Final error modulo the template's ``symmetry`` and the instance's own."""
@@ -185,6 +187,7 @@ class Outcome:
             else round(symmetric_error_deg(self.direct, self.truth, symmetry), 3),
             "instance_symmetry": self.instance_symmetry,
             "instance_symmetric_error_deg": round(self.instance_error_deg(symmetry), 3),
+            "guarded": self.guarded,
         }
 
 
@@ -343,6 +346,7 @@ class Evaluation:
             confidences=[s.confidence for s in steps],
             scores=[c for _, c in res.alternatives] or [res.score],
             start=res.coarse,
+            guarded=res.guarded,
         )
         if self.direct:
             out.direct = self.aligner.direct(pf)
@@ -535,6 +539,8 @@ class Evaluation:
             )
         }
         out["oracle_hypothesis"] = metrics([best_hypothesis_error(o) for o in self.outcomes])
+        guarded = [float(o.guarded) for o in self.outcomes]
+        out["guarded_share"] = round(float(np.mean(guarded)), 4) if guarded else 0.0
         if self.outcomes and all(o.direct is not None for o in self.outcomes):
             out["direct"] = metrics(
                 [geodesic_error_deg(o.direct, o.truth) for o in self.outcomes if o.direct]
@@ -661,6 +667,11 @@ def main(argv: list[str] | None = None) -> None:
         "(AlignOptions.mirror; twice the work)",
     )  # fmt: skip
     ap.add_argument(
+        "--guard", type=float, default=AlignOptions.guard_deg, metavar="DEG",
+        help="the consensus guard: answer the direct estimate where it and CNN_G agree "
+        "within DEG and the loop ends farther from it (AlignOptions.guard_deg; 0: off)",
+    )  # fmt: skip
+    ap.add_argument(
         "--max-azimuth-step", type=float, default=AlignOptions.max_azimuth_step,
         help="clip every iteration's azimuth change to ± this (AlignOptions.max_azimuth_step)",
     )  # fmt: skip
@@ -709,6 +720,7 @@ def main(argv: list[str] | None = None) -> None:
         direct_start=a.direct_start,
         max_azimuth_step=a.max_azimuth_step,
         mirror=a.mirror,
+        guard_deg=a.guard,
     )
     ev = Evaluation(
         models=models,
@@ -760,6 +772,7 @@ def main(argv: list[str] | None = None) -> None:
         "direct_start": a.direct_start,
         "max_azimuth_step": a.max_azimuth_step,
         "mirror": a.mirror,
+        "guard_deg": a.guard,
         "photo_fov_deg": a.photo_fov,
         "start_at_truth": a.start_at_truth,
         "backgrounds": [str(b) for b in a.backgrounds or []],

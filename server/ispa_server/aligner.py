@@ -22,7 +22,11 @@ One alignment of a photo I_a against a session's template, with the paper's netw
    (``aligned``), else the probability mass of Δθ within ±5°;
 6. with ``mirror``, run 1–5 also on the horizontally mirrored photo, mirror its result
    back ((θ, φ, ψ) → (−θ, φ, −ψ): the templates are symmetric about their left-right
-   plane) and keep the more confident of the two.
+   plane) and keep the more confident of the two;
+7. with ``guard_deg``, answer the direct classifier's estimate instead where it and
+   CNN_G's most likely view agree within ``guard_deg`` and the loop ended farther than
+   that from it: CNN_R walked away from two estimators that agree (on shapes unlike the
+   template it walks away even from the true view; model card, session 9).
 """
 
 from __future__ import annotations
@@ -41,6 +45,7 @@ from ispa_server.geometry import (
     TILT_BINS,
     MuLawBins,
     Viewpoint,
+    geodesic_error_deg,
     wrap_angle,
 )
 from ispa_server.limits import MAX_HYPOTHESES, MAX_ITERATIONS_RANGE
@@ -122,6 +127,10 @@ class AlignOptions:
     max_azimuth_step : float
         A trust region: the largest azimuth change one iteration may make (degrees);
         CNN_R's Δθ is clipped to ±this. 180 leaves it unclipped.
+    guard_deg : float
+        The consensus guard (step 7 of the module docstring), in degrees; 0 turns it
+        off. Needs a model set with the direct classifier (ignored without one) and is
+        ignored with ``start``.
     """
 
     tau: tuple[float, float, float] = (1.0, 1.0, 1.0)
@@ -132,6 +141,7 @@ class AlignOptions:
     flip: bool = False
     direct_start: bool = False
     max_azimuth_step: float = 180.0
+    guard_deg: float = 0.0
 
     def validate(self) -> None:
         """Raise :class:`InvalidInput` on out-of-range options."""
@@ -144,6 +154,8 @@ class AlignOptions:
             raise InvalidInput(f"hypotheses must be in 1..{MAX_HYPOTHESES}")
         if not (np.isfinite(self.max_azimuth_step) and 0 < self.max_azimuth_step <= 180):
             raise InvalidInput("max_azimuth_step must be in (0, 180] degrees")
+        if not (np.isfinite(self.guard_deg) and 0 <= self.guard_deg <= 180):
+            raise InvalidInput("guard_deg must be in [0, 180] degrees")
         if self.start is not None and not all(np.isfinite(self.start.angles())):
             raise InvalidInput("start viewpoint must be finite")
 
@@ -273,6 +285,9 @@ class AlignResult:
     alternatives : tuple of (Viewpoint, float)
         Final estimate and score of every hypothesis, in hypothesis order (index 0 is
         what a single-hypothesis alignment would have returned).
+    guarded : bool
+        True when the consensus guard answered the direct estimate (``viewpoint``) in
+        place of the loop's (the last step of ``trajectory``).
     """
 
     viewpoint: Viewpoint
@@ -284,6 +299,7 @@ class AlignResult:
     hypothesis: int
     timings: Timings
     alternatives: tuple[tuple[Viewpoint, float], ...] = ()
+    guarded: bool = False
 
 
 @dataclass
@@ -526,9 +542,21 @@ class Aligner:
             raise ValueError("mirror needs photo features that keep their crop")
         t_start = t_start if t_start is not None else time.perf_counter()
         result = self._refine(renderer, pf, opts, on_step, cancelled, t_start)
-        if not opts.mirror:
+        if opts.mirror:
+            result = self._with_mirror(renderer, pf, opts, result, on_step, cancelled, t_start)
+        return self._guarded(pf, opts, result)
+
+    def _guarded(self, pf: PhotoFeatures, opts: AlignOptions, result: AlignResult) -> AlignResult:
+        """Step 7 of the module docstring: the direct estimate where CNN_G agrees with it
+        and the loop's answer does not."""
+        if opts.guard_deg <= 0 or opts.start is not None or not self.has_direct:
             return result
-        return self._with_mirror(renderer, pf, opts, result, on_step, cancelled, t_start)
+        direct = self.direct(pf)
+        top = self.coarse(pf, 1)[0][0]
+        agree = geodesic_error_deg(top, direct) < opts.guard_deg
+        if agree and geodesic_error_deg(result.viewpoint, direct) > opts.guard_deg:
+            return replace(result, viewpoint=direct, guarded=True)
+        return result
 
     def mirrored_features(self, pf: PhotoFeatures) -> PhotoFeatures:
         """F_a of the horizontally mirrored crop (the crop of the mirrored photo)."""

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import pytest
@@ -457,6 +457,9 @@ def test_mirror_of_a_start_is_mirrored_and_the_mirrored_run_sees_the_mirrored_cr
         AlignOptions(max_azimuth_step=0.0),
         AlignOptions(max_azimuth_step=180.5),
         AlignOptions(max_azimuth_step=math.nan),
+        AlignOptions(guard_deg=-1.0),
+        AlignOptions(guard_deg=180.5),
+        AlignOptions(guard_deg=math.nan),
     ],
 )
 def test_validate_rejects_out_of_range_options(opts: AlignOptions) -> None:
@@ -477,6 +480,8 @@ def test_validate_rejects_out_of_range_options(opts: AlignOptions) -> None:
         AlignOptions(start=Viewpoint(540.0, 10.0, 0.0)),
         AlignOptions(max_azimuth_step=0.5),
         AlignOptions(max_azimuth_step=180.0),
+        AlignOptions(guard_deg=0.0),
+        AlignOptions(guard_deg=180.0),
     ],
 )
 def test_validate_accepts_the_limits(opts: AlignOptions) -> None:
@@ -625,6 +630,61 @@ def test_direct_start_adds_the_direct_classifiers_estimate_as_a_hypothesis() -> 
         assert "direct" not in runner.calls and len(res.alternatives) == 1
     with pytest.raises(InvalidInput, match="no direct classifier"):
         Aligner(runner).direct(Aligner(runner).photo_features(PHOTO))
+
+
+@dataclass
+class DirectAt:
+    """Wraps a runner: the direct classifier answers ``at`` (the loop's oracle another)."""
+
+    inner: OracleRunner
+    at: Viewpoint
+
+    @property
+    def calls(self) -> list[str]:
+        return self.inner.calls
+
+    def run(self, name: str, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        if name == "direct":
+            self.inner.calls.append(name)
+            return OracleRunner(self.inner.renderer, self.at).run(name, feeds)
+        return self.inner.run(name, feeds)
+
+
+def coarse_bin(azimuth: float) -> int:
+    """Index of CNN_G's azimuth bin whose centre is nearest ``azimuth``."""
+    from ispa_server.geometry import COARSE_BINS
+
+    gaps = [abs(float(wrap_angle(COARSE_BINS.azimuth_center(i) - azimuth))) for i in range(16)]
+    return int(np.argmin(gaps))
+
+
+def test_guard_answers_the_direct_estimate_where_cnn_g_agrees_and_the_loop_walks_away() -> None:
+    """The consensus guard (AlignOptions.guard_deg): CNN_G and the direct classifier see
+    the view at TRUTH; CNN_R walks to a view 150° away. With the guard the answer is the
+    direct estimate (and says so); without it, or where CNN_G disagrees, the loop's."""
+    away = Viewpoint(TRUTH.azimuth + 150.0, TRUTH.elevation, TRUTH.tilt).wrapped()
+    opts = AlignOptions(tau=(0.0, 0.0, 0.0), max_iterations=3, hypotheses=1, guard_deg=45.0)
+
+    def align(cnn_g_at: float, walks_to: Viewpoint, o: AlignOptions = opts):  # type: ignore[no-untyped-def]
+        r = FakeRenderer()
+        runner = DirectAt(OracleRunner(r, walks_to, coarse_order=(coarse_bin(cnn_g_at),)), TRUTH)
+        return Aligner(runner, direct=True).align(r, PHOTO, options=o), runner  # type: ignore[arg-type]
+
+    res, runner = align(TRUTH.azimuth, away)
+    assert res.guarded and az_gap(res.viewpoint, TRUTH) < 1.0
+    assert abs(res.viewpoint.elevation - TRUTH.elevation) < 1.0
+    assert az_gap(res.trajectory[-1].updated, away) < 1.0  # the loop's own answer is kept
+    # CNN_G disagrees with the direct classifier: the loop's answer stands.
+    res, _ = align(TRUTH.azimuth + 90.0, away)
+    assert not res.guarded and az_gap(res.viewpoint, away) < 1.0
+    # The loop ends at the direct estimate: nothing to guard.
+    res, _ = align(TRUTH.azimuth, TRUTH)
+    assert not res.guarded and az_gap(res.viewpoint, TRUTH) < 1.0
+    # Off by default (the direct classifier is not even run), and ignored with a start.
+    for o in (AlignOptions(tau=(0.0,) * 3, max_iterations=3), replace(opts, start=away)):
+        res, runner = align(TRUTH.azimuth, away, o)
+        assert not res.guarded and "direct" not in runner.calls
+        assert az_gap(res.viewpoint, away) < 1.0
 
 
 def test_decode_direct_takes_the_centre_of_the_most_likely_classes() -> None:
