@@ -464,6 +464,10 @@ def lr_at(step: int, cfg: TrainConfig) -> float:
 def train(cfg: TrainConfig) -> Path:
     """Train (or resume) and return the checkpoint path."""
     torch.set_num_threads(cfg.threads)
+    # Subnormal floats (Adam's second moments of tiny gradients during the warm-up) make
+    # the CPU's arithmetic ~10x slower: a run measured 0.3 steps/s for its first 200+
+    # steps without this and 4.2 steps/s with it (model card, session 10).
+    torch.set_flush_denormal(True)
     torch.manual_seed(cfg.seed)
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
