@@ -73,6 +73,7 @@ def session_options_msg(
     max_iterations: int | None,
     coarse_hypotheses: int | None,
     flip_hypotheses: bool | None = None,
+    consensus_guard_deg: float | None = None,
 ) -> pose_pb2.SessionOptions:
     """Session defaults; every None is left unset so the server picks its default."""
     msg = pose_pb2.SessionOptions()
@@ -87,6 +88,8 @@ def session_options_msg(
         msg.coarse_hypotheses = coarse_hypotheses
     if flip_hypotheses is not None:
         msg.flip_hypotheses = flip_hypotheses
+    if consensus_guard_deg is not None:
+        msg.consensus_guard_deg = consensus_guard_deg
     return msg
 
 
@@ -214,6 +217,7 @@ def alignment(m: pose_pb2.AlignResponse) -> AlignmentResult:
         template_id=m.template_id,
         hypothesis=m.hypothesis,
         silhouette_png=m.silhouette_png,
+        guarded=m.guarded,
     )
 
 
@@ -238,6 +242,7 @@ def session_options(m: pose_pb2.SessionOptions) -> SessionOptions:
         max_iterations=m.max_iterations,
         coarse_hypotheses=m.coarse_hypotheses,
         flip_hypotheses=m.flip_hypotheses,
+        consensus_guard_deg=m.consensus_guard_deg,
     )
 
 

@@ -119,10 +119,16 @@ class AsyncPoseClient:
         max_iterations: int | None = None,
         coarse_hypotheses: int | None = None,
         flip_hypotheses: bool | None = None,
+        consensus_guard_deg: float | None = None,
     ) -> _SessionOpener:
         """Open a session: ``async with client.session("chair") as s`` or ``await``."""
         options = m.session_options_msg(
-            image_size, tau, max_iterations, coarse_hypotheses, flip_hypotheses
+            image_size,
+            tau,
+            max_iterations,
+            coarse_hypotheses,
+            flip_hypotheses,
+            consensus_guard_deg,
         )
         req = m.create_session_request(category, template_id, options)
         return _SessionOpener(self, req)

@@ -130,6 +130,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="also refine each coarse viewpoint turned by 180 degrees (default: the server's)",
     )
     p.add_argument(
+        "--guard",
+        type=float,
+        default=None,
+        metavar="DEG",
+        help="the consensus guard in degrees, 0 off (default: the server's)",
+    )
+    p.add_argument(
         "--start",
         type=_floats(3),
         default=None,
@@ -280,6 +287,7 @@ def _align(client: PoseClient, args: argparse.Namespace) -> int:
         template_id=args.template_id,
         coarse_hypotheses=args.hypotheses,
         flip_hypotheses=args.flip,
+        consensus_guard_deg=args.guard,
     ) as s:
         kwargs: dict[str, Any] = dict(
             box=args.box,
@@ -555,6 +563,8 @@ def _print_alignment(r: AlignmentResult) -> None:
     _out(
         f"{state} after {r.iterations} iterations, score {r.score:.2f}, {r.timings.total_ms:.0f} ms"
     )
+    if r.guarded:
+        _out("final = the direct classifier's estimate (the consensus guard: the loop walked away)")
 
 
 def _progress(step: AlignmentStep) -> str:

@@ -137,6 +137,7 @@ class PoseClient:
         max_iterations: int | None = None,
         coarse_hypotheses: int | None = None,
         flip_hypotheses: bool | None = None,
+        consensus_guard_deg: float | None = None,
     ) -> Session:
         """Open a session on a category's default template or on ``template_id``.
 
@@ -144,7 +145,12 @@ class PoseClient:
         manager to close it on exit. Never retried (each call makes a session).
         """
         options = m.session_options_msg(
-            image_size, tau, max_iterations, coarse_hypotheses, flip_hypotheses
+            image_size,
+            tau,
+            max_iterations,
+            coarse_hypotheses,
+            flip_hypotheses,
+            consensus_guard_deg,
         )
         req = m.create_session_request(category, template_id, options)
         resp = self._invoke(self._stub.CreateSession, req, policy=NO_RETRY)

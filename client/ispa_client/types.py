@@ -111,6 +111,9 @@ class AlignmentResult:
     silhouette_png: bytes = b""
     """8-bit PNG mask of the template at ``viewpoint`` in the input image's pixel
     frame; empty unless requested with ``return_silhouette=True``."""
+    guarded: bool = False
+    """The consensus guard answered the direct classifier's estimate: ``viewpoint`` is then
+    not the last step of ``trajectory``."""
 
     def silhouette(self) -> np.ndarray | None:
         """Decode ``silhouette_png``.
@@ -152,6 +155,10 @@ class SessionOptions:
     coarse_hypotheses: int
     flip_hypotheses: bool = False
     """Each coarse hypothesis is also refined turned by 180° in azimuth."""
+    consensus_guard_deg: float = 0.0
+    """The consensus guard, degrees (0: off): where the coarse and the direct classifier
+    agree within it and the refinement ends farther away, the answer is the direct
+    classifier's estimate (``AlignmentResult.guarded``)."""
 
 
 @dataclass(frozen=True)

@@ -126,6 +126,9 @@ def session_options(msg: pose_pb2.SessionOptions, defaults: SessionOptions) -> S
         flip_hypotheses=bool(msg.flip_hypotheses)
         if msg.HasField("flip_hypotheses")
         else defaults.flip_hypotheses,
+        consensus_guard_deg=float(msg.consensus_guard_deg)
+        if msg.HasField("consensus_guard_deg")
+        else defaults.consensus_guard_deg,
     )
     problems = option_problems(o)
     if problems:
@@ -189,6 +192,7 @@ def align_response(a: Alignment) -> pose_pb2.AlignResponse:
         silhouette_png=encode_png_u8(a.silhouette) if a.silhouette is not None else b"",
         template_id=a.template_id,
         hypothesis=r.hypothesis,
+        guarded=r.guarded,
     )
 
 
@@ -200,6 +204,7 @@ def options_msg(o: SessionOptions) -> pose_pb2.SessionOptions:
         max_iterations=o.max_iterations,
         coarse_hypotheses=o.coarse_hypotheses,
         flip_hypotheses=o.flip_hypotheses,
+        consensus_guard_deg=o.consensus_guard_deg,
     )
 
 

@@ -323,6 +323,7 @@ class PoseCore:
             max_iterations=max_iterations if max_iterations is not None else session.max_iterations,
             hypotheses=session.coarse_hypotheses,
             flip=session.flip_hypotheses,
+            guard_deg=session.consensus_guard_deg,
         )
         opts.validate()
         return opts

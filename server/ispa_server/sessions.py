@@ -64,6 +64,9 @@ class SessionOptions:
         Coarse hypotheses refined per alignment.
     flip_hypotheses : bool
         Also refine each hypothesis turned by 180° in azimuth.
+    consensus_guard_deg : float
+        The consensus guard (:attr:`~ispa_server.aligner.AlignOptions.guard_deg`), degrees;
+        0 is off.
     """
 
     image_size: int
@@ -71,6 +74,7 @@ class SessionOptions:
     max_iterations: int
     coarse_hypotheses: int
     flip_hypotheses: bool = False
+    consensus_guard_deg: float = 0.0
 
 
 def option_problems(o: SessionOptions) -> list[str]:
@@ -88,6 +92,9 @@ def option_problems(o: SessionOptions) -> list[str]:
         isinstance(t, float) and math.isfinite(t) and 0.0 <= t <= MAX_TAU_DEG for t in o.tau
     ):
         out.append(f"tau must be three finite angles in 0..{MAX_TAU_DEG:g} degrees")
+    g = o.consensus_guard_deg
+    if not (isinstance(g, float) and math.isfinite(g) and 0.0 <= g <= 180.0):
+        out.append("consensus_guard_deg must be a finite angle in 0..180 degrees")
     return out
 
 
@@ -100,6 +107,7 @@ def default_options(settings: ServerSettings) -> SessionOptions:
         max_iterations=settings.default_max_iterations,
         coarse_hypotheses=settings.default_coarse_hypotheses,
         flip_hypotheses=settings.default_flip_hypotheses,
+        consensus_guard_deg=float(settings.default_consensus_guard_deg),
     )
 
 
@@ -134,6 +142,8 @@ def _payload(spec: SessionSpec) -> str:
     }
     if o.flip_hypotheses:  # absent = off, so ids minted before the option stay valid
         opts["f"] = True
+    if o.consensus_guard_deg:  # likewise
+        opts["g"] = float(o.consensus_guard_deg)
     doc = {"o": opts, "t": spec.template_id}
     text = json.dumps(doc, sort_keys=True, separators=(",", ":"), allow_nan=False)
     return _b64encode(text.encode("utf-8"))
@@ -188,9 +198,18 @@ def _spec_from_doc(doc: Any) -> SessionSpec:
     o, tid = doc["o"], doc["t"]
     if not isinstance(tid, str) or not _TEMPLATE_ID.match(tid):
         raise bad
-    if not isinstance(o, dict) or not {"h", "i", "s", "t"} <= set(o) <= {"f", "h", "i", "s", "t"}:
+    if not isinstance(o, dict) or not {"h", "i", "s", "t"} <= set(o) <= {
+        "f",
+        "g",
+        "h",
+        "i",
+        "s",
+        "t",
+    }:
         raise bad
     if o.get("f", True) is not True:  # present only when on
+        raise bad
+    if not isinstance(o.get("g", 1.0), float) or o.get("g") == 0.0:  # present only when on
         raise bad
     ints = [o["h"], o["i"], o["s"]]
     if not all(isinstance(v, int) and not isinstance(v, bool) for v in ints):
@@ -204,6 +223,7 @@ def _spec_from_doc(doc: Any) -> SessionSpec:
         max_iterations=o["i"],
         coarse_hypotheses=o["h"],
         flip_hypotheses="f" in o,
+        consensus_guard_deg=o.get("g", 0.0),
     )  # type: ignore[arg-type]
     problems = option_problems(options)
     if problems:

@@ -129,6 +129,8 @@ class ServerSettings(BaseSettings):
     """Coarse hypotheses refined by sessions that do not choose a number."""
     default_flip_hypotheses: bool = False
     """Whether sessions that do not choose also refine each hypothesis turned by 180°."""
+    default_consensus_guard_deg: float = Field(default=0.0, ge=0, le=180)
+    """The consensus guard of sessions that do not choose one, degrees (0: off)."""
 
     @model_validator(mode="after")
     def _tls_pair(self) -> ServerSettings:

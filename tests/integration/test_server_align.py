@@ -14,6 +14,7 @@ from PIL import Image
 
 from ispa.pose.v1 import pose_pb2, pose_pb2_grpc
 from ispa_client import PoseClient, Viewpoint
+from ispa_client.errors import InvalidArgument
 from ispa_server.aligner import RENDER_ELEVATION_RANGE
 from ispa_server.calls import SESSION_HEADER
 from ispa_server.geometry import Viewpoint as ServerViewpoint
@@ -89,6 +90,30 @@ def test_align_heldout_instance_within_30_degrees(
     if err >= 30.0 and not manifest_trained():
         pytest.xfail(f"models/ is untrained: geodesic error {err:.1f} deg")
     assert err < 30.0
+
+
+def test_consensus_guard_session_option_reaches_the_loop(
+    server: RunningServer, heldout_chair: HeldOutPhoto
+) -> None:
+    """A session's consensus_guard_deg is in effect (the server's default: off) and its
+    Align answers what the loop with AlignOptions.guard_deg answers: at 180° the guard
+    fires whenever the loop ends more than 180° from the direct estimate, i.e. never; at a
+    tiny angle it fires only where CNN_G, the direct classifier and the loop all differ."""
+    with PoseClient(server.target, timeout=60) as client:
+        with client.session("chair") as plain:
+            assert plain.options.consensus_guard_deg == 0.0
+            base = plain.align(heldout_chair.rgb, box=heldout_chair.box)
+        assert base.guarded is False
+        with client.session("chair", consensus_guard_deg=180.0) as s:
+            assert s.options.consensus_guard_deg == 180.0
+            r = s.align(heldout_chair.rgb, box=heldout_chair.box)
+        assert r.guarded is False and r.viewpoint == base.viewpoint
+        with client.session("chair", consensus_guard_deg=0.5) as s:
+            r = s.align(heldout_chair.rgb, box=heldout_chair.box)
+        last = r.trajectory[-1].updated
+        assert r.guarded == (r.viewpoint != last)
+        with pytest.raises(InvalidArgument, match="consensus_guard_deg"):
+            client.session("chair", consensus_guard_deg=181.0)
 
 
 def test_flip_hypotheses_session_refines_each_start_and_its_turn(

@@ -614,5 +614,9 @@ def test_cli_align_passes_hypotheses_and_flip_as_session_options(
     assert cli_main(args) == 0  # neither: the server's defaults
     o = fake.requests["CreateSession"].options
     assert not o.HasField("coarse_hypotheses") and not o.HasField("flip_hypotheses")
+    assert not o.HasField("consensus_guard_deg")
+    assert cli_main([*args, "--guard", "45"]) == 0
+    o = fake.requests["CreateSession"].options
+    assert o.HasField("consensus_guard_deg") and o.consensus_guard_deg == 45.0
     with pytest.raises(SystemExit):
         cli_main([*args, "--hypotheses", "0"])

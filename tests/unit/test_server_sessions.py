@@ -17,6 +17,7 @@ from ispa_server.sessions import (
     StoreEvents,
     decode_session_id,
     encode_session_id,
+    option_problems,
 )
 
 OPTS = SessionOptions(image_size=192, tau=(1.0, 0.5, 0.0), max_iterations=5, coarse_hypotheses=1)
@@ -50,6 +51,24 @@ def test_flip_hypotheses_round_trip_and_old_ids_mean_off() -> None:
     bad = dict(payload, o=dict(payload["o"], f=False))
     with pytest.raises(InvalidSessionId):
         decode_session_id(f"v1.{_b64(bad)}.{plain.split('.')[2]}")
+
+
+def test_consensus_guard_round_trips_and_old_ids_mean_off() -> None:
+    import dataclasses
+
+    guard = SessionSpec("chair-chair", dataclasses.replace(OPTS, consensus_guard_deg=45.0))
+    assert decode_session_id(encode_session_id(guard)) == guard
+    plain = encode_session_id(SPEC)
+    payload = json.loads(base64.urlsafe_b64decode(plain.split(".")[1] + "=="))
+    assert "g" not in payload["o"]  # ids without the option are the ids minted before it
+    assert decode_session_id(plain).options.consensus_guard_deg == 0.0
+    for g in (0.0, 200.0, "45", True):  # present only when on, a float in (0, 180]
+        bad = dict(payload, o=dict(payload["o"], g=g))
+        with pytest.raises(InvalidSessionId):
+            decode_session_id(f"v1.{_b64(bad)}.{plain.split('.')[2]}")
+    for g in (-1.0, 180.5, float("nan")):
+        assert option_problems(dataclasses.replace(OPTS, consensus_guard_deg=g))
+    assert not option_problems(dataclasses.replace(OPTS, consensus_guard_deg=180.0))
 
 
 def test_fixed_nonce_is_deterministic() -> None:

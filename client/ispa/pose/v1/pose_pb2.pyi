@@ -69,18 +69,20 @@ class Image(_message.Message):
     def __init__(self, encoded: _Optional[bytes] = ..., raw: _Optional[_Union[RawImage, _Mapping]] = ...) -> None: ...
 
 class SessionOptions(_message.Message):
-    __slots__ = ("image_size", "tau", "max_iterations", "coarse_hypotheses", "flip_hypotheses")
+    __slots__ = ("image_size", "tau", "max_iterations", "coarse_hypotheses", "flip_hypotheses", "consensus_guard_deg")
     IMAGE_SIZE_FIELD_NUMBER: _ClassVar[int]
     TAU_FIELD_NUMBER: _ClassVar[int]
     MAX_ITERATIONS_FIELD_NUMBER: _ClassVar[int]
     COARSE_HYPOTHESES_FIELD_NUMBER: _ClassVar[int]
     FLIP_HYPOTHESES_FIELD_NUMBER: _ClassVar[int]
+    CONSENSUS_GUARD_DEG_FIELD_NUMBER: _ClassVar[int]
     image_size: int
     tau: Tolerance
     max_iterations: int
     coarse_hypotheses: int
     flip_hypotheses: bool
-    def __init__(self, image_size: _Optional[int] = ..., tau: _Optional[_Union[Tolerance, _Mapping]] = ..., max_iterations: _Optional[int] = ..., coarse_hypotheses: _Optional[int] = ..., flip_hypotheses: _Optional[bool] = ...) -> None: ...
+    consensus_guard_deg: float
+    def __init__(self, image_size: _Optional[int] = ..., tau: _Optional[_Union[Tolerance, _Mapping]] = ..., max_iterations: _Optional[int] = ..., coarse_hypotheses: _Optional[int] = ..., flip_hypotheses: _Optional[bool] = ..., consensus_guard_deg: _Optional[float] = ...) -> None: ...
 
 class Timings(_message.Message):
     __slots__ = ("decode_ms", "features_ms", "coarse_ms", "render_ms", "inference_ms", "total_ms")
@@ -205,7 +207,7 @@ class AlignmentStep(_message.Message):
     def __init__(self, index: _Optional[int] = ..., rendered: _Optional[_Union[Viewpoint, _Mapping]] = ..., delta: _Optional[_Union[ViewpointDelta, _Mapping]] = ..., updated: _Optional[_Union[Viewpoint, _Mapping]] = ..., timings: _Optional[_Union[StepTimings, _Mapping]] = ..., hypothesis: _Optional[int] = ...) -> None: ...
 
 class AlignResponse(_message.Message):
-    __slots__ = ("viewpoint", "trajectory", "converged", "iterations", "coarse", "score", "timings", "silhouette_png", "template_id", "hypothesis")
+    __slots__ = ("viewpoint", "trajectory", "converged", "iterations", "coarse", "score", "timings", "silhouette_png", "template_id", "hypothesis", "guarded")
     VIEWPOINT_FIELD_NUMBER: _ClassVar[int]
     TRAJECTORY_FIELD_NUMBER: _ClassVar[int]
     CONVERGED_FIELD_NUMBER: _ClassVar[int]
@@ -216,6 +218,7 @@ class AlignResponse(_message.Message):
     SILHOUETTE_PNG_FIELD_NUMBER: _ClassVar[int]
     TEMPLATE_ID_FIELD_NUMBER: _ClassVar[int]
     HYPOTHESIS_FIELD_NUMBER: _ClassVar[int]
+    GUARDED_FIELD_NUMBER: _ClassVar[int]
     viewpoint: Viewpoint
     trajectory: _containers.RepeatedCompositeFieldContainer[AlignmentStep]
     converged: bool
@@ -226,7 +229,8 @@ class AlignResponse(_message.Message):
     silhouette_png: bytes
     template_id: str
     hypothesis: int
-    def __init__(self, viewpoint: _Optional[_Union[Viewpoint, _Mapping]] = ..., trajectory: _Optional[_Iterable[_Union[AlignmentStep, _Mapping]]] = ..., converged: _Optional[bool] = ..., iterations: _Optional[int] = ..., coarse: _Optional[_Union[Viewpoint, _Mapping]] = ..., score: _Optional[float] = ..., timings: _Optional[_Union[Timings, _Mapping]] = ..., silhouette_png: _Optional[bytes] = ..., template_id: _Optional[str] = ..., hypothesis: _Optional[int] = ...) -> None: ...
+    guarded: bool
+    def __init__(self, viewpoint: _Optional[_Union[Viewpoint, _Mapping]] = ..., trajectory: _Optional[_Iterable[_Union[AlignmentStep, _Mapping]]] = ..., converged: _Optional[bool] = ..., iterations: _Optional[int] = ..., coarse: _Optional[_Union[Viewpoint, _Mapping]] = ..., score: _Optional[float] = ..., timings: _Optional[_Union[Timings, _Mapping]] = ..., silhouette_png: _Optional[bytes] = ..., template_id: _Optional[str] = ..., hypothesis: _Optional[int] = ..., guarded: _Optional[bool] = ...) -> None: ...
 
 class AlignStreamResponse(_message.Message):
     __slots__ = ("step", "result")
