@@ -9,7 +9,7 @@ PROTO := proto/ispa/pose/v1/pose.proto
 # $(call needs,FILE,TARGET): stop with one line when FILE, which TARGET makes, is missing.
 needs = @test -e $(1) || { echo "make $@: $(1) is missing: run 'make $(2)' first" >&2; exit 1; }
 
-.PHONY: help setup apt venv serve test test-full grpcurl lint typecheck proto proto-check data sweethome3d generated heldout-generated eval-generated templates \
+.PHONY: help setup apt venv serve test test-full grpcurl lint typecheck proto proto-check data sweethome3d generated heldout-generated eval-generated templates cache-generated train-k \
         cache train export eval eval-apps bench bench-render test-container clean
 
 help: ## List the targets
@@ -118,6 +118,20 @@ cache: sweethome3d ## Render and featurize the training data (two processes, one
 train: cache ## Train every network on the cache (resumes from runs/train/checkpoint.pt), then export
 	$(VENV)/bin/ispa-train
 	$(MAKE) export
+
+# Candidate K of the model card (session 10): the shipped recipe on the generated furniture as
+# a second cache, pooled with `make cache`'s in training. GENERATED_INDEX: what `make generated`
+# writes (or any `ispa-import generated` index).
+GENERATED_INDEX ?= data/generated/index.json
+GENERATED_CACHE ?= data/cache/features-generated
+cache-generated: venv ## Render and featurize the shipped recipe on GENERATED_INDEX into GENERATED_CACHE (make generated first)
+	$(call needs,$(GENERATED_INDEX),generated)
+	$(PY) -m ispa_export.dataset --category chair --category bed --index $(GENERATED_INDEX) --cache $(GENERATED_CACHE) & \
+	$(PY) -m ispa_export.dataset --category sofa --category diningtable --index $(GENERATED_INDEX) --cache $(GENERATED_CACHE) & wait
+
+train-k: cache cache-generated ## Candidate K: train on both caches (frozen trunk; runs/train-k), export to build/models-k
+	$(VENV)/bin/ispa-train --cache data/cache/features --cache $(GENERATED_CACHE) --out runs/train-k
+	$(VENV)/bin/ispa-export --checkpoint runs/train-k/checkpoint.pt --out build/models-k
 
 export: venv ## Export the trained networks to models/ (ONNX + manifest, parity-checked)
 	$(call needs,runs/train/checkpoint.pt,train)
