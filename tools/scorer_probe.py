@@ -112,12 +112,7 @@ def main(argv: list[str] | None = None) -> dict[str, list[dict[str, list[float]]
         made.append(ProbedEvaluation(**kw))  # type: ignore[arg-type]
         return made[-1]
 
-    plain = evaluate.Evaluation
-    evaluate.Evaluation = factory  # type: ignore[assignment,misc]
-    try:
-        evaluate.main(argv)
-    finally:
-        evaluate.Evaluation = plain  # type: ignore[misc]
+    evaluate.main(argv, evaluation=factory)
     print(summary(made[0].scores))
     return made[0].scores
 

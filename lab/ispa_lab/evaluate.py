@@ -30,6 +30,7 @@ import logging
 import math
 import os
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -624,7 +625,7 @@ def write_model_card(path: Path, rep: dict[str, Any], command: str) -> None:
     path.write_text(head + begin + body + end + tail)
 
 
-def main(argv: list[str] | None = None) -> None:
+def main(argv: list[str] | None = None, evaluation: Callable[..., Evaluation] = Evaluation) -> None:
     """CLI of ``ispa-eval``."""
     ap = argparse.ArgumentParser(prog="ispa-eval", description=__doc__)
     src = ap.add_mutually_exclusive_group(required=True)
@@ -722,7 +723,7 @@ def main(argv: list[str] | None = None) -> None:
         mirror=a.mirror,
         guard_deg=a.guard,
     )
-    ev = Evaluation(
+    ev = evaluation(
         models=models,
         templates=TemplateRegistry.load(a.templates),
         backgrounds=load_backgrounds(a.backgrounds) if a.photos is None else [],

@@ -18,8 +18,7 @@ import numpy as np
 import pytest
 from conftest import MODELS, TEMPLATES
 
-import ispa_lab.evaluate
-from ispa_lab.evaluate import Evaluation, main, read_labelled_photos
+from ispa_lab.evaluate import main, read_labelled_photos
 from ispa_server.geometry import Viewpoint, geodesic_error_deg
 from ispa_server.rendering import RendererUnavailable, TemplateRenderer
 from ispa_server.templates import TemplateRegistry
@@ -141,7 +140,6 @@ def test_scorer_probe_scores_the_labelled_view_against_its_turns(photo_dir: Path
         assert photo["cnn_r"][0] > photo["cnn_r"][2]
     sofa = scores["sofa"][0]["cnn_r"]
     assert sofa[2] > sofa[0]
-    assert ispa_lab.evaluate.Evaluation is Evaluation  # the probe restored ispa-eval's class
 
 
 def test_labels_are_validated(tmp_path: Path) -> None:
