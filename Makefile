@@ -63,10 +63,16 @@ data/sweethome3d/index.json: | venv
 	$(VENV)/bin/ispa-import sweethome3d --out data/sweethome3d --cache data/cache
 
 INFINIGEN_VENV ?= .venv-infinigen
-# category:Factory:first-last seeds; two processes, split by category (see tools/infinigen/generate.py)
-GENERATED_A := chair:ChairFactory:0-79 chair:OfficeChairFactory:0-79 \
-               diningtable:TableDiningFactory:0-119
-GENERATED_B := sofa:SofaFactory:0-89 sofa:ArmChairFactory:0-29 bed:BedFrameFactory:0-119 bed:BedFactory:0-9
+# category:Factory:first-last seeds; two processes, split by category (see tools/infinigen/generate.py),
+# about 30 min on 2 cores. About 290 per category are kept (broken seeds are rejected), so that
+# with Sweet Home 3D's training split every category has 300+ training shapes (candidate K2 of the
+# model card was trained on exactly these; the shipped networks on none). Not used: Infinigen's
+# BarChairFactory (no backrest by which the check could verify the front: all of seeds 0-59 were
+# rejected) and, unless asked, its BedFactory (a duvet by two cloth simulations, ~7 min an
+# asset): GENERATED_EXTRA=bed:BedFactory:0-9 joins process B.
+GENERATED_A ?= chair:ChairFactory:0-169 chair:OfficeChairFactory:0-119 bed:BedFrameFactory:0-339
+GENERATED_B ?= sofa:SofaFactory:0-219 sofa:ArmChairFactory:0-79 diningtable:TableDiningFactory:0-309
+GENERATED_EXTRA ?=
 
 $(INFINIGEN_VENV)/.installed:
 	/usr/bin/python3.11 -m venv $(INFINIGEN_VENV)
@@ -74,23 +80,27 @@ $(INFINIGEN_VENV)/.installed:
 	$(INFINIGEN_VENV)/bin/pip install -q infinigen==1.15.5
 	touch $@
 
-generated: venv $(INFINIGEN_VENV)/.installed ## Generate procedural training furniture with Infinigen (hours on 2 cores; resumable) into data/generated
+generated: venv $(INFINIGEN_VENV)/.installed ## Generate procedural training furniture with Infinigen (~30 min on 2 cores; resumable) into data/generated
 	$(INFINIGEN_VENV)/bin/python tools/infinigen/generate.py data/generated-raw $(GENERATED_A) > data/generated-a.log 2>&1 & \
-	$(INFINIGEN_VENV)/bin/python tools/infinigen/generate.py data/generated-raw $(GENERATED_B) > data/generated-b.log 2>&1 & wait
+	$(INFINIGEN_VENV)/bin/python tools/infinigen/generate.py data/generated-raw $(GENERATED_B) $(GENERATED_EXTRA) > data/generated-b.log 2>&1 & wait
 	$(VENV)/bin/ispa-import generated data/generated-raw --out data/generated
 
 # Held-out generated furniture: seeds far from the training ranges (never trained on), for ispa-eval --meshes.
 HELDOUT_GENERATED := chair:ChairFactory:900-905 chair:OfficeChairFactory:900-903 sofa:SofaFactory:900-905 \
                      sofa:ArmChairFactory:900-903 diningtable:TableDiningFactory:900-909 bed:BedFrameFactory:900-909
 
-heldout-generated: $(INFINIGEN_VENV)/.installed ## Generate the held-out Infinigen furniture into data/heldout-generated (~15 min)
+heldout-generated: $(INFINIGEN_VENV)/.installed ## Generate the held-out Infinigen furniture into data/heldout-generated (~5 min)
 	$(INFINIGEN_VENV)/bin/python tools/infinigen/generate.py data/heldout-generated $(HELDOUT_GENERATED)
 
+# The consensus guard (ispa-eval --guard): 0 (off) as the server answers by default
+# (ISPA_DEFAULT_CONSENSUS_GUARD_DEG); e.g. EVAL_GUARD=45 to measure it.
+EVAL_GUARD ?= 0
 eval-generated: venv ## ispa-eval --meshes on each category of data/heldout-generated; writes build/eval-generated-<category>.json
 	$(call needs,data/heldout-generated/chair,heldout-generated)
 	for c in chair sofa diningtable bed; do \
 	  $(VENV)/bin/ispa-eval --meshes data/heldout-generated/$$c --category $$c --up z --front=-y \
-	    --backgrounds /usr/share/backgrounds/mate/nature --count 50 --seed 7 --json build/eval-generated-$$c.json || exit 1; \
+	    --backgrounds /usr/share/backgrounds/mate/nature --count 50 --seed 7 --guard $(EVAL_GUARD) \
+	    --json build/eval-generated-$$c.json --records build/eval-generated-$$c.jsonl || exit 1; \
 	done
 
 data: sweethome3d generated ## All training and evaluation meshes: Sweet Home 3D import + generated furniture
@@ -119,8 +129,8 @@ train: cache ## Train every network on the cache (resumes from runs/train/checkp
 	$(VENV)/bin/ispa-train
 	$(MAKE) export
 
-# Candidate K of the model card (session 10): the shipped recipe on the generated furniture as
-# a second cache, pooled with `make cache`'s in training. GENERATED_INDEX: what `make generated`
+# Candidates K/K2 of the model card (sessions 10-11): the shipped recipe on the generated furniture
+# as a second cache, pooled with `make cache`'s in training. GENERATED_INDEX: what `make generated`
 # writes (or any `ispa-import generated` index).
 GENERATED_INDEX ?= data/generated/index.json
 GENERATED_CACHE ?= data/cache/features-generated
@@ -129,7 +139,7 @@ cache-generated: venv ## Render and featurize the shipped recipe on GENERATED_IN
 	$(PY) -m ispa_export.dataset --category chair --category bed --index $(GENERATED_INDEX) --cache $(GENERATED_CACHE) & \
 	$(PY) -m ispa_export.dataset --category sofa --category diningtable --index $(GENERATED_INDEX) --cache $(GENERATED_CACHE) & wait
 
-train-k: cache cache-generated ## Candidate K: train on both caches (frozen trunk; runs/train-k), export to build/models-k
+train-k: cache cache-generated ## Candidate K2: train on both caches (frozen trunk; runs/train-k), export to build/models-k
 	$(VENV)/bin/ispa-train --cache data/cache/features --cache $(GENERATED_CACHE) --out runs/train-k
 	$(VENV)/bin/ispa-export --checkpoint runs/train-k/checkpoint.pt --out build/models-k
 
@@ -139,7 +149,7 @@ export: venv ## Export the trained networks to models/ (ONNX + manifest, parity-
 
 eval: sweethome3d ## Evaluate the committed models on the held-out instances; writes models/evaluation.json and the model card table
 	$(VENV)/bin/ispa-eval --index data/sweethome3d/index.json --split test --backgrounds /usr/share/backgrounds/mate/nature \
-	  --count 50 --seed 7 --json models/evaluation.json --plot docs/evaluation.png --model-card models/README.md
+	  --count 50 --seed 7 --guard $(EVAL_GUARD) --json models/evaluation.json --plot docs/evaluation.png --model-card models/README.md
 
 eval-apps: sweethome3d ## Measure the applications (localization, part transfer) on held-out meshes; writes build/localize.json, build/parts.json
 	$(PY) -m ispa_lab.applications_eval localize --episodes 50 --survey 12 --survey 0 --strips build/strips --n-strips 1 --json build/localize.json & \

@@ -181,6 +181,11 @@ def load_category(
     }
     for folder in caches:
         path = Path(folder) / f"{category}.npz"
+        if not path.is_file():
+            raise FileNotFoundError(
+                f"{path} is missing: render it with python -m ispa_export.dataset --cache {folder} "
+                "(make cache, make cache-generated) or leave the folder out (--cache)"
+            )
         with np.load(path) as z:
             if feature_blocks(z) != blocks:
                 raise ValueError(

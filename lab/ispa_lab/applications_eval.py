@@ -119,6 +119,7 @@ def load_setup(a: argparse.Namespace) -> Setup:
         tau=defaults.tau,
         max_iterations=a.max_iterations or defaults.max_iterations,
         hypotheses=a.hypotheses or defaults.coarse_hypotheses,
+        guard_deg=defaults.consensus_guard_deg if a.guard is None else a.guard,
     )
     return Setup(
         models=models,
@@ -496,6 +497,10 @@ def build_parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     common.add_argument("--max-iterations", type=int, default=None, help="default: server's")
     common.add_argument("--hypotheses", type=int, default=None, help="default: server's")
+    common.add_argument(
+        "--guard", type=float, default=None, metavar="DEG",
+        help="the consensus guard (AlignOptions.guard_deg; 0 = off); default: server's",
+    )  # fmt: skip
     common.add_argument("--json", type=Path)
     ap = argparse.ArgumentParser(prog="python -m ispa_lab.applications_eval")
     sub = ap.add_subparsers(dest="command", required=True)
@@ -539,6 +544,7 @@ def main(argv: list[str] | None = None) -> None:
             "tau_deg": list(setup.options.tau),
             "max_iterations": setup.options.max_iterations,
             "hypotheses": setup.options.hypotheses,
+            "consensus_guard_deg": setup.options.guard_deg,
             "template_image_size": setup.image_size,
         },
         "models_trained": setup.trained,

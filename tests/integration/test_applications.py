@@ -27,12 +27,15 @@ from ispa_client.angles import geodesic_error_deg, relative_delta
 from ispa_client.cli import main as cli_main
 from ispa_client.localization import ServiceLocalizer, move_camera, run_episode
 from ispa_export.synthesis import synthesize
+from ispa_lab.applications_eval import build_parser, load_setup
 from ispa_lab.localization import CameraSimulator
 from ispa_server.geometry import Viewpoint as ServerViewpoint
 from ispa_server.meshes import merged_mesh, to_scene
 from ispa_server.parts import label_faces
 from ispa_server.preprocess import BOX_MARGIN
 from ispa_server.rendering import TemplateRenderer
+from ispa_server.sessions import default_options
+from ispa_server.settings import ServerSettings
 
 SKIMAGE_DATA = Path(skimage.__file__).parent / "data"
 """Background photos of the tests (the same as conftest's)."""
@@ -226,3 +229,19 @@ def test_cli_localize_simulate_writes_a_strip_and_parts_an_overlay(
     assert "wrote" in capsys.readouterr().out
     with Image.open(labels) as a, Image.open(overlay) as b:
         assert a.mode == "L" and b.mode == "RGB" and a.size == b.size == (256, 256)
+
+
+def test_applications_eval_aligns_with_the_servers_defaults(tmp_path: Path) -> None:
+    """``make eval-apps`` measures what the service answers: the server's default options,
+    the consensus guard included, unless the command line says otherwise."""
+    Image.fromarray(np.full((64, 64, 3), 90, np.uint8)).save(tmp_path / "bg.png")
+    server = default_options(ServerSettings(metrics_port=None))
+    a = build_parser().parse_args(["parts", "--backgrounds", str(tmp_path)])
+    o = load_setup(a).options
+    assert (o.guard_deg, o.hypotheses, o.max_iterations) == (
+        server.consensus_guard_deg,
+        server.coarse_hypotheses,
+        server.max_iterations,
+    )
+    a = build_parser().parse_args(["parts", "--backgrounds", str(tmp_path), "--guard", "45"])
+    assert load_setup(a).options.guard_deg == 45.0

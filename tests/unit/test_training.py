@@ -290,6 +290,14 @@ def test_cli_cache_is_repeatable(monkeypatch: pytest.MonkeyPatch) -> None:
     assert (seen[1].cache, seen[1].more_caches) == (T.TrainConfig().cache, ())
 
 
+def test_a_missing_cache_says_how_to_make_it(cache: Path, tmp_path: Path) -> None:
+    cfg = T.TrainConfig(
+        categories=("chair",), cache=str(cache), more_caches=(str(tmp_path / "none"),)
+    )
+    with pytest.raises(FileNotFoundError, match="make cache-generated"):
+        T.PairSource(cfg)
+
+
 def test_a_cache_without_grid_multisample_was_rendered_with_4x_msaa(cache: Path) -> None:
     with np.load(cache / "chair.npz") as z:
         assert D.grid_multisample(z) == 4
