@@ -677,6 +677,11 @@ def main(argv: list[str] | None = None, evaluation: Callable[..., Evaluation] = 
         help="clip every iteration's azimuth change to ± this (AlignOptions.max_azimuth_step)",
     )  # fmt: skip
     ap.add_argument(
+        "--max-jump", type=float, default=AlignOptions.max_jump_deg, metavar="DEG",
+        help="end a hypothesis before a later iteration that turns the azimuth by more than "
+        "this (AlignOptions.max_jump_deg; 180: off)",
+    )  # fmt: skip
+    ap.add_argument(
         "--photo-fov", type=float, default=YFOV_DEG,
         help="vertical field of view of the synthetic photos, degrees (a phone's: ~50); the "
         "camera moves closer so the object keeps its size",
@@ -720,6 +725,7 @@ def main(argv: list[str] | None = None, evaluation: Callable[..., Evaluation] = 
         flip=a.flip,
         direct_start=a.direct_start,
         max_azimuth_step=a.max_azimuth_step,
+        max_jump_deg=a.max_jump,
         mirror=a.mirror,
         guard_deg=a.guard,
     )
@@ -772,6 +778,7 @@ def main(argv: list[str] | None = None, evaluation: Callable[..., Evaluation] = 
         "flip": a.flip,
         "direct_start": a.direct_start,
         "max_azimuth_step": a.max_azimuth_step,
+        "max_jump_deg": a.max_jump,
         "mirror": a.mirror,
         "guard_deg": a.guard,
         "photo_fov_deg": a.photo_fov,

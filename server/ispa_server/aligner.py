@@ -131,6 +131,11 @@ class AlignOptions:
         The consensus guard (step 7 of the module docstring), in degrees; 0 turns it
         off. Needs a model set with the direct classifier (ignored without one) and is
         ignored with ``start``.
+    max_jump_deg : float
+        After a hypothesis' first iteration, an iteration that would turn the azimuth by
+        more than this ends the hypothesis where it stands (the step is dropped: not in
+        the trajectory, not streamed). CNN_R on unseen shapes often swings by ~90° from
+        one iteration to the next; 180 leaves every step in.
     """
 
     tau: tuple[float, float, float] = (1.0, 1.0, 1.0)
@@ -142,6 +147,7 @@ class AlignOptions:
     direct_start: bool = False
     max_azimuth_step: float = 180.0
     guard_deg: float = 0.0
+    max_jump_deg: float = 180.0
 
     def validate(self) -> None:
         """Raise :class:`InvalidInput` on out-of-range options."""
@@ -156,6 +162,8 @@ class AlignOptions:
             raise InvalidInput("max_azimuth_step must be in (0, 180] degrees")
         if not (np.isfinite(self.guard_deg) and 0 <= self.guard_deg <= 180):
             raise InvalidInput("guard_deg must be in [0, 180] degrees")
+        if not (np.isfinite(self.max_jump_deg) and 0 < self.max_jump_deg <= 180):
+            raise InvalidInput("max_jump_deg must be in (0, 180] degrees")
         if self.start is not None and not all(np.isfinite(self.start.angles())):
             raise InvalidInput("start viewpoint must be finite")
 
@@ -686,10 +694,12 @@ class Aligner:
             clock.render += s.timings.render_ms
             clock.features += s.timings.features_ms
             clock.inference += s.timings.inference_ms
+            moved = s.moved(estimate)
+            if steps and abs(moved[0]) > opts.max_jump_deg:
+                return Hypothesis(index, start, tuple(steps), converged=False)
             steps.append(s)
             if on_step is not None:
                 on_step(s)
-            moved = s.moved(estimate)
             estimate = s.updated
             if all(abs(x) < t for x, t in zip(moved, opts.tau, strict=True)):
                 return Hypothesis(index, start, tuple(steps), converged=True)

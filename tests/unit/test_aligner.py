@@ -182,6 +182,49 @@ def test_max_azimuth_step_clips_every_iterations_azimuth_change() -> None:
     assert abs(res.trajectory[0].delta[0]) > 100.0
 
 
+@dataclass
+class SwingsAfter:
+    """Wraps a runner: after ``after`` pose-head calls CNN_R answers Δθ = ``swing`` every
+    time, as it swings on shapes it never saw."""
+
+    inner: OracleRunner
+    after: int
+    swing: float = 90.0
+    pose_calls: int = 0
+
+    def run(self, name: str, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        out = self.inner.run(name, feeds)
+        if name == "pose":
+            self.pose_calls += 1
+            if self.pose_calls > self.after:
+                out["d_azimuth"] = logits(
+                    AZIMUTH_BINS.n, int(AZIMUTH_BINS.encode(self.swing)), 50.0
+                )
+        return out
+
+
+def test_max_jump_ends_a_hypothesis_before_a_later_swing() -> None:
+    start = Viewpoint(TRUTH.azimuth + 120.0, TRUTH.elevation, 0.0).wrapped()
+
+    def align(**kw: object):  # type: ignore[no-untyped-def]
+        r = FakeRenderer()
+        runner = SwingsAfter(OracleRunner(r, TRUTH), after=2)
+        steps: list[AlignStep] = []
+        opts = AlignOptions(start=start, tau=(0.0,) * 3, max_iterations=5, **kw)  # type: ignore[arg-type]
+        return Aligner(runner).align(r, PHOTO, options=opts, on_step=steps.append), steps, r  # type: ignore[arg-type]
+
+    # The first step may turn by anything (120° here); the oracle then stands at the truth
+    # (a 0° step); the third step would swing by 90° and ends the hypothesis instead.
+    res, streamed, r = align(max_jump_deg=45.0)
+    assert abs(res.trajectory[0].moved(start)[0]) > 100.0
+    assert res.iterations == len(res.trajectory) == len(streamed) == 2
+    assert len(r.rendered) == 3  # the swing was computed, then dropped
+    assert not res.converged and az_gap(res.viewpoint, TRUTH) < 1.0
+    # Off (the default): every swing is taken.
+    res, streamed, _ = align()
+    assert res.iterations == len(streamed) == 5 and az_gap(res.viewpoint, TRUTH) > 80.0
+
+
 def test_tau_zero_runs_exactly_max_iterations() -> None:
     aligner, r, _ = setup()
     res = aligner.align(r, PHOTO, options=AlignOptions(tau=(0.0, 0.0, 0.0), max_iterations=7))  # type: ignore[arg-type]
@@ -460,6 +503,9 @@ def test_mirror_of_a_start_is_mirrored_and_the_mirrored_run_sees_the_mirrored_cr
         AlignOptions(guard_deg=-1.0),
         AlignOptions(guard_deg=180.5),
         AlignOptions(guard_deg=math.nan),
+        AlignOptions(max_jump_deg=0.0),
+        AlignOptions(max_jump_deg=181.0),
+        AlignOptions(max_jump_deg=math.nan),
     ],
 )
 def test_validate_rejects_out_of_range_options(opts: AlignOptions) -> None:
@@ -482,6 +528,8 @@ def test_validate_rejects_out_of_range_options(opts: AlignOptions) -> None:
         AlignOptions(max_azimuth_step=180.0),
         AlignOptions(guard_deg=0.0),
         AlignOptions(guard_deg=180.0),
+        AlignOptions(max_jump_deg=0.5),
+        AlignOptions(max_jump_deg=180.0),
     ],
 )
 def test_validate_accepts_the_limits(opts: AlignOptions) -> None:
