@@ -92,14 +92,15 @@ HELDOUT_GENERATED := chair:ChairFactory:900-905 chair:OfficeChairFactory:900-903
 heldout-generated: $(INFINIGEN_VENV)/.installed ## Generate the held-out Infinigen furniture into data/heldout-generated (~5 min)
 	$(INFINIGEN_VENV)/bin/python tools/infinigen/generate.py data/heldout-generated $(HELDOUT_GENERATED)
 
-# The consensus guard (ispa-eval --guard): 0 (off) as the server answers by default
-# (ISPA_DEFAULT_CONSENSUS_GUARD_DEG); e.g. EVAL_GUARD=45 to measure it.
+# The loop as the server runs it by default: the consensus guard off (ISPA_DEFAULT_CONSENSUS_GUARD_DEG;
+# e.g. EVAL_GUARD=45 to measure it) and every step taken (ISPA_MAX_JUMP_DEG; e.g. EVAL_MAX_JUMP=45).
 EVAL_GUARD ?= 0
+EVAL_MAX_JUMP ?= 180
 eval-generated: venv ## ispa-eval --meshes on each category of data/heldout-generated; writes build/eval-generated-<category>.json
 	$(call needs,data/heldout-generated/chair,heldout-generated)
 	for c in chair sofa diningtable bed; do \
 	  $(VENV)/bin/ispa-eval --meshes data/heldout-generated/$$c --category $$c --up z --front=-y \
-	    --backgrounds /usr/share/backgrounds/mate/nature --count 50 --seed 7 --guard $(EVAL_GUARD) \
+	    --backgrounds /usr/share/backgrounds/mate/nature --count 50 --seed 7 --guard $(EVAL_GUARD) --max-jump $(EVAL_MAX_JUMP) \
 	    --json build/eval-generated-$$c.json --records build/eval-generated-$$c.jsonl || exit 1; \
 	done
 
@@ -149,7 +150,7 @@ export: venv ## Export the trained networks to models/ (ONNX + manifest, parity-
 
 eval: sweethome3d ## Evaluate the committed models on the held-out instances; writes models/evaluation.json and the model card table
 	$(VENV)/bin/ispa-eval --index data/sweethome3d/index.json --split test --backgrounds /usr/share/backgrounds/mate/nature \
-	  --count 50 --seed 7 --guard $(EVAL_GUARD) --json models/evaluation.json --plot docs/evaluation.png --model-card models/README.md
+	  --count 50 --seed 7 --guard $(EVAL_GUARD) --max-jump $(EVAL_MAX_JUMP) --json models/evaluation.json --plot docs/evaluation.png --model-card models/README.md
 
 eval-apps: sweethome3d ## Measure the applications (localization, part transfer) on held-out meshes; writes build/localize.json, build/parts.json
 	$(PY) -m ispa_lab.applications_eval localize --episodes 50 --survey 12 --survey 0 --strips build/strips --n-strips 1 --json build/localize.json & \

@@ -120,6 +120,7 @@ def load_setup(a: argparse.Namespace) -> Setup:
         max_iterations=a.max_iterations or defaults.max_iterations,
         hypotheses=a.hypotheses or defaults.coarse_hypotheses,
         guard_deg=defaults.consensus_guard_deg if a.guard is None else a.guard,
+        max_jump_deg=settings.max_jump_deg if a.max_jump is None else a.max_jump,
     )
     return Setup(
         models=models,
@@ -501,6 +502,10 @@ def build_parser() -> argparse.ArgumentParser:
         "--guard", type=float, default=None, metavar="DEG",
         help="the consensus guard (AlignOptions.guard_deg; 0 = off); default: server's",
     )  # fmt: skip
+    common.add_argument(
+        "--max-jump", type=float, default=None, metavar="DEG",
+        help="AlignOptions.max_jump_deg (180 = off); default: server's",
+    )  # fmt: skip
     common.add_argument("--json", type=Path)
     ap = argparse.ArgumentParser(prog="python -m ispa_lab.applications_eval")
     sub = ap.add_subparsers(dest="command", required=True)
@@ -545,6 +550,7 @@ def main(argv: list[str] | None = None) -> None:
             "max_iterations": setup.options.max_iterations,
             "hypotheses": setup.options.hypotheses,
             "consensus_guard_deg": setup.options.guard_deg,
+            "max_jump_deg": setup.options.max_jump_deg,
             "template_image_size": setup.image_size,
         },
         "models_trained": setup.trained,

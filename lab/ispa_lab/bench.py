@@ -184,6 +184,8 @@ def _median(xs: Sequence[float]) -> float:
 SERVER_THREADS: int = ServerSettings.model_fields["inference_threads"].default
 """onnxruntime threads of the in-process loops: the server's default, so both sides of a
 comparison run the networks alike."""
+SERVER_MAX_JUMP: float = ServerSettings.model_fields["max_jump_deg"].default
+"""The server's default ``max_jump_deg``: the in-process loops run as the served one does."""
 
 
 def _server_args(cfg: BenchConfig, *extra: str) -> list[str]:
@@ -239,7 +241,10 @@ def bench_latency(cfg: BenchConfig, photos: list[HeldOutPhoto]) -> dict[str, Any
         rgb = decode_encoded(photo.png, MAX_PIXELS)
         t1 = time.perf_counter()
         res = aligner.align(
-            renderer, rgb, photo.box, AlignOptions(tau=(0.0, 0.0, 0.0), max_iterations=n)
+            renderer,
+            rgb,
+            photo.box,
+            AlignOptions(tau=(0.0, 0.0, 0.0), max_iterations=n, max_jump_deg=SERVER_MAX_JUMP),
         )
         t2 = time.perf_counter()
         inproc_cpu.append(cpu_seconds() - c0)
@@ -447,12 +452,12 @@ def bench_reference(cfg: BenchConfig, photos: list[HeldOutPhoto]) -> dict[str, A
                 )
             r = renderers[p.category]
             if i == 0:  # warm both paths once
-                aligner.align(r, p.rgb, p.box, AlignOptions())
+                aligner.align(r, p.rgb, p.box, AlignOptions(max_jump_deg=SERVER_MAX_JUMP))
                 reference.align(r, p.rgb, p.box, np.random.default_rng(0))
 
             def ours(p: HeldOutPhoto = p, r: TemplateRenderer = r) -> None:
                 t0 = time.perf_counter()
-                res = aligner.align(r, p.rgb, p.box, AlignOptions())
+                res = aligner.align(r, p.rgb, p.box, AlignOptions(max_jump_deg=SERVER_MAX_JUMP))
                 ours_ms.append((time.perf_counter() - t0) * 1000)
                 ours_err.append(geodesic_error_deg(res.viewpoint, p.truth))
                 iters.append(res.iterations)

@@ -243,5 +243,9 @@ def test_applications_eval_aligns_with_the_servers_defaults(tmp_path: Path) -> N
         server.coarse_hypotheses,
         server.max_iterations,
     )
-    a = build_parser().parse_args(["parts", "--backgrounds", str(tmp_path), "--guard", "45"])
-    assert load_setup(a).options.guard_deg == 45.0
+    assert o.max_jump_deg == ServerSettings(metrics_port=None).max_jump_deg
+    a = build_parser().parse_args(
+        ["parts", "--backgrounds", str(tmp_path), "--guard", "45", "--max-jump", "30"]
+    )
+    o = load_setup(a).options
+    assert (o.guard_deg, o.max_jump_deg) == (45.0, 30.0)

@@ -11,7 +11,7 @@ from ispa.pose.v1 import pose_pb2
 from ispa_server import converters as conv
 from ispa_server.aligner import AlignResult, AlignStep, StepTimings, Timings
 from ispa_server.calls import request_id_from, token_matches
-from ispa_server.core import Alignment
+from ispa_server.core import Alignment, PoseCore
 from ispa_server.errors import InvalidImage, InvalidRequest
 from ispa_server.geometry import DEFAULT_DISTANCE, Viewpoint, relative_delta
 from ispa_server.main import parse_args
@@ -139,6 +139,18 @@ def test_settings_env_prefix_and_overrides(monkeypatch: pytest.MonkeyPatch) -> N
         ServerSettings(tls_cert=Path("cert.pem"))
     with pytest.raises(ValueError):
         ServerSettings(default_image_size=50)
+    monkeypatch.setenv("ISPA_MAX_JUMP_DEG", "45")
+    assert ServerSettings().max_jump_deg == 45.0
+    for bad in (0.0, 181.0):
+        with pytest.raises(ValueError):
+            ServerSettings(max_jump_deg=bad)
+
+
+def test_every_alignment_gets_the_servers_max_jump() -> None:
+    core = PoseCore(None, None, None, DEFAULTS, None, max_jump_deg=45.0)  # type: ignore[arg-type]
+    assert core._options(DEFAULTS, None, None).max_jump_deg == 45.0
+    off = PoseCore(None, None, None, DEFAULTS, None)  # type: ignore[arg-type]
+    assert off._options(DEFAULTS, None, None).max_jump_deg == 180.0
 
 
 def test_every_setting_has_a_docstring() -> None:
