@@ -184,8 +184,12 @@ def _median(xs: Sequence[float]) -> float:
 SERVER_THREADS: int = ServerSettings.model_fields["inference_threads"].default
 """onnxruntime threads of the in-process loops: the server's default, so both sides of a
 comparison run the networks alike."""
-SERVER_MAX_JUMP: float = ServerSettings.model_fields["max_jump_deg"].default
-"""The server's default ``max_jump_deg``: the in-process loops run as the served one does."""
+
+
+def served_max_jump() -> float:
+    """``max_jump_deg`` of the server subprocesses, which inherit this environment (so an
+    ``ISPA_MAX_JUMP_DEG`` applies to both sides): the in-process loops run as they do."""
+    return ServerSettings(metrics_port=None).max_jump_deg
 
 
 def _server_args(cfg: BenchConfig, *extra: str) -> list[str]:
@@ -229,6 +233,7 @@ def bench_latency(cfg: BenchConfig, photos: list[HeldOutPhoto]) -> dict[str, Any
     timed = TimedRunner(models.networks)
     aligner = models.aligner(timed)
     renderer = models.template_renderer(template, DEFAULT_SIZE)
+    max_jump = served_max_jump()
     chairs = [p for p in photos if p.category == cfg.category] or photos
 
     inproc_cpu: list[float] = []
@@ -244,7 +249,7 @@ def bench_latency(cfg: BenchConfig, photos: list[HeldOutPhoto]) -> dict[str, Any
             renderer,
             rgb,
             photo.box,
-            AlignOptions(tau=(0.0, 0.0, 0.0), max_iterations=n, max_jump_deg=SERVER_MAX_JUMP),
+            AlignOptions(tau=(0.0, 0.0, 0.0), max_iterations=n, max_jump_deg=max_jump),
         )
         t2 = time.perf_counter()
         inproc_cpu.append(cpu_seconds() - c0)
@@ -441,6 +446,7 @@ def bench_reference(cfg: BenchConfig, photos: list[HeldOutPhoto]) -> dict[str, A
     models = ModelSet.load(cfg.models, threads=SERVER_THREADS)
     aligner = models.aligner()
     reference = ReferenceLoop(aligner)
+    max_jump = served_max_jump()
     rng = np.random.default_rng(cfg.seed)
     renderers: dict[str, TemplateRenderer] = {}
     ours_ms, ref_ms, ours_err, ref_err, iters = [], [], [], [], []
@@ -452,12 +458,12 @@ def bench_reference(cfg: BenchConfig, photos: list[HeldOutPhoto]) -> dict[str, A
                 )
             r = renderers[p.category]
             if i == 0:  # warm both paths once
-                aligner.align(r, p.rgb, p.box, AlignOptions(max_jump_deg=SERVER_MAX_JUMP))
+                aligner.align(r, p.rgb, p.box, AlignOptions(max_jump_deg=max_jump))
                 reference.align(r, p.rgb, p.box, np.random.default_rng(0))
 
             def ours(p: HeldOutPhoto = p, r: TemplateRenderer = r) -> None:
                 t0 = time.perf_counter()
-                res = aligner.align(r, p.rgb, p.box, AlignOptions(max_jump_deg=SERVER_MAX_JUMP))
+                res = aligner.align(r, p.rgb, p.box, AlignOptions(max_jump_deg=max_jump))
                 ours_ms.append((time.perf_counter() - t0) * 1000)
                 ours_err.append(geodesic_error_deg(res.viewpoint, p.truth))
                 iters.append(res.iterations)
