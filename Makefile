@@ -93,7 +93,7 @@ heldout-generated: $(INFINIGEN_VENV)/.installed ## Generate the held-out Infinig
 	$(INFINIGEN_VENV)/bin/python tools/infinigen/generate.py data/heldout-generated $(HELDOUT_GENERATED)
 
 # The loop as the server runs it by default: the consensus guard off (ISPA_DEFAULT_CONSENSUS_GUARD_DEG;
-# e.g. EVAL_GUARD=45 to measure it) and every step taken (ISPA_MAX_JUMP_DEG; e.g. EVAL_MAX_JUMP=45).
+# e.g. EVAL_GUARD=45 to measure it) and every step taken (ISPA_DEFAULT_MAX_JUMP_DEG; e.g. EVAL_MAX_JUMP=45).
 EVAL_GUARD ?= 0
 EVAL_MAX_JUMP ?= 180
 eval-generated: venv ## ispa-eval --meshes on each category of data/heldout-generated; writes build/eval-generated-<category>.json

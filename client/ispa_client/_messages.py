@@ -74,6 +74,7 @@ def session_options_msg(
     coarse_hypotheses: int | None,
     flip_hypotheses: bool | None = None,
     consensus_guard_deg: float | None = None,
+    max_jump_deg: float | None = None,
 ) -> pose_pb2.SessionOptions:
     """Session defaults; every None is left unset so the server picks its default."""
     msg = pose_pb2.SessionOptions()
@@ -90,6 +91,8 @@ def session_options_msg(
         msg.flip_hypotheses = flip_hypotheses
     if consensus_guard_deg is not None:
         msg.consensus_guard_deg = consensus_guard_deg
+    if max_jump_deg is not None:
+        msg.max_jump_deg = max_jump_deg
     return msg
 
 
@@ -243,6 +246,7 @@ def session_options(m: pose_pb2.SessionOptions) -> SessionOptions:
         coarse_hypotheses=m.coarse_hypotheses,
         flip_hypotheses=m.flip_hypotheses,
         consensus_guard_deg=m.consensus_guard_deg,
+        max_jump_deg=m.max_jump_deg if m.HasField("max_jump_deg") else 180.0,
     )
 
 

@@ -120,6 +120,7 @@ class AsyncPoseClient:
         coarse_hypotheses: int | None = None,
         flip_hypotheses: bool | None = None,
         consensus_guard_deg: float | None = None,
+        max_jump_deg: float | None = None,
     ) -> _SessionOpener:
         """Open a session: ``async with client.session("chair") as s`` or ``await``."""
         options = m.session_options_msg(
@@ -129,6 +130,7 @@ class AsyncPoseClient:
             coarse_hypotheses,
             flip_hypotheses,
             consensus_guard_deg,
+            max_jump_deg,
         )
         req = m.create_session_request(category, template_id, options)
         return _SessionOpener(self, req)

@@ -137,6 +137,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="the consensus guard in degrees, 0 off (default: the server's)",
     )
     p.add_argument(
+        "--max-jump",
+        type=float,
+        default=None,
+        metavar="DEG",
+        help="end a hypothesis before a later step turning the azimuth more than DEG, "
+        "180 off (default: the server's)",
+    )
+    p.add_argument(
         "--start",
         type=_floats(3),
         default=None,
@@ -288,6 +296,7 @@ def _align(client: PoseClient, args: argparse.Namespace) -> int:
         coarse_hypotheses=args.hypotheses,
         flip_hypotheses=args.flip,
         consensus_guard_deg=args.guard,
+        max_jump_deg=args.max_jump,
     ) as s:
         kwargs: dict[str, Any] = dict(
             box=args.box,

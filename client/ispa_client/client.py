@@ -138,6 +138,7 @@ class PoseClient:
         coarse_hypotheses: int | None = None,
         flip_hypotheses: bool | None = None,
         consensus_guard_deg: float | None = None,
+        max_jump_deg: float | None = None,
     ) -> Session:
         """Open a session on a category's default template or on ``template_id``.
 
@@ -151,6 +152,7 @@ class PoseClient:
             coarse_hypotheses,
             flip_hypotheses,
             consensus_guard_deg,
+            max_jump_deg,
         )
         req = m.create_session_request(category, template_id, options)
         resp = self._invoke(self._stub.CreateSession, req, policy=NO_RETRY)

@@ -159,6 +159,9 @@ class SessionOptions:
     """The consensus guard, degrees (0: off): where the coarse and the direct classifier
     agree within it and the refinement ends farther away, the answer is the direct
     classifier's estimate (``AlignmentResult.guarded``)."""
+    max_jump_deg: float = 180.0
+    """The largest azimuth turn of a refinement step after a hypothesis' first, degrees
+    (180: off): a step that would turn farther ends the hypothesis where it stands."""
 
 
 @dataclass(frozen=True)

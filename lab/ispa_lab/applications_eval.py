@@ -120,7 +120,7 @@ def load_setup(a: argparse.Namespace) -> Setup:
         max_iterations=a.max_iterations or defaults.max_iterations,
         hypotheses=a.hypotheses or defaults.coarse_hypotheses,
         guard_deg=defaults.consensus_guard_deg if a.guard is None else a.guard,
-        max_jump_deg=settings.max_jump_deg if a.max_jump is None else a.max_jump,
+        max_jump_deg=defaults.max_jump_deg if a.max_jump is None else a.max_jump,
     )
     return Setup(
         models=models,

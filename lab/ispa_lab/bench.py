@@ -188,8 +188,8 @@ comparison run the networks alike."""
 
 def served_max_jump() -> float:
     """``max_jump_deg`` of the server subprocesses, which inherit this environment (so an
-    ``ISPA_MAX_JUMP_DEG`` applies to both sides): the in-process loops run as they do."""
-    return ServerSettings(metrics_port=None).max_jump_deg
+    ``ISPA_DEFAULT_MAX_JUMP_DEG`` applies to both sides): the in-process loops run as they do."""
+    return ServerSettings(metrics_port=None).default_max_jump_deg
 
 
 def _server_args(cfg: BenchConfig, *extra: str) -> list[str]:

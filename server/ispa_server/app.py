@@ -204,7 +204,6 @@ class IspaServer:
             self.metrics,
             lazy_sessions=s.lazy_sessions,
             caller_scope=self._batcher.caller if self._batcher is not None else nullcontext,
-            max_jump_deg=s.max_jump_deg,
         )
         self.servicer.attach(self.core)
         self._sweeper = threading.Thread(target=self._sweep, name="session-sweeper", daemon=True)

@@ -129,6 +129,9 @@ def session_options(msg: pose_pb2.SessionOptions, defaults: SessionOptions) -> S
         consensus_guard_deg=float(msg.consensus_guard_deg)
         if msg.HasField("consensus_guard_deg")
         else defaults.consensus_guard_deg,
+        max_jump_deg=float(msg.max_jump_deg)
+        if msg.HasField("max_jump_deg")
+        else defaults.max_jump_deg,
     )
     problems = option_problems(o)
     if problems:
@@ -205,6 +208,7 @@ def options_msg(o: SessionOptions) -> pose_pb2.SessionOptions:
         coarse_hypotheses=o.coarse_hypotheses,
         flip_hypotheses=o.flip_hypotheses,
         consensus_guard_deg=o.consensus_guard_deg,
+        max_jump_deg=o.max_jump_deg,
     )
 
 

@@ -138,9 +138,6 @@ class PoseCore:
         Entered around every call that runs the networks several times: the inference
         batcher's :meth:`~ispa_server.batching.BatchingRunner.caller` when there is one
         (so that it knows when every caller is waiting on it), a no-op otherwise.
-    max_jump_deg : float
-        :attr:`~ispa_server.aligner.AlignOptions.max_jump_deg` of every alignment
-        (``ServerSettings.max_jump_deg``; 180 = off).
     """
 
     def __init__(
@@ -153,10 +150,8 @@ class PoseCore:
         *,
         lazy_sessions: bool = False,
         caller_scope: Callable[[], AbstractContextManager[object]] = nullcontext,
-        max_jump_deg: float = 180.0,
     ) -> None:
         self.lazy_sessions = lazy_sessions
-        self.max_jump_deg = max_jump_deg
         self.caller_scope = caller_scope
         self.registry = registry
         self.aligner = aligner
@@ -329,7 +324,7 @@ class PoseCore:
             hypotheses=session.coarse_hypotheses,
             flip=session.flip_hypotheses,
             guard_deg=session.consensus_guard_deg,
-            max_jump_deg=self.max_jump_deg,
+            max_jump_deg=session.max_jump_deg,
         )
         opts.validate()
         return opts

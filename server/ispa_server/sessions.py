@@ -67,6 +67,9 @@ class SessionOptions:
     consensus_guard_deg : float
         The consensus guard (:attr:`~ispa_server.aligner.AlignOptions.guard_deg`), degrees;
         0 is off.
+    max_jump_deg : float
+        The largest azimuth turn of a step after a hypothesis' first
+        (:attr:`~ispa_server.aligner.AlignOptions.max_jump_deg`), degrees; 180 is off.
     """
 
     image_size: int
@@ -75,6 +78,7 @@ class SessionOptions:
     coarse_hypotheses: int
     flip_hypotheses: bool = False
     consensus_guard_deg: float = 0.0
+    max_jump_deg: float = 180.0
 
 
 def option_problems(o: SessionOptions) -> list[str]:
@@ -95,6 +99,9 @@ def option_problems(o: SessionOptions) -> list[str]:
     g = o.consensus_guard_deg
     if not (isinstance(g, float) and math.isfinite(g) and 0.0 <= g <= 180.0):
         out.append("consensus_guard_deg must be a finite angle in 0..180 degrees")
+    j = o.max_jump_deg
+    if not (isinstance(j, float) and math.isfinite(j) and 0.0 < j <= 180.0):
+        out.append("max_jump_deg must be a finite angle in (0, 180] degrees")
     return out
 
 
@@ -108,6 +115,7 @@ def default_options(settings: ServerSettings) -> SessionOptions:
         coarse_hypotheses=settings.default_coarse_hypotheses,
         flip_hypotheses=settings.default_flip_hypotheses,
         consensus_guard_deg=float(settings.default_consensus_guard_deg),
+        max_jump_deg=float(settings.default_max_jump_deg),
     )
 
 
@@ -144,6 +152,8 @@ def _payload(spec: SessionSpec) -> str:
         opts["f"] = True
     if o.consensus_guard_deg:  # likewise
         opts["g"] = float(o.consensus_guard_deg)
+    if o.max_jump_deg != 180.0:  # likewise: absent = off
+        opts["j"] = float(o.max_jump_deg)
     doc = {"o": opts, "t": spec.template_id}
     text = json.dumps(doc, sort_keys=True, separators=(",", ":"), allow_nan=False)
     return _b64encode(text.encode("utf-8"))
@@ -203,6 +213,7 @@ def _spec_from_doc(doc: Any) -> SessionSpec:
         "g",
         "h",
         "i",
+        "j",
         "s",
         "t",
     }:
@@ -210,6 +221,8 @@ def _spec_from_doc(doc: Any) -> SessionSpec:
     if o.get("f", True) is not True:  # present only when on
         raise bad
     if not isinstance(o.get("g", 1.0), float) or o.get("g") == 0.0:  # present only when on
+        raise bad
+    if not isinstance(o.get("j", 1.0), float) or o.get("j") == 180.0:  # present only when on
         raise bad
     ints = [o["h"], o["i"], o["s"]]
     if not all(isinstance(v, int) and not isinstance(v, bool) for v in ints):
@@ -224,6 +237,7 @@ def _spec_from_doc(doc: Any) -> SessionSpec:
         coarse_hypotheses=o["h"],
         flip_hypotheses="f" in o,
         consensus_guard_deg=o.get("g", 0.0),
+        max_jump_deg=o.get("j", 180.0),
     )  # type: ignore[arg-type]
     problems = option_problems(options)
     if problems:

@@ -243,7 +243,7 @@ def test_applications_eval_aligns_with_the_servers_defaults(tmp_path: Path) -> N
         server.coarse_hypotheses,
         server.max_iterations,
     )
-    assert o.max_jump_deg == ServerSettings(metrics_port=None).max_jump_deg
+    assert o.max_jump_deg == server.max_jump_deg
     a = build_parser().parse_args(
         ["parts", "--backgrounds", str(tmp_path), "--guard", "45", "--max-jump", "30"]
     )

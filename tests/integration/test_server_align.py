@@ -6,6 +6,7 @@ import io
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
+from typing import Any
 
 import numpy as np
 import pytest
@@ -114,6 +115,36 @@ def test_consensus_guard_session_option_reaches_the_loop(
         assert r.guarded == (r.viewpoint != last)
         with pytest.raises(InvalidArgument, match="consensus_guard_deg"):
             client.session("chair", consensus_guard_deg=181.0)
+
+
+def test_max_jump_session_option_bounds_every_later_step(
+    server: RunningServer, heldout_chair: HeldOutPhoto
+) -> None:
+    """A session's max_jump_deg is in effect (the server's default: off): after each
+    hypothesis' first step no step in the trajectory turns the azimuth farther than it,
+    and with it off the same photo's trajectory has such a step (else the test says so)."""
+
+    def turns(r: Any) -> list[float]:
+        out, prev = [], {}
+        for st in r.trajectory:
+            if st.hypothesis in prev:
+                out.append(abs(wrap_angle(st.updated.azimuth - prev[st.hypothesis])))
+            prev[st.hypothesis] = st.updated.azimuth
+        return out
+
+    with PoseClient(server.target, timeout=60) as client:
+        with client.session("chair", max_iterations=8, tau=0.0) as plain:
+            assert plain.options.max_jump_deg == 180.0
+            base = plain.align(heldout_chair.rgb, box=heldout_chair.box)
+        free = turns(base)
+        assert free and max(free) > 0.5, f"no later step turns > 0.5 deg: {free}"
+        with client.session("chair", max_iterations=8, tau=0.0, max_jump_deg=0.5) as s:
+            assert s.options.max_jump_deg == 0.5
+            r = s.align(heldout_chair.rgb, box=heldout_chair.box)
+        assert all(t <= 0.5 + 1e-3 for t in turns(r))
+        assert len(r.trajectory) < len(base.trajectory)
+        with pytest.raises(InvalidArgument, match="max_jump_deg"):
+            client.session("chair", max_jump_deg=0.0)
 
 
 def test_flip_hypotheses_session_refines_each_start_and_its_turn(

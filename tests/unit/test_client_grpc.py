@@ -618,5 +618,9 @@ def test_cli_align_passes_hypotheses_and_flip_as_session_options(
     assert cli_main([*args, "--guard", "45"]) == 0
     o = fake.requests["CreateSession"].options
     assert o.HasField("consensus_guard_deg") and o.consensus_guard_deg == 45.0
+    assert not o.HasField("max_jump_deg")
+    assert cli_main([*args, "--max-jump", "30"]) == 0
+    o = fake.requests["CreateSession"].options
+    assert o.HasField("max_jump_deg") and o.max_jump_deg == 30.0
     with pytest.raises(SystemExit):
         cli_main([*args, "--hypotheses", "0"])

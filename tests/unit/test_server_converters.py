@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from pathlib import Path
 
@@ -15,7 +16,7 @@ from ispa_server.core import Alignment, PoseCore
 from ispa_server.errors import InvalidImage, InvalidRequest
 from ispa_server.geometry import DEFAULT_DISTANCE, Viewpoint, relative_delta
 from ispa_server.main import parse_args
-from ispa_server.sessions import SessionOptions
+from ispa_server.sessions import SessionOptions, default_options
 from ispa_server.settings import ServerSettings
 
 DEFAULTS = SessionOptions(192, (1.0, 1.0, 1.0), 5, 1)
@@ -84,12 +85,17 @@ def test_session_options_resolution() -> None:
     assert o == SessionOptions(128, (0.0, 0.0, 0.0), 3, 2)
     out = conv.options_msg(o)
     assert out.HasField("image_size") and out.HasField("tau") and out.max_iterations == 3
+    assert out.HasField("max_jump_deg") and out.max_jump_deg == 180.0
+    o = conv.session_options(pose_pb2.SessionOptions(max_jump_deg=30.0), DEFAULTS)
+    assert o.max_jump_deg == 30.0 and conv.options_msg(o).max_jump_deg == 30.0
     for bad in (
         pose_pb2.SessionOptions(image_size=64),
         pose_pb2.SessionOptions(image_size=385),
         pose_pb2.SessionOptions(max_iterations=0),
         pose_pb2.SessionOptions(coarse_hypotheses=0),
         pose_pb2.SessionOptions(coarse_hypotheses=17),
+        pose_pb2.SessionOptions(max_jump_deg=0.0),
+        pose_pb2.SessionOptions(max_jump_deg=181.0),
     ):
         with pytest.raises(InvalidRequest):
             conv.session_options(bad, DEFAULTS)
@@ -139,18 +145,18 @@ def test_settings_env_prefix_and_overrides(monkeypatch: pytest.MonkeyPatch) -> N
         ServerSettings(tls_cert=Path("cert.pem"))
     with pytest.raises(ValueError):
         ServerSettings(default_image_size=50)
-    monkeypatch.setenv("ISPA_MAX_JUMP_DEG", "45")
-    assert ServerSettings().max_jump_deg == 45.0
+    monkeypatch.setenv("ISPA_DEFAULT_MAX_JUMP_DEG", "45")
+    assert default_options(ServerSettings()).max_jump_deg == 45.0
     for bad in (0.0, 181.0):
         with pytest.raises(ValueError):
-            ServerSettings(max_jump_deg=bad)
+            ServerSettings(default_max_jump_deg=bad)
 
 
-def test_every_alignment_gets_the_servers_max_jump() -> None:
-    core = PoseCore(None, None, None, DEFAULTS, None, max_jump_deg=45.0)  # type: ignore[arg-type]
-    assert core._options(DEFAULTS, None, None).max_jump_deg == 45.0
-    off = PoseCore(None, None, None, DEFAULTS, None)  # type: ignore[arg-type]
-    assert off._options(DEFAULTS, None, None).max_jump_deg == 180.0
+def test_a_sessions_max_jump_reaches_its_alignments() -> None:
+    core = PoseCore(None, None, None, DEFAULTS, None)  # type: ignore[arg-type]
+    jump = dataclasses.replace(DEFAULTS, max_jump_deg=45.0)
+    assert core._options(jump, None, None).max_jump_deg == 45.0
+    assert core._options(DEFAULTS, None, None).max_jump_deg == DEFAULTS.max_jump_deg
 
 
 def test_every_setting_has_a_docstring() -> None:

@@ -71,6 +71,24 @@ def test_consensus_guard_round_trips_and_old_ids_mean_off() -> None:
     assert not option_problems(dataclasses.replace(OPTS, consensus_guard_deg=180.0))
 
 
+def test_max_jump_round_trips_and_old_ids_mean_off() -> None:
+    import dataclasses
+
+    jump = SessionSpec("chair-chair", dataclasses.replace(OPTS, max_jump_deg=45.0))
+    assert decode_session_id(encode_session_id(jump)) == jump
+    plain = encode_session_id(SPEC)
+    payload = json.loads(base64.urlsafe_b64decode(plain.split(".")[1] + "=="))
+    assert "j" not in payload["o"]  # ids without the option are the ids minted before it
+    assert decode_session_id(plain).options.max_jump_deg == 180.0
+    for j in (180.0, 0.0, 200.0, "45", True):  # present only when on, a float in (0, 180)
+        bad = dict(payload, o=dict(payload["o"], j=j))
+        with pytest.raises(InvalidSessionId):
+            decode_session_id(f"v1.{_b64(bad)}.{plain.split('.')[2]}")
+    for j in (0.0, -1.0, 180.5, float("nan"), 45):
+        assert option_problems(dataclasses.replace(OPTS, max_jump_deg=j))  # type: ignore[arg-type]
+    assert not option_problems(dataclasses.replace(OPTS, max_jump_deg=0.5))
+
+
 def test_fixed_nonce_is_deterministic() -> None:
     nonce = "category-default-00000"
     assert encode_session_id(SPEC, nonce) == encode_session_id(SPEC, nonce)
