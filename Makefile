@@ -9,7 +9,7 @@ PROTO := proto/ispa/pose/v1/pose.proto
 # $(call needs,FILE,TARGET): stop with one line when FILE, which TARGET makes, is missing.
 needs = @test -e $(1) || { echo "make $@: $(1) is missing: run 'make $(2)' first" >&2; exit 1; }
 
-.PHONY: help setup apt venv serve test test-full grpcurl lint typecheck proto proto-check data sweethome3d generated heldout-generated eval-generated templates cache-generated train-k \
+.PHONY: help setup apt venv serve test test-full grpcurl lint typecheck proto proto-check data sweethome3d generated heldout-generated eval-generated templates cache-generated train-sh3d \
         cache train export eval eval-apps bench bench-render test-container clean
 
 help: ## List the targets
@@ -93,9 +93,10 @@ heldout-generated: $(INFINIGEN_VENV)/.installed ## Generate the held-out Infinig
 	$(INFINIGEN_VENV)/bin/python tools/infinigen/generate.py data/heldout-generated $(HELDOUT_GENERATED)
 
 # The loop as the server runs it by default: the consensus guard off (ISPA_DEFAULT_CONSENSUS_GUARD_DEG;
-# e.g. EVAL_GUARD=45 to measure it) and every step taken (ISPA_DEFAULT_MAX_JUMP_DEG; e.g. EVAL_MAX_JUMP=45).
+# e.g. EVAL_GUARD=45 to measure it) and no step after a hypothesis' first turning the azimuth by more
+# than 45 degrees (ISPA_DEFAULT_MAX_JUMP_DEG; EVAL_MAX_JUMP=180 takes every step).
 EVAL_GUARD ?= 0
-EVAL_MAX_JUMP ?= 180
+EVAL_MAX_JUMP ?= 45
 eval-generated: venv ## ispa-eval --meshes on each category of data/heldout-generated; writes build/eval-generated-<category>.json
 	$(call needs,data/heldout-generated/chair,heldout-generated)
 	for c in chair sofa diningtable bed; do \
@@ -126,23 +127,26 @@ cache: sweethome3d ## Render and featurize the training data (two processes, one
 	$(PY) -m ispa_export.dataset --category chair --category bed $(CACHE_ARGS) & \
 	$(PY) -m ispa_export.dataset --category sofa --category diningtable $(CACHE_ARGS) & wait
 
-train: cache ## Train every network on the cache (resumes from runs/train/checkpoint.pt), then export
+# The shipped networks (since session 12; candidate K2 of the model card): the shipped photo recipe on
+# Sweet Home 3D's training split (`make cache`) pooled with the same recipe on the generated furniture
+# (`make cache-generated`), ispa-train's defaults. From a fresh clone about 2 h 30 min on 2 cores
+# (Infinigen's venv 13 min, `make generated` 30 min, the two caches 20 min, training 45 min).
+train: cache cache-generated ## Train the shipped recipe on both caches (resumes from runs/train/checkpoint.pt), then export to models/
 	$(VENV)/bin/ispa-train
 	$(MAKE) export
 
-# Candidates K/K2 of the model card (sessions 10-11): the shipped recipe on the generated furniture
-# as a second cache, pooled with `make cache`'s in training. GENERATED_INDEX: what `make generated`
-# writes (or any `ispa-import generated` index).
+# The recipe shipped before session 12: Sweet Home 3D's cache alone (the model card's ablations).
+train-sh3d: cache ## Train on Sweet Home 3D's cache alone (runs/train-sh3d), export to build/models-sh3d
+	$(VENV)/bin/ispa-train --cache data/cache/features --out runs/train-sh3d
+	$(VENV)/bin/ispa-export --checkpoint runs/train-sh3d/checkpoint.pt --out build/models-sh3d
+
+# GENERATED_INDEX: what `make generated` writes (or any `ispa-import generated` index).
 GENERATED_INDEX ?= data/generated/index.json
 GENERATED_CACHE ?= data/cache/features-generated
 cache-generated: venv ## Render and featurize the shipped recipe on GENERATED_INDEX into GENERATED_CACHE (make generated first)
 	$(call needs,$(GENERATED_INDEX),generated)
 	$(PY) -m ispa_export.dataset --category chair --category bed --index $(GENERATED_INDEX) --cache $(GENERATED_CACHE) & \
 	$(PY) -m ispa_export.dataset --category sofa --category diningtable --index $(GENERATED_INDEX) --cache $(GENERATED_CACHE) & wait
-
-train-k: cache cache-generated ## Candidate K2: train on both caches (frozen trunk; runs/train-k), export to build/models-k
-	$(VENV)/bin/ispa-train --cache data/cache/features --cache $(GENERATED_CACHE) --out runs/train-k
-	$(VENV)/bin/ispa-export --checkpoint runs/train-k/checkpoint.pt --out build/models-k
 
 export: venv ## Export the trained networks to models/ (ONNX + manifest, parity-checked)
 	$(call needs,runs/train/checkpoint.pt,train)

@@ -62,6 +62,12 @@ from ispa_server.parts import CATEGORIES
 
 log = logging.getLogger(__name__)
 
+SHIPPED_CACHES = ("data/cache/features", "data/cache/features-generated")
+"""What ``ispa-train`` trains on by default: the shipped set's two caches (``make cache``:
+Sweet Home 3D's training split; ``make cache-generated``: the Infinigen furniture)."""
+SHIPPED_SOURCE_WEIGHTS: tuple[tuple[str, float], ...] = ()
+"""``ispa-train``'s default ``--source-weight``s: the shipped set's."""
+
 GRID_AZ = np.arange(-177.5, 180.0 + 1e-9, 2.5)
 GRID_EL = np.arange(-10.0, 70.0, 5.0)
 
@@ -563,7 +569,8 @@ def main(argv: list[str] | None = None) -> None:
     d = TrainConfig()
     ap.add_argument(
         "--cache", action="append", default=None,
-        help=f"feature cache folder (repeatable: pooled; default {d.cache})",
+        help="feature cache folder (repeatable: pooled; default: the shipped set's, "
+        + " ".join(SHIPPED_CACHES) + ")",
     )  # fmt: skip
     ap.add_argument("--out", default=d.out)
     ap.add_argument("--steps", type=int, default=d.steps)
@@ -591,19 +598,26 @@ def main(argv: list[str] | None = None) -> None:
         help="share of pairs whose template view is turned ±90° or 180°",
     )  # fmt: skip
     ap.add_argument(
-        "--source-weight", action="append", default=[], metavar="PREFIX=W",
-        help="draw training photos of instances named PREFIX… W times as often (repeatable)",
+        "--source-weight", action="append", default=None, metavar="PREFIX=W",
+        help="draw training photos of instances named PREFIX… W times as often (repeatable; "
+        "default: the shipped set's, "
+        + (" ".join(f"{p}={w:g}" for p, w in SHIPPED_SOURCE_WEIGHTS) or "none")
+        + ")",
     )  # fmt: skip
     a = ap.parse_args(argv)
     try:
-        weights = tuple((p, float(w)) for p, w in (x.rsplit("=", 1) for x in a.source_weight))
+        weights = (
+            SHIPPED_SOURCE_WEIGHTS
+            if a.source_weight is None
+            else tuple((p, float(w)) for p, w in (x.rsplit("=", 1) for x in a.source_weight))
+        )
     except ValueError:
         ap.error("--source-weight takes PREFIX=WEIGHT")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     cfg = TrainConfig(
         categories=tuple(a.categories.split(",")),
-        cache=(a.cache or [d.cache])[0],
-        more_caches=tuple((a.cache or [])[1:]),
+        cache=(a.cache or SHIPPED_CACHES)[0],
+        more_caches=tuple((a.cache or SHIPPED_CACHES)[1:]),
         out=a.out,
         steps=a.steps,
         horizon=a.horizon or None,

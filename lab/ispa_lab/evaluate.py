@@ -54,6 +54,7 @@ from ispa_server.meshes import load_canonical, to_scene
 from ispa_server.model_set import ModelSet
 from ispa_server.preprocess import Box
 from ispa_server.rendering import TemplateRenderer
+from ispa_server.settings import ServerSettings
 from ispa_server.templates import TemplateRegistry
 
 log = logging.getLogger(__name__)
@@ -677,9 +678,10 @@ def main(argv: list[str] | None = None, evaluation: Callable[..., Evaluation] = 
         help="clip every iteration's azimuth change to ± this (AlignOptions.max_azimuth_step)",
     )  # fmt: skip
     ap.add_argument(
-        "--max-jump", type=float, default=AlignOptions.max_jump_deg, metavar="DEG",
+        "--max-jump", type=float, metavar="DEG",
+        default=ServerSettings.model_fields["default_max_jump_deg"].default,
         help="end a hypothesis before a later iteration that turns the azimuth by more than "
-        "this (AlignOptions.max_jump_deg; 180: off)",
+        "this (AlignOptions.max_jump_deg; 180: off; default: the server's, %(default)s)",
     )  # fmt: skip
     ap.add_argument(
         "--photo-fov", type=float, default=YFOV_DEG,

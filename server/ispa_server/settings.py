@@ -131,9 +131,10 @@ class ServerSettings(BaseSettings):
     """Whether sessions that do not choose also refine each hypothesis turned by 180°."""
     default_consensus_guard_deg: float = Field(default=0.0, ge=0, le=180)
     """The consensus guard of sessions that do not choose one, degrees (0: off)."""
-    default_max_jump_deg: float = Field(default=180.0, gt=0, le=180)
+    default_max_jump_deg: float = Field(default=45.0, gt=0, le=180)
     """The largest azimuth turn of a refinement step after a hypothesis' first, for
-    sessions that do not choose one, degrees (``AlignOptions.max_jump_deg``; 180: off)."""
+    sessions that do not choose one, degrees (``AlignOptions.max_jump_deg``; 180: off).
+    45 suits the shipped networks (model card, session 12)."""
 
     @model_validator(mode="after")
     def _tls_pair(self) -> ServerSettings:

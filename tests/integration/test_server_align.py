@@ -20,6 +20,7 @@ from ispa_server.aligner import RENDER_ELEVATION_RANGE
 from ispa_server.calls import SESSION_HEADER
 from ispa_server.geometry import Viewpoint as ServerViewpoint
 from ispa_server.geometry import symmetric_error_deg, wrap_angle
+from ispa_server.settings import ServerSettings
 from ispa_server.templates import TemplateRegistry
 
 
@@ -120,9 +121,10 @@ def test_consensus_guard_session_option_reaches_the_loop(
 def test_max_jump_session_option_bounds_every_later_step(
     server: RunningServer, heldout_chair: HeldOutPhoto
 ) -> None:
-    """A session's max_jump_deg is in effect (the server's default: off): after each
+    """A session's max_jump_deg is in effect (unset: the server's default): after each
     hypothesis' first step no step in the trajectory turns the azimuth farther than it,
-    and with it off the same photo's trajectory has such a step (else the test says so)."""
+    and with it off (180) the same photo's trajectory has such a step (else the test says
+    so)."""
 
     def turns(r: Any) -> list[float]:
         out, prev = [], {}
@@ -133,9 +135,11 @@ def test_max_jump_session_option_bounds_every_later_step(
         return out
 
     with PoseClient(server.target, timeout=60) as client:
-        with client.session("chair", max_iterations=8, tau=0.0) as plain:
-            assert plain.options.max_jump_deg == 180.0
-            base = plain.align(heldout_chair.rgb, box=heldout_chair.box)
+        with client.session("chair") as plain:
+            assert plain.options.max_jump_deg == ServerSettings().default_max_jump_deg
+        with client.session("chair", max_iterations=8, tau=0.0, max_jump_deg=180.0) as off:
+            assert off.options.max_jump_deg == 180.0
+            base = off.align(heldout_chair.rgb, box=heldout_chair.box)
         free = turns(base)
         assert free and max(free) > 0.5, f"no later step turns > 0.5 deg: {free}"
         with client.session("chair", max_iterations=8, tau=0.0, max_jump_deg=0.5) as s:

@@ -145,8 +145,10 @@ def test_settings_env_prefix_and_overrides(monkeypatch: pytest.MonkeyPatch) -> N
         ServerSettings(tls_cert=Path("cert.pem"))
     with pytest.raises(ValueError):
         ServerSettings(default_image_size=50)
-    monkeypatch.setenv("ISPA_DEFAULT_MAX_JUMP_DEG", "45")
-    assert default_options(ServerSettings()).max_jump_deg == 45.0
+    monkeypatch.delenv("ISPA_DEFAULT_MAX_JUMP_DEG", raising=False)
+    assert default_options(ServerSettings()).max_jump_deg == 45.0  # the shipped networks' rule
+    monkeypatch.setenv("ISPA_DEFAULT_MAX_JUMP_DEG", "180")
+    assert default_options(ServerSettings()).max_jump_deg == 180.0
     for bad in (0.0, 181.0):
         with pytest.raises(ValueError):
             ServerSettings(default_max_jump_deg=bad)

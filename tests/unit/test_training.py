@@ -287,7 +287,8 @@ def test_cli_cache_is_repeatable(monkeypatch: pytest.MonkeyPatch) -> None:
     T.main(["--cache", "a", "--cache", "b", "--cache", "c"])
     T.main([])
     assert (seen[0].cache, seen[0].more_caches) == ("a", ("b", "c"))
-    assert (seen[1].cache, seen[1].more_caches) == (T.TrainConfig().cache, ())
+    assert (seen[1].cache, *seen[1].more_caches) == T.SHIPPED_CACHES  # the shipped set's
+    assert seen[1].source_weights == T.SHIPPED_SOURCE_WEIGHTS
 
 
 def test_a_missing_cache_says_how_to_make_it(cache: Path, tmp_path: Path) -> None:
