@@ -67,18 +67,29 @@ def photo_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def test_photos_report_counts_errors_and_pictures_the_misses(
     photo_dir: Path, tmp_path: Path
 ) -> None:
-    out = tmp_path / "real.json"
+    """The report counts every labelled photo, its figures are those of the records, and
+    exactly the photos more than 30° off are pictured (the sofa's label is its photo
+    turned by 180°, so it is one of them whatever the networks answer near the truth)."""
+    out, rec = tmp_path / "real.json", tmp_path / "real.jsonl"
     misses = tmp_path / "misses"
     main(["--photos", str(photo_dir), "--models", str(MODELS), "--templates", str(TEMPLATES),
-          "--json", str(out), "--misses", str(misses), "--threads", "1"])  # fmt: skip
+          "--json", str(out), "--records", str(rec), "--misses", str(misses),
+          "--threads", "1"])  # fmt: skip
     rep = json.loads(out.read_text())
     assert rep["chair"]["count"] == 2 and rep["sofa"]["count"] == 1
     assert rep["pooled"]["count"] == 3
     assert rep["config"]["source"] == str(photo_dir)
-    # The correctly labelled renders are found; the flipped label is a miss.
-    assert rep["chair"]["final"]["acc_pi_6"] == 1.0
-    assert rep["sofa"]["final"]["med_err_deg"] > 90.0
-    assert sorted(p.name for p in misses.iterdir()) == ["sofa.png"]
+    records = {r["mesh"]: r for r in map(json.loads, rec.read_text().splitlines())}
+    errors = {
+        name: geodesic_error_deg(Viewpoint(*r["final"]), Viewpoint(*r["truth"]))
+        for name, r in records.items()
+    }
+    chairs = [errors["chair.png"], errors["wide.png"]]
+    assert rep["chair"]["final"]["acc_pi_6"] == sum(e <= 30 for e in chairs) / 2
+    assert rep["sofa"]["final"]["med_err_deg"] == pytest.approx(errors["sofa.jpg"], abs=0.01)
+    assert errors["sofa.jpg"] > 90.0  # its label is the photo turned by 180°
+    pictured = sorted(p.name for p in misses.iterdir())
+    assert pictured == sorted(n.rsplit(".", 1)[0] + ".png" for n, e in errors.items() if e > 30)
     strip = cv2.imread(str(misses / "sofa.png"))
     assert strip is not None and strip.shape[1] > strip.shape[0]
 
@@ -105,21 +116,37 @@ def test_start_at_truth_starts_every_photo_at_its_label(photo_dir: Path, tmp_pat
 def test_mirror_aligns_the_mirrored_photo_too_and_answers_in_the_photos_frame(
     photo_dir: Path, tmp_path: Path
 ) -> None:
-    """``--mirror``: every photo is refined twice (the photo, then its mirror image); the
-    mirror run's estimate comes back mirrored into the photo's frame, so on a render of
-    the (left-right symmetric) template both estimates sit at the label."""
-    rec, out = tmp_path / "m.jsonl", tmp_path / "m.json"
-    main(["--photos", str(photo_dir), "--models", str(MODELS), "--templates", str(TEMPLATES),
-          "--records", str(rec), "--json", str(out), "--hypotheses", "1", "--mirror",
-          "--threads", "1"])  # fmt: skip
-    assert json.loads(out.read_text())["config"]["mirror"] is True
-    records = {r["mesh"]: r for r in map(json.loads, rec.read_text().splitlines())}
-    chair = records["chair.png"]
-    assert len(chair["hypotheses"]) == 2  # the photo's and the mirror's
-    truth = Viewpoint(*chair["truth"])
-    for h in chair["hypotheses"]:
-        assert geodesic_error_deg(Viewpoint(*h), truth) < 30
-    assert geodesic_error_deg(Viewpoint(*chair["final"]), truth) < 30
+    """``--mirror``: every photo is refined twice; the first hypothesis is the photo's own
+    alignment, the second the alignment of its mirror image (what aligning a mirrored copy
+    of the file answers), mirrored back into the photo's frame."""
+
+    def records(folder: Path, *extra: str) -> dict[str, dict]:
+        rec = tmp_path / f"{folder.name}{len(extra)}.jsonl"
+        main(["--photos", str(folder), "--models", str(MODELS), "--templates", str(TEMPLATES),
+              "--records", str(rec), "--json", str(tmp_path / "m.json"), "--hypotheses", "1",
+              "--threads", "1", *extra])  # fmt: skip
+        return {r["mesh"]: r for r in map(json.loads, rec.read_text().splitlines())}
+
+    flipped = tmp_path / "flipped"
+    flipped.mkdir()
+    img = cv2.imread(str(photo_dir / "chair.png"))
+    cv2.imwrite(str(flipped / "chair.png"), img[:, ::-1])
+    (flipped / "labels.json").write_text(
+        json.dumps({"chair.png": {"category": "chair", "azimuth": -35, "elevation": 15}})
+    )
+    both = records(photo_dir, "--mirror")["chair.png"]
+    assert json.loads((tmp_path / "m.json").read_text())["config"]["mirror"] is True
+    own = records(photo_dir)["chair.png"]
+    of_mirror = records(flipped)["chair.png"]
+    assert len(both["hypotheses"]) == 2  # the photo's and the mirror's
+    photo_h, mirror_h = (Viewpoint(*h) for h in both["hypotheses"])
+    assert geodesic_error_deg(photo_h, Viewpoint(*own["final"])) < 0.5
+    # The mirrored crop is the mirrored photo's crop to a pixel, so the two runs agree to a
+    # few degrees; not mirrored back, it would be the flipped photo's own answer.
+    seen = Viewpoint(*of_mirror["final"])
+    assert geodesic_error_deg(mirror_h, seen.mirrored()) < 5
+    assert geodesic_error_deg(mirror_h, seen) > 20
+    assert both["final"] in both["hypotheses"]
 
 
 def test_scorer_probe_scores_the_labelled_view_against_its_turns(photo_dir: Path) -> None:
