@@ -10,7 +10,7 @@ PROTO := proto/ispa/pose/v1/pose.proto
 needs = @test -e $(1) || { echo "make $@: $(1) is missing: run 'make $(2)' first" >&2; exit 1; }
 
 .PHONY: help setup apt venv serve test test-full grpcurl lint typecheck proto proto-check data sweethome3d generated heldout-generated eval-generated templates cache-generated train-sh3d \
-        cache train export eval eval-apps bench bench-render test-container clean
+        cache train export eval eval-plain eval-apps bench bench-render test-container clean
 
 help: ## List the targets
 	@grep -hE '^[a-zA-Z_-]+:.*## ' $(MAKEFILE_LIST) | awk 'BEGIN {FS = ":.*## "} {printf "  \033[36m%-16s\033[0m %s\n", $$1, $$2}'
@@ -155,6 +155,17 @@ export: venv ## Export the trained networks to models/ (ONNX + manifest, parity-
 eval: sweethome3d ## Evaluate the committed models on the held-out instances; writes models/evaluation.json and the model card table
 	$(VENV)/bin/ispa-eval --index data/sweethome3d/index.json --split test --backgrounds /usr/share/backgrounds/mate/nature \
 	  --count 50 --seed 7 --guard $(EVAL_GUARD) --max-jump $(EVAL_MAX_JUMP) --json models/evaluation.json --plot docs/evaluation.png --model-card models/README.md
+
+# Plain backgrounds (white, greys, beige: like product photos), for eval-plain.
+PLAIN_BACKGROUNDS := build/plain-backgrounds
+$(PLAIN_BACKGROUNDS)/.made: | venv
+	mkdir -p $(PLAIN_BACKGROUNDS)
+	$(PY) -c "from PIL import Image; [Image.new('RGB', (256, 256), c).save(f'$(PLAIN_BACKGROUNDS)/bg{i}.png') for i, c in enumerate([(255, 255, 255), (235, 235, 235), (200, 190, 170), (180, 180, 180), (120, 120, 120), (60, 60, 60), (220, 210, 190), (245, 240, 230)])]"
+	touch $@
+
+eval-plain: sweethome3d $(PLAIN_BACKGROUNDS)/.made ## make eval's protocol over plain backgrounds (product photos); writes build/eval-plain.json
+	$(VENV)/bin/ispa-eval --index data/sweethome3d/index.json --split test --backgrounds $(PLAIN_BACKGROUNDS) \
+	  --count 50 --seed 7 --guard $(EVAL_GUARD) --max-jump $(EVAL_MAX_JUMP) --json build/eval-plain.json --records build/eval-plain.jsonl
 
 eval-apps: sweethome3d ## Measure the applications (localization, part transfer) on held-out meshes; writes build/localize.json, build/parts.json
 	$(PY) -m ispa_lab.applications_eval localize --episodes 50 --survey 12 --survey 0 --strips build/strips --n-strips 1 --json build/localize.json & \
