@@ -10,7 +10,7 @@ PROTO := proto/ispa/pose/v1/pose.proto
 needs = @test -e $(1) || { echo "make $@: $(1) is missing: run 'make $(2)' first" >&2; exit 1; }
 
 .PHONY: help setup apt venv serve test test-full grpcurl lint typecheck proto proto-check data sweethome3d generated heldout-generated eval-generated templates cache-generated train-sh3d \
-        cache train export eval eval-plain eval-apps bench bench-render test-container clean
+        cache train export ensemble eval eval-plain eval-apps bench bench-render test-container clean
 
 help: ## List the targets
 	@grep -hE '^[a-zA-Z_-]+:.*## ' $(MAKEFILE_LIST) | awk 'BEGIN {FS = ":.*## "} {printf "  \033[36m%-16s\033[0m %s\n", $$1, $$2}'
@@ -151,6 +151,14 @@ cache-generated: venv ## Render and featurize the shipped recipe on GENERATED_IN
 export: venv ## Export the trained networks to models/ (ONNX + manifest, parity-checked)
 	$(call needs,runs/train/checkpoint.pt,train)
 	$(VENV)/bin/ispa-export --checkpoint runs/train/checkpoint.pt --out models
+
+# Several exported model sets as one (ispa-ensemble: the same five files, the server runs it unchanged;
+# the frozen trunk is computed once). E.g. make ensemble MEMBERS="build/models-sh3d models" ENSEMBLE_OUT=build/models-ensemble
+MEMBERS ?=
+ENSEMBLE_OUT ?= build/models-ensemble
+ensemble: venv ## Combine the model sets in MEMBERS into ENSEMBLE_OUT (mean probabilities, parity-checked)
+	@test -n "$(MEMBERS)" || { echo 'make ensemble: set MEMBERS="DIR DIR ..." (exported model sets)' >&2; exit 1; }
+	$(VENV)/bin/ispa-ensemble $(MEMBERS) --out $(ENSEMBLE_OUT)
 
 eval: sweethome3d ## Evaluate the committed models on the held-out instances; writes models/evaluation.json and the model card table
 	$(VENV)/bin/ispa-eval --index data/sweethome3d/index.json --split test --backgrounds /usr/share/backgrounds/mate/nature \

@@ -216,7 +216,10 @@ class _Builder:
 def _channels(model: onnx.ModelProto, name: str) -> int:
     for vi in model.graph.input:
         if vi.name == name:
-            return int(vi.type.tensor_type.shape.dim[1].dim_value)
+            c = int(vi.type.tensor_type.shape.dim[1].dim_value)
+            if c <= 0:
+                raise EnsembleError(f"input {name} has no fixed channel count")
+            return c
     raise EnsembleError(f"no input {name}")
 
 
