@@ -304,3 +304,34 @@ def test_client_viewpoint_type_round_trip(server: RunningServer, heldout_chair) 
         with client.session("chair", max_iterations=1) as s:
             r = s.align(heldout_chair.rgb, start=Viewpoint(10.0, 5.0, 0.0))
     assert r.coarse.azimuth == pytest.approx(10.0) and r.coarse.distance > 0
+
+
+def test_an_ensemble_model_set_is_served_unchanged(
+    server: RunningServer, heldout_chair: HeldOutPhoto, tmp_path
+) -> None:
+    """`ispa-ensemble` output runs in the server as any model set does (M × 64 descriptor
+    channels through the batching layer, sessions, gRPC): the ensemble of the shipped set
+    with itself averages equal probabilities, so it must answer what the shipped set
+    answers, step for step."""
+    pytest.importorskip("onnx")
+    from conftest import MODELS, running_server, test_settings
+
+    from ispa_export.ensemble import ensemble
+
+    manifest = ensemble([MODELS, MODELS], tmp_path / "ensemble")
+    assert len(manifest["ensemble"]["members"]) == 2
+    with PoseClient(server.target, timeout=60) as client:
+        with client.session("chair", max_iterations=5) as s:
+            want = s.align(heldout_chair.rgb, box=heldout_chair.box)
+    with running_server(test_settings(models_dir=tmp_path / "ensemble")) as ens:
+        with PoseClient(ens.target, timeout=60) as client:
+            with client.session("chair", max_iterations=5) as s:
+                got = s.align(heldout_chair.rgb, box=heldout_chair.box)
+    assert got.iterations == want.iterations
+    for a, b in zip(got.trajectory, want.trajectory, strict=True):
+        for x, y in zip(
+            (a.updated.azimuth, a.updated.elevation, a.updated.tilt),
+            (b.updated.azimuth, b.updated.elevation, b.updated.tilt),
+            strict=True,
+        ):
+            assert abs(wrap_angle(x - y)) < 0.05
