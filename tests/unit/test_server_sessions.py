@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import base64
+import dataclasses
 import json
 import threading
+from dataclasses import dataclass
 from typing import Any
 
 import pytest
@@ -39,54 +41,53 @@ def test_round_trip_and_unique_nonces() -> None:
     assert a.startswith("v1.") and len(a.split(".")) == 3
 
 
-def test_flip_hypotheses_round_trip_and_old_ids_mean_off() -> None:
-    import dataclasses
+@dataclass(frozen=True)
+class OptionalOption:
+    """A session option the id carries only when it is on (ids minted before it existed
+    carry nothing and must still mean off)."""
 
-    flip = SessionSpec("chair-chair", dataclasses.replace(OPTS, flip_hypotheses=True))
-    assert decode_session_id(encode_session_id(flip)) == flip
+    field: str
+    key: str  # its key in the id's payload
+    on: object  # a value that is on
+    off: object  # what an id without the key means
+    bad_payloads: tuple[object, ...]  # values the key must never carry
+    problems: tuple[object, ...] = ()  # values option_problems must refuse
+    fine: tuple[object, ...] = ()  # and values it must accept
+
+
+OPTIONAL_OPTIONS = [
+    OptionalOption("flip_hypotheses", "f", True, False, bad_payloads=(False,)),
+    # Present only when on, a float in (0, 180].
+    OptionalOption(
+        "consensus_guard_deg", "g", 45.0, 0.0,
+        bad_payloads=(0.0, 200.0, "45", True),
+        problems=(-1.0, 180.5, float("nan")), fine=(180.0,),
+    ),
+    # Present only when on, a float in (0, 180).
+    OptionalOption(
+        "max_jump_deg", "j", 45.0, 180.0,
+        bad_payloads=(180.0, 0.0, 200.0, "45", True),
+        problems=(0.0, -1.0, 180.5, float("nan"), 45), fine=(0.5,),
+    ),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize("opt", OPTIONAL_OPTIONS, ids=lambda o: o.field)
+def test_optional_options_round_trip_and_old_ids_mean_off(opt: OptionalOption) -> None:
+    on = SessionSpec("chair-chair", dataclasses.replace(OPTS, **{opt.field: opt.on}))
+    assert decode_session_id(encode_session_id(on)) == on
     plain = encode_session_id(SPEC)
     payload = json.loads(base64.urlsafe_b64decode(plain.split(".")[1] + "=="))
-    assert "f" not in payload["o"]  # ids without the option are the ids minted before it
-    assert decode_session_id(plain).options.flip_hypotheses is False
-    bad = dict(payload, o=dict(payload["o"], f=False))
-    with pytest.raises(InvalidSessionId):
-        decode_session_id(f"v1.{_b64(bad)}.{plain.split('.')[2]}")
-
-
-def test_consensus_guard_round_trips_and_old_ids_mean_off() -> None:
-    import dataclasses
-
-    guard = SessionSpec("chair-chair", dataclasses.replace(OPTS, consensus_guard_deg=45.0))
-    assert decode_session_id(encode_session_id(guard)) == guard
-    plain = encode_session_id(SPEC)
-    payload = json.loads(base64.urlsafe_b64decode(plain.split(".")[1] + "=="))
-    assert "g" not in payload["o"]  # ids without the option are the ids minted before it
-    assert decode_session_id(plain).options.consensus_guard_deg == 0.0
-    for g in (0.0, 200.0, "45", True):  # present only when on, a float in (0, 180]
-        bad = dict(payload, o=dict(payload["o"], g=g))
+    assert opt.key not in payload["o"]  # ids without the option are the ids minted before it
+    assert getattr(decode_session_id(plain).options, opt.field) == opt.off
+    for value in opt.bad_payloads:
+        bad = dict(payload, o=dict(payload["o"], **{opt.key: value}))
         with pytest.raises(InvalidSessionId):
             decode_session_id(f"v1.{_b64(bad)}.{plain.split('.')[2]}")
-    for g in (-1.0, 180.5, float("nan")):
-        assert option_problems(dataclasses.replace(OPTS, consensus_guard_deg=g))
-    assert not option_problems(dataclasses.replace(OPTS, consensus_guard_deg=180.0))
-
-
-def test_max_jump_round_trips_and_old_ids_mean_off() -> None:
-    import dataclasses
-
-    jump = SessionSpec("chair-chair", dataclasses.replace(OPTS, max_jump_deg=45.0))
-    assert decode_session_id(encode_session_id(jump)) == jump
-    plain = encode_session_id(SPEC)
-    payload = json.loads(base64.urlsafe_b64decode(plain.split(".")[1] + "=="))
-    assert "j" not in payload["o"]  # ids without the option are the ids minted before it
-    assert decode_session_id(plain).options.max_jump_deg == 180.0
-    for j in (180.0, 0.0, 200.0, "45", True):  # present only when on, a float in (0, 180)
-        bad = dict(payload, o=dict(payload["o"], j=j))
-        with pytest.raises(InvalidSessionId):
-            decode_session_id(f"v1.{_b64(bad)}.{plain.split('.')[2]}")
-    for j in (0.0, -1.0, 180.5, float("nan"), 45):
-        assert option_problems(dataclasses.replace(OPTS, max_jump_deg=j))  # type: ignore[arg-type]
-    assert not option_problems(dataclasses.replace(OPTS, max_jump_deg=0.5))
+    for value in opt.problems:
+        assert option_problems(dataclasses.replace(OPTS, **{opt.field: value}))
+    for value in opt.fine:
+        assert not option_problems(dataclasses.replace(OPTS, **{opt.field: value}))
 
 
 def test_fixed_nonce_is_deterministic() -> None:
