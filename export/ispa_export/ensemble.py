@@ -99,12 +99,19 @@ class Member:
 
 def _check_compatible(members: list[Member]) -> None:
     first = members[0].manifest.raw
-    for key in ("input_size", "bins", "disparity", "template_ids", "normalization", "crop"):
+    keys = (
+        "input_size",
+        "bins",
+        "disparity",
+        "template_ids",
+        "normalization",
+        "crop",
+        "template_render",
+    )
+    for key in keys:
         for m in members[1:]:
             if m.manifest.raw.get(key) != first.get(key):
                 raise EnsembleError(f"{m.root}: manifest '{key}' differs from {members[0].root}'s")
-    if len({m.manifest.template_multisample for m in members}) != 1:
-        raise EnsembleError("members were trained against templates rendered differently")
     centers = TILT_BINS.centers_deg()
     if any(m.manifest.tilt_sign < 0 for m in members) and not np.allclose(centers, -centers[::-1]):
         raise EnsembleError("tilt bins are not symmetric: cannot convert an old tilt sign")

@@ -669,6 +669,11 @@ def main(argv: list[str] | None = None, evaluation: Callable[..., Evaluation] = 
         "(AlignOptions.mirror; twice the work)",
     )  # fmt: skip
     ap.add_argument(
+        "--mirror-average", action="store_true",
+        help="CNN_R also compares the mirrored photo with the mirrored render in every "
+        "iteration and the two are averaged (AlignOptions.mirror_average)",
+    )  # fmt: skip
+    ap.add_argument(
         "--guard", type=float, default=AlignOptions.guard_deg, metavar="DEG",
         help="the consensus guard: answer the direct estimate where it and CNN_G agree "
         "within DEG and the loop ends farther from it (AlignOptions.guard_deg; 0: off)",
@@ -729,6 +734,7 @@ def main(argv: list[str] | None = None, evaluation: Callable[..., Evaluation] = 
         max_azimuth_step=a.max_azimuth_step,
         max_jump_deg=a.max_jump,
         mirror=a.mirror,
+        mirror_average=a.mirror_average,
         guard_deg=a.guard,
     )
     ev = evaluation(
@@ -782,6 +788,7 @@ def main(argv: list[str] | None = None, evaluation: Callable[..., Evaluation] = 
         "max_azimuth_step": a.max_azimuth_step,
         "max_jump_deg": a.max_jump,
         "mirror": a.mirror,
+        "mirror_average": a.mirror_average,
         "guard_deg": a.guard,
         "photo_fov_deg": a.photo_fov,
         "start_at_truth": a.start_at_truth,

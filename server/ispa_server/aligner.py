@@ -136,6 +136,12 @@ class AlignOptions:
         more than this ends the hypothesis where it stands (the step is dropped: not in
         the trajectory, not streamed). CNN_R on unseen shapes often swings by ~90° from
         one iteration to the next; 180 leaves every step in.
+    mirror_average : bool
+        In every iteration CNN_R also compares the mirrored photo with the mirrored
+        render (the render flipped: the template at −θ, the templates being symmetric
+        about their left-right plane, so no second render) and the two Δ distributions
+        are averaged, the mirrored one turned back (Δθ, Δψ negated): a left/right
+        self-ensemble of CNN_R in one batch of two.
     """
 
     tau: tuple[float, float, float] = (1.0, 1.0, 1.0)
@@ -148,6 +154,7 @@ class AlignOptions:
     max_azimuth_step: float = 180.0
     guard_deg: float = 0.0
     max_jump_deg: float = 180.0
+    mirror_average: bool = False
 
     def validate(self) -> None:
         """Raise :class:`InvalidInput` on out-of-range options."""
@@ -408,17 +415,20 @@ class Aligner:
 
     # -- the networks, by the paper's names ------------------------------------------
     def siamese(self, image: np.ndarray) -> dict[str, np.ndarray]:
-        """The Siamese correspondence network on one network input: descriptors F and
-        trunk features (``correspondence``)."""
-        return self.runner.run("correspondence", {"image": image[None]})
+        """The Siamese correspondence network on one network input (3, S, S) or a batch
+        (N, 3, S, S): descriptors F and trunk features (``correspondence``)."""
+        return self.runner.run(
+            "correspondence", {"image": image[None] if image.ndim == 3 else image}
+        )
 
     def cnn_g(self, features: np.ndarray) -> dict[str, np.ndarray]:
         """CNN_G, the coarse viewpoint classifier, on I_a's trunk features (``coarse``)."""
         return self.runner.run("coarse", {"features": features})
 
     def cnn_d(self, disparity: np.ndarray) -> np.ndarray:
-        """CNN_D on the template's (2, 40, 40) disparity map (``disparity``)."""
-        return self.runner.run("disparity", {"disparity": disparity[None]})["disparity_features"]
+        """CNN_D on the template's (2, 40, 40) disparity map or a batch of them (``disparity``)."""
+        x = disparity[None] if disparity.ndim == 3 else disparity
+        return self.runner.run("disparity", {"disparity": x})["disparity_features"]
 
     def cnn_r(
         self,
@@ -443,17 +453,23 @@ class Aligner:
                 "disparity_features": disparity_features,
             },
         )
-        p_az = softmax(out["d_azimuth"][0])
+        p_az, p_el, p_tilt = (softmax(out[k]) for k in ("d_azimuth", "d_elevation", "d_tilt"))
+        logit = out["aligned"].reshape(len(p_az)) if "aligned" in out else None
+        if len(p_az) == 2:  # [the pair, the mirrored pair]: turn the second back and average
+            p_az = (p_az[0] + p_az[1, ::-1])[None] / 2
+            p_el = (p_el[0] + p_el[1])[None] / 2
+            p_tilt = (p_tilt[0] + p_tilt[1, ::-1])[None] / 2
+            logit = None if logit is None else logit.mean(keepdims=True)
         delta = np.array(
             [
-                float(self.az_bins.decode_probs(p_az)),
-                float(self.el_bins.decode_probs(softmax(out["d_elevation"][0]))),
-                self.tilt_sign * float(self.tilt_bins.decode_probs(softmax(out["d_tilt"][0]))),
+                float(self.az_bins.decode_probs(p_az[0])),
+                float(self.el_bins.decode_probs(p_el[0])),
+                self.tilt_sign * float(self.tilt_bins.decode_probs(p_tilt[0])),
             ]
         )
-        if "aligned" in out:
-            return delta, float(1.0 / (1.0 + np.exp(-float(out["aligned"].ravel()[0]))))
-        return delta, float(p_az[self._aligned].sum())
+        if logit is not None:
+            return delta, float(1.0 / (1.0 + np.exp(-float(logit[0]))))
+        return delta, float(p_az[0][self._aligned].sum())
 
     # -- one iteration ----------------------------------------------------------------
     def step(
@@ -465,17 +481,27 @@ class Aligner:
         index: int = 0,
         hypothesis: int = 0,
         max_azimuth_step: float = 180.0,
+        mirrored: PhotoFeatures | None = None,
     ) -> AlignStep:
         """One render-and-compare from ``estimate`` (step 3 of the module docstring);
-        CNN_R's Δθ is clipped to ±``max_azimuth_step``."""
+        CNN_R's Δθ is clipped to ±``max_azimuth_step``. With ``mirrored`` (the mirrored
+        photo's features) CNN_R also sees the mirrored pair (:attr:`AlignOptions.mirror_average`)."""
         t0 = time.perf_counter()
         rendered, r = self.render_template(renderer, estimate)
         t1 = time.perf_counter()
-        prep = prepare_render(r.rgb, r.alpha, r.depth, rendered)
-        fb = self.siamese(prep.image)
+        preps = [prepare_render(r.rgb, r.alpha, r.depth, rendered)]
+        desc_a = pf.descriptors
+        if mirrored is not None:
+            rgb, alpha, depth = (
+                np.ascontiguousarray(x[:, ::-1]) for x in (r.rgb, r.alpha, r.depth)
+            )
+            preps.append(prepare_render(rgb, alpha, depth, rendered.mirrored()))
+            desc_a = np.concatenate([pf.descriptors, mirrored.descriptors])
+        fb = self.siamese(np.stack([p.image for p in preps]))
         t2 = time.perf_counter()
-        d_feat = self.cnn_d(prep.disparity)
-        delta, conf = self.cnn_r(pf.descriptors, fb["descriptors"], prep.alpha[None], d_feat)
+        d_feat = self.cnn_d(np.stack([p.disparity for p in preps]))
+        alpha = np.stack([p.alpha for p in preps])
+        delta, conf = self.cnn_r(desc_a, fb["descriptors"], alpha, d_feat)
         delta[0] = np.clip(delta[0], -max_azimuth_step, max_azimuth_step)
         t3 = time.perf_counter()
         updated = Viewpoint(
@@ -546,7 +572,7 @@ class Aligner:
         t_start: float | None = None,
     ) -> AlignResult:
         """:meth:`align` on precomputed photo features."""
-        if opts.mirror and pf.crop is None:
+        if (opts.mirror or opts.mirror_average) and pf.crop is None:
             raise ValueError("mirror needs photo features that keep their crop")
         t_start = t_start if t_start is not None else time.perf_counter()
         result = self._refine(renderer, pf, opts, on_step, cancelled, t_start)
@@ -647,8 +673,12 @@ class Aligner:
             clock.coarse = (time.perf_counter() - t0) * 1000
         if opts.flip:
             starts += [replace(v, azimuth=v.azimuth + 180.0).wrapped() for v in starts]
+        mirrored = None
+        if opts.mirror_average:
+            mirrored = self.mirrored_features(pf)
+            clock.features += mirrored.ms
         refined = [
-            self._hypothesis(renderer, pf, opts, h, start, on_step, cancelled, clock)
+            self._hypothesis(renderer, pf, opts, h, start, on_step, cancelled, clock, mirrored)
             for h, start in enumerate(starts)
         ]
         best = max(refined, key=lambda x: x.score)  # the first of equals, as ranked by CNN_G
@@ -680,6 +710,7 @@ class Aligner:
         on_step: Callable[[AlignStep], None] | None,
         cancelled: Callable[[], bool] | None,
         clock: _Clock,
+        mirrored: PhotoFeatures | None = None,
     ) -> Hypothesis:
         """Steps 3–4 of the module docstring from one starting viewpoint."""
         estimate = start
@@ -689,7 +720,7 @@ class Aligner:
                 raise AlignmentCancelled()
             s = self.step(
                 renderer, pf, estimate, index=i, hypothesis=index,
-                max_azimuth_step=opts.max_azimuth_step,
+                max_azimuth_step=opts.max_azimuth_step, mirrored=mirrored,
             )  # fmt: skip
             clock.render += s.timings.render_ms
             clock.features += s.timings.features_ms

@@ -745,3 +745,89 @@ def test_decode_direct_takes_the_centre_of_the_most_likely_classes() -> None:
     v = decode_direct(az, el, tilt)
     assert abs(abs(v.azimuth) - 180.0) < 1.0
     assert v.elevation == pytest.approx(20.5, abs=1e-3) and v.tilt == pytest.approx(-4.5, abs=1e-3)
+
+
+@dataclass
+class PairedRunner:
+    """Networks for ``mirror_average``: CNN_R answers ``answers[row]`` (Δθ, Δψ, height of
+    the Δθ logit) for each row of its batch, and every batch is recorded."""
+
+    answers: tuple[tuple[float, float, float], ...]
+    batches: dict[str, list[dict[str, np.ndarray]]] = field(default_factory=dict)
+
+    def run(self, name: str, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        self.batches.setdefault(name, []).append(feeds)
+        n = next(iter(feeds.values())).shape[0]
+        if name == "correspondence":
+            img = feeds["image"]
+            # Descriptors that tell an image from its mirror: the mean of its left half.
+            desc = np.broadcast_to(
+                img[:, :1, :, :80].mean((1, 2, 3))[:, None, None, None], (n, 64, 10, 10)
+            )
+            return {"descriptors": desc.astype(np.float32), "features": np.zeros((n, 112, 10, 10), np.float32)}  # fmt: skip
+        if name == "coarse":
+            return {"azimuth": logits(COARSE_AZIMUTH_BINS, 2), "elevation": logits(7, 2)}
+        if name == "disparity":
+            return {"disparity_features": np.zeros((n, 32, 10, 10), np.float32)}
+        assert name == "pose" and n == len(self.answers)
+        rows = [
+            (logits(AZIMUTH_BINS.n, int(AZIMUTH_BINS.encode(az)), h), logits(TILT_BINS.n, int(TILT_BINS.encode(t))))
+            for az, t, h in self.answers
+        ]  # fmt: skip
+        return {
+            "d_azimuth": np.concatenate([a for a, _ in rows]),
+            "d_elevation": np.concatenate([logits(ELEVATION_BINS.n, 10)] * n),
+            "d_tilt": np.concatenate([t for _, t in rows]),
+            "azimuth": np.zeros((n, 36), np.float32),
+            "aligned": np.array([[2.0], [0.0]][:n], np.float32),
+        }
+
+
+@dataclass
+class SidedRenderer(FakeRenderer):
+    """A disc with a dark mark on its left: its mirror is told apart."""
+
+    def render(self, vp: Viewpoint, *, parts: bool = False) -> RenderResult:
+        r = FakeRenderer.render(self, vp, parts=parts)
+        rgb = r.rgb.copy()
+        rgb[20:40, 20:28] = 10
+        return replace(r, rgb=rgb)
+
+
+@pytest.mark.parametrize(
+    ("mirrored_answer", "want_az", "want_tilt"),
+    [
+        ((-20.0, -4.0, 50.0), 20.0, 4.0),  # consistent: the mirror says the mirrored Δ
+        ((30.0, 4.0, 80.0), -30.0, -4.0),  # the mirror is surer, turned back it decides
+    ],
+)
+def test_mirror_average_runs_cnn_r_on_the_mirrored_pair_in_one_batch(
+    mirrored_answer: tuple[float, float, float], want_az: float, want_tilt: float
+) -> None:
+    r = SidedRenderer()
+    runner = PairedRunner(answers=((20.0, 4.0, 60.0), mirrored_answer))
+    opts = AlignOptions(
+        tau=(0.0,) * 3, max_iterations=2, start=Viewpoint(10, 15, 0), mirror_average=True
+    )
+    res = Aligner(runner).align(r, SIDED, box=Box(0, 0, 100, 90), options=opts)  # type: ignore[arg-type]
+    assert len(r.rendered) == 2  # one render per iteration: the mirrored one is flipped
+    first = res.trajectory[0]
+    assert first.delta[0] == pytest.approx(want_az, abs=1.5)
+    assert first.delta[2] == pytest.approx(want_tilt, abs=1.0)
+    assert first.confidence == pytest.approx(1 / (1 + math.exp(-1.0)))  # the mean logit
+    pose = runner.batches["pose"][0]
+    # Row 1 is the mirrored photo against the flipped render.
+    photo, mirror = pose["desc_a"][:, 0, 0, 0]
+    render, flipped = pose["desc_b"][:, 0, 0, 0]
+    assert photo != mirror and render != flipped
+    # The photo and its mirror come first, one at a time; then each render with its mirror.
+    renders = runner.batches["correspondence"][2]["image"]
+    assert [len(b["image"]) for b in runner.batches["correspondence"]] == [1, 1, 2, 2]
+    mark = renders[:, 0].mean(1).argmin(1)  # the column of the render's dark mark
+    assert mark[0] < 80 < mark[1] and abs(mark[0] + mark[1] - 159) <= 16  # then mirrored
+    # Without the option: one pair per batch, the photo's answer alone.
+    runner1 = PairedRunner(answers=((20.0, 4.0, 60.0),))
+    plain = Aligner(runner1).align(
+        r, SIDED, box=Box(0, 0, 100, 90), options=replace(opts, mirror_average=False)
+    )  # type: ignore[arg-type]
+    assert plain.trajectory[0].delta[0] == pytest.approx(20.0, abs=1.5)
