@@ -70,8 +70,11 @@ INFINIGEN_VENV ?= .venv-infinigen
 # BarChairFactory (no backrest by which the check could verify the front: all of seeds 0-59 were
 # rejected) and, unless asked, its BedFactory (a duvet by two cloth simulations, ~7 min an
 # asset): GENERATED_EXTRA=bed:BedFactory:0-9 joins process B.
-GENERATED_A ?= chair:ChairFactory:0-169 chair:OfficeChairFactory:0-119 bed:BedFrameFactory:0-339
-GENERATED_B ?= sofa:SofaFactory:0-219 sofa:ArmChairFactory:0-79 diningtable:TableDiningFactory:0-309
+# Process A takes the armchairs because sofas are the slow assets (~19 s against ~11 s a chair and
+# ~1 s a table or bed frame, session 13): the two processes then take about as long. Each asset is
+# made in a fresh scene under its own fixed seed, so which process makes it does not change it.
+GENERATED_A ?= chair:ChairFactory:0-169 chair:OfficeChairFactory:0-119 bed:BedFrameFactory:0-339 sofa:ArmChairFactory:0-79
+GENERATED_B ?= sofa:SofaFactory:0-219 diningtable:TableDiningFactory:0-309
 GENERATED_EXTRA ?=
 
 $(INFINIGEN_VENV)/.installed:
@@ -131,9 +134,16 @@ cache: sweethome3d ## Render and featurize the training data (two processes, one
 # Sweet Home 3D's training split (`make cache`) pooled with the same recipe on the generated furniture
 # (`make cache-generated`), ispa-train's defaults. From a fresh clone about 2 h 30 min on 2 cores
 # (Infinigen's venv 13 min, `make generated` 30 min, the two caches 20 min, training 45 min).
-train: cache cache-generated ## Train the shipped recipe on both caches (resumes from runs/train/checkpoint.pt), then export to models/
-	$(VENV)/bin/ispa-train
-	$(MAKE) export
+# TRAIN_SEED / TRAIN_RUN / MODELS_OUT train the same recipe again with another seed without touching
+# models/, e.g. a second member for `make ensemble`:
+#   make train TRAIN_SEED=1 TRAIN_RUN=runs/train-seed1 MODELS_OUT=build/models-seed1
+#   make ensemble MEMBERS="models build/models-seed1"
+TRAIN_SEED ?= 0
+TRAIN_RUN ?= runs/train
+MODELS_OUT ?= models
+train: cache cache-generated ## Train the shipped recipe on both caches (resumes from TRAIN_RUN/checkpoint.pt), then export to MODELS_OUT
+	$(VENV)/bin/ispa-train --seed $(TRAIN_SEED) --out $(TRAIN_RUN)
+	$(MAKE) export TRAIN_RUN=$(TRAIN_RUN) MODELS_OUT=$(MODELS_OUT)
 
 # The recipe shipped before session 12: Sweet Home 3D's cache alone (the model card's ablations).
 train-sh3d: cache ## Train on Sweet Home 3D's cache alone (runs/train-sh3d), export to build/models-sh3d
@@ -148,9 +158,9 @@ cache-generated: venv ## Render and featurize the shipped recipe on GENERATED_IN
 	$(PY) -m ispa_export.dataset --category chair --category bed --index $(GENERATED_INDEX) --cache $(GENERATED_CACHE) & \
 	$(PY) -m ispa_export.dataset --category sofa --category diningtable --index $(GENERATED_INDEX) --cache $(GENERATED_CACHE) & wait
 
-export: venv ## Export the trained networks to models/ (ONNX + manifest, parity-checked)
-	$(call needs,runs/train/checkpoint.pt,train)
-	$(VENV)/bin/ispa-export --checkpoint runs/train/checkpoint.pt --out models
+export: venv ## Export the trained networks (TRAIN_RUN, default runs/train) to MODELS_OUT (default models/; ONNX + manifest, parity-checked)
+	$(call needs,$(TRAIN_RUN)/checkpoint.pt,train)
+	$(VENV)/bin/ispa-export --checkpoint $(TRAIN_RUN)/checkpoint.pt --out $(MODELS_OUT)
 
 # Several exported model sets as one (ispa-ensemble: the same five files, the server runs it unchanged;
 # the frozen trunk is computed once). E.g. make ensemble MEMBERS="build/models-sh3d models" ENSEMBLE_OUT=build/models-ensemble
