@@ -75,6 +75,7 @@ def session_options_msg(
     flip_hypotheses: bool | None = None,
     consensus_guard_deg: float | None = None,
     max_jump_deg: float | None = None,
+    mirror_average: bool | None = None,
 ) -> pose_pb2.SessionOptions:
     """Session defaults; every None is left unset so the server picks its default."""
     msg = pose_pb2.SessionOptions()
@@ -93,6 +94,8 @@ def session_options_msg(
         msg.consensus_guard_deg = consensus_guard_deg
     if max_jump_deg is not None:
         msg.max_jump_deg = max_jump_deg
+    if mirror_average is not None:
+        msg.mirror_average = mirror_average
     return msg
 
 
@@ -247,6 +250,7 @@ def session_options(m: pose_pb2.SessionOptions) -> SessionOptions:
         flip_hypotheses=m.flip_hypotheses,
         consensus_guard_deg=m.consensus_guard_deg,
         max_jump_deg=m.max_jump_deg if m.HasField("max_jump_deg") else 180.0,
+        mirror_average=m.mirror_average,
     )
 
 

@@ -121,6 +121,7 @@ class AsyncPoseClient:
         flip_hypotheses: bool | None = None,
         consensus_guard_deg: float | None = None,
         max_jump_deg: float | None = None,
+        mirror_average: bool | None = None,
     ) -> _SessionOpener:
         """Open a session: ``async with client.session("chair") as s`` or ``await``."""
         options = m.session_options_msg(
@@ -131,6 +132,7 @@ class AsyncPoseClient:
             flip_hypotheses,
             consensus_guard_deg,
             max_jump_deg,
+            mirror_average,
         )
         req = m.create_session_request(category, template_id, options)
         return _SessionOpener(self, req)

@@ -145,6 +145,13 @@ def build_parser() -> argparse.ArgumentParser:
         "180 off (default: the server's)",
     )
     p.add_argument(
+        "--mirror-average",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="average every step with the mirrored photo against the mirrored render "
+        "(better on plain backgrounds, ~1.4x the time; default: the server's)",
+    )
+    p.add_argument(
         "--start",
         type=_floats(3),
         default=None,
@@ -297,6 +304,7 @@ def _align(client: PoseClient, args: argparse.Namespace) -> int:
         flip_hypotheses=args.flip,
         consensus_guard_deg=args.guard,
         max_jump_deg=args.max_jump,
+        mirror_average=args.mirror_average,
     ) as s:
         kwargs: dict[str, Any] = dict(
             box=args.box,

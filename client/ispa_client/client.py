@@ -139,6 +139,7 @@ class PoseClient:
         flip_hypotheses: bool | None = None,
         consensus_guard_deg: float | None = None,
         max_jump_deg: float | None = None,
+        mirror_average: bool | None = None,
     ) -> Session:
         """Open a session on a category's default template or on ``template_id``.
 
@@ -153,6 +154,7 @@ class PoseClient:
             flip_hypotheses,
             consensus_guard_deg,
             max_jump_deg,
+            mirror_average,
         )
         req = m.create_session_request(category, template_id, options)
         resp = self._invoke(self._stub.CreateSession, req, policy=NO_RETRY)

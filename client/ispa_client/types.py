@@ -162,6 +162,9 @@ class SessionOptions:
     max_jump_deg: float = 180.0
     """The largest azimuth turn of a refinement step after a hypothesis' first, degrees
     (180: off): a step that would turn farther ends the hypothesis where it stands."""
+    mirror_average: bool = False
+    """In every refinement step the pose network also compares the mirrored photo with the
+    mirrored render and the two answers are averaged (~1.4× the latency)."""
 
 
 @dataclass(frozen=True)

@@ -121,6 +121,8 @@ def load_setup(a: argparse.Namespace) -> Setup:
         hypotheses=a.hypotheses or defaults.coarse_hypotheses,
         guard_deg=defaults.consensus_guard_deg if a.guard is None else a.guard,
         max_jump_deg=defaults.max_jump_deg if a.max_jump is None else a.max_jump,
+        flip=defaults.flip_hypotheses,
+        mirror_average=defaults.mirror_average,
     )
     return Setup(
         models=models,

@@ -132,6 +132,9 @@ def session_options(msg: pose_pb2.SessionOptions, defaults: SessionOptions) -> S
         max_jump_deg=float(msg.max_jump_deg)
         if msg.HasField("max_jump_deg")
         else defaults.max_jump_deg,
+        mirror_average=bool(msg.mirror_average)
+        if msg.HasField("mirror_average")
+        else defaults.mirror_average,
     )
     problems = option_problems(o)
     if problems:
@@ -209,6 +212,7 @@ def options_msg(o: SessionOptions) -> pose_pb2.SessionOptions:
         flip_hypotheses=o.flip_hypotheses,
         consensus_guard_deg=o.consensus_guard_deg,
         max_jump_deg=o.max_jump_deg,
+        mirror_average=o.mirror_average,
     )
 
 

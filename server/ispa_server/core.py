@@ -325,6 +325,7 @@ class PoseCore:
             flip=session.flip_hypotheses,
             guard_deg=session.consensus_guard_deg,
             max_jump_deg=session.max_jump_deg,
+            mirror_average=session.mirror_average,
         )
         opts.validate()
         return opts

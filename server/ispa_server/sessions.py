@@ -70,6 +70,9 @@ class SessionOptions:
     max_jump_deg : float
         The largest azimuth turn of a step after a hypothesis' first
         (:attr:`~ispa_server.aligner.AlignOptions.max_jump_deg`), degrees; 180 is off.
+    mirror_average : bool
+        CNN_R's left/right self-ensemble in every step
+        (:attr:`~ispa_server.aligner.AlignOptions.mirror_average`).
     """
 
     image_size: int
@@ -79,6 +82,7 @@ class SessionOptions:
     flip_hypotheses: bool = False
     consensus_guard_deg: float = 0.0
     max_jump_deg: float = 180.0
+    mirror_average: bool = False
 
 
 def option_problems(o: SessionOptions) -> list[str]:
@@ -116,6 +120,7 @@ def default_options(settings: ServerSettings) -> SessionOptions:
         flip_hypotheses=settings.default_flip_hypotheses,
         consensus_guard_deg=float(settings.default_consensus_guard_deg),
         max_jump_deg=float(settings.default_max_jump_deg),
+        mirror_average=settings.default_mirror_average,
     )
 
 
@@ -154,6 +159,8 @@ def _payload(spec: SessionSpec) -> str:
         opts["g"] = float(o.consensus_guard_deg)
     if o.max_jump_deg != 180.0:  # likewise: absent = off
         opts["j"] = float(o.max_jump_deg)
+    if o.mirror_average:  # likewise
+        opts["m"] = True
     doc = {"o": opts, "t": spec.template_id}
     text = json.dumps(doc, sort_keys=True, separators=(",", ":"), allow_nan=False)
     return _b64encode(text.encode("utf-8"))
@@ -214,6 +221,7 @@ def _spec_from_doc(doc: Any) -> SessionSpec:
         "h",
         "i",
         "j",
+        "m",
         "s",
         "t",
     }:
@@ -223,6 +231,8 @@ def _spec_from_doc(doc: Any) -> SessionSpec:
     if not isinstance(o.get("g", 1.0), float) or o.get("g") == 0.0:  # present only when on
         raise bad
     if not isinstance(o.get("j", 1.0), float) or o.get("j") == 180.0:  # present only when on
+        raise bad
+    if o.get("m", True) is not True:  # present only when on
         raise bad
     ints = [o["h"], o["i"], o["s"]]
     if not all(isinstance(v, int) and not isinstance(v, bool) for v in ints):
@@ -238,6 +248,7 @@ def _spec_from_doc(doc: Any) -> SessionSpec:
         flip_hypotheses="f" in o,
         consensus_guard_deg=o.get("g", 0.0),
         max_jump_deg=o.get("j", 180.0),
+        mirror_average="m" in o,
     )  # type: ignore[arg-type]
     problems = option_problems(options)
     if problems:

@@ -151,6 +151,42 @@ def test_max_jump_session_option_bounds_every_later_step(
             client.session("chair", max_jump_deg=0.0)
 
 
+def test_mirror_average_session_option_reaches_the_loop(
+    server: RunningServer, heldout_chair: HeldOutPhoto
+) -> None:
+    """A session's mirror_average is in effect (the server's default: off): its Align
+    answers, step for step, what the in-process loop answers with
+    AlignOptions.mirror_average on the same photo, and differs from a plain session's."""
+    from conftest import MODELS, TEMPLATES
+
+    from ispa_server.aligner import AlignOptions
+    from ispa_server.model_set import ModelSet
+    from ispa_server.preprocess import Box
+
+    with PoseClient(server.target, timeout=60) as client:
+        with client.session("chair") as plain:
+            assert plain.options.mirror_average is False
+            base = plain.align(heldout_chair.rgb, box=heldout_chair.box)
+        with client.session("chair", mirror_average=True) as s:
+            o = s.options
+            assert o.mirror_average is True
+            got = s.align(heldout_chair.rgb, box=heldout_chair.box)
+    models = ModelSet.load(MODELS, threads=1)
+    template = TemplateRegistry.load(TEMPLATES).for_category("chair")
+    opts = AlignOptions(
+        tau=o.tau, max_iterations=o.max_iterations, hypotheses=o.coarse_hypotheses,
+        guard_deg=o.consensus_guard_deg, max_jump_deg=o.max_jump_deg, mirror_average=True,
+    )  # fmt: skip
+    with models.template_renderer(template, o.image_size) as renderer:
+        want = models.aligner().align(renderer, heldout_chair.rgb, Box(*heldout_chair.box), opts)
+    assert got.iterations == len(want.trajectory)
+    for a, b in zip(got.trajectory, want.trajectory, strict=True):
+        assert abs(wrap_angle(a.updated.azimuth - b.updated.azimuth)) < 0.05
+        assert abs(a.updated.elevation - b.updated.elevation) < 0.05
+    first = (got.trajectory[0].delta, base.trajectory[0].delta)
+    assert first[0] != first[1]  # the mirrored pair changed CNN_R's answer
+
+
 def test_flip_hypotheses_session_refines_each_start_and_its_turn(
     server: RunningServer, heldout_chair: HeldOutPhoto
 ) -> None:

@@ -622,5 +622,12 @@ def test_cli_align_passes_hypotheses_and_flip_as_session_options(
     assert cli_main([*args, "--max-jump", "30"]) == 0
     o = fake.requests["CreateSession"].options
     assert o.HasField("max_jump_deg") and o.max_jump_deg == 30.0
+    assert not o.HasField("mirror_average")
+    assert cli_main([*args, "--mirror-average"]) == 0
+    o = fake.requests["CreateSession"].options
+    assert o.HasField("mirror_average") and o.mirror_average
+    assert cli_main([*args, "--no-mirror-average"]) == 0
+    o = fake.requests["CreateSession"].options
+    assert o.HasField("mirror_average") and not o.mirror_average
     with pytest.raises(SystemExit):
         cli_main([*args, "--hypotheses", "0"])

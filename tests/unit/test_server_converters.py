@@ -88,6 +88,14 @@ def test_session_options_resolution() -> None:
     assert out.HasField("max_jump_deg") and out.max_jump_deg == 180.0
     o = conv.session_options(pose_pb2.SessionOptions(max_jump_deg=30.0), DEFAULTS)
     assert o.max_jump_deg == 30.0 and conv.options_msg(o).max_jump_deg == 30.0
+    assert out.HasField("mirror_average") and not out.mirror_average
+    o = conv.session_options(pose_pb2.SessionOptions(mirror_average=True), DEFAULTS)
+    assert o.mirror_average and conv.options_msg(o).mirror_average
+    on = dataclasses.replace(DEFAULTS, mirror_average=True)  # a server that defaults to on
+    assert conv.session_options(pose_pb2.SessionOptions(), on).mirror_average
+    assert not conv.session_options(
+        pose_pb2.SessionOptions(mirror_average=False), on
+    ).mirror_average
     for bad in (
         pose_pb2.SessionOptions(image_size=64),
         pose_pb2.SessionOptions(image_size=385),
@@ -152,6 +160,10 @@ def test_settings_env_prefix_and_overrides(monkeypatch: pytest.MonkeyPatch) -> N
     for bad in (0.0, 181.0):
         with pytest.raises(ValueError):
             ServerSettings(default_max_jump_deg=bad)
+    monkeypatch.delenv("ISPA_DEFAULT_MIRROR_AVERAGE", raising=False)
+    assert default_options(ServerSettings()).mirror_average is False
+    monkeypatch.setenv("ISPA_DEFAULT_MIRROR_AVERAGE", "true")
+    assert default_options(ServerSettings()).mirror_average is True
 
 
 def test_a_sessions_max_jump_reaches_its_alignments() -> None:
@@ -159,6 +171,9 @@ def test_a_sessions_max_jump_reaches_its_alignments() -> None:
     jump = dataclasses.replace(DEFAULTS, max_jump_deg=45.0)
     assert core._options(jump, None, None).max_jump_deg == 45.0
     assert core._options(DEFAULTS, None, None).max_jump_deg == DEFAULTS.max_jump_deg
+    mirror = dataclasses.replace(DEFAULTS, mirror_average=True)
+    assert core._options(mirror, None, None).mirror_average is True
+    assert core._options(DEFAULTS, None, None).mirror_average is False
 
 
 def test_every_setting_has_a_docstring() -> None:

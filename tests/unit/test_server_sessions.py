@@ -57,6 +57,7 @@ class OptionalOption:
 
 OPTIONAL_OPTIONS = [
     OptionalOption("flip_hypotheses", "f", True, False, bad_payloads=(False,)),
+    OptionalOption("mirror_average", "m", True, False, bad_payloads=(False, 1)),
     # Present only when on, a float in (0, 180].
     OptionalOption(
         "consensus_guard_deg", "g", 45.0, 0.0,

@@ -69,7 +69,7 @@ class Image(_message.Message):
     def __init__(self, encoded: _Optional[bytes] = ..., raw: _Optional[_Union[RawImage, _Mapping]] = ...) -> None: ...
 
 class SessionOptions(_message.Message):
-    __slots__ = ("image_size", "tau", "max_iterations", "coarse_hypotheses", "flip_hypotheses", "consensus_guard_deg", "max_jump_deg")
+    __slots__ = ("image_size", "tau", "max_iterations", "coarse_hypotheses", "flip_hypotheses", "consensus_guard_deg", "max_jump_deg", "mirror_average")
     IMAGE_SIZE_FIELD_NUMBER: _ClassVar[int]
     TAU_FIELD_NUMBER: _ClassVar[int]
     MAX_ITERATIONS_FIELD_NUMBER: _ClassVar[int]
@@ -77,6 +77,7 @@ class SessionOptions(_message.Message):
     FLIP_HYPOTHESES_FIELD_NUMBER: _ClassVar[int]
     CONSENSUS_GUARD_DEG_FIELD_NUMBER: _ClassVar[int]
     MAX_JUMP_DEG_FIELD_NUMBER: _ClassVar[int]
+    MIRROR_AVERAGE_FIELD_NUMBER: _ClassVar[int]
     image_size: int
     tau: Tolerance
     max_iterations: int
@@ -84,7 +85,8 @@ class SessionOptions(_message.Message):
     flip_hypotheses: bool
     consensus_guard_deg: float
     max_jump_deg: float
-    def __init__(self, image_size: _Optional[int] = ..., tau: _Optional[_Union[Tolerance, _Mapping]] = ..., max_iterations: _Optional[int] = ..., coarse_hypotheses: _Optional[int] = ..., flip_hypotheses: _Optional[bool] = ..., consensus_guard_deg: _Optional[float] = ..., max_jump_deg: _Optional[float] = ...) -> None: ...
+    mirror_average: bool
+    def __init__(self, image_size: _Optional[int] = ..., tau: _Optional[_Union[Tolerance, _Mapping]] = ..., max_iterations: _Optional[int] = ..., coarse_hypotheses: _Optional[int] = ..., flip_hypotheses: _Optional[bool] = ..., consensus_guard_deg: _Optional[float] = ..., max_jump_deg: _Optional[float] = ..., mirror_average: _Optional[bool] = ...) -> None: ...
 
 class Timings(_message.Message):
     __slots__ = ("decode_ms", "features_ms", "coarse_ms", "render_ms", "inference_ms", "total_ms")
