@@ -46,7 +46,6 @@ import numpy as np
 import onnx
 from onnx import TensorProto, helper, numpy_helper
 
-from ispa_server.geometry import TILT_BINS
 from ispa_server.networks import NETWORK_NAMES, TILT_CONVENTION, Manifest, sha256
 
 log = logging.getLogger(__name__)
@@ -112,7 +111,7 @@ def _check_compatible(members: list[Member]) -> None:
         for m in members[1:]:
             if m.manifest.raw.get(key) != first.get(key):
                 raise EnsembleError(f"{m.root}: manifest '{key}' differs from {members[0].root}'s")
-    centers = TILT_BINS.centers_deg()
+    centers = members[0].manifest.pose_bins[2].centers_deg()  # Δψ's bins, equal in every member
     if any(m.manifest.tilt_sign < 0 for m in members) and not np.allclose(centers, -centers[::-1]):
         raise EnsembleError("tilt bins are not symmetric: cannot convert an old tilt sign")
 
