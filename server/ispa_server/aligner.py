@@ -436,6 +436,8 @@ class Aligner:
         desc_b: np.ndarray,
         alpha_b: np.ndarray,
         disparity_features: np.ndarray,
+        *,
+        mirrored: bool = False,
     ) -> tuple[np.ndarray, float]:
         """CNN_R, the pose estimator, on one pair (``pose``).
 
@@ -455,7 +457,8 @@ class Aligner:
         )
         p_az, p_el, p_tilt = (softmax(out[k]) for k in ("d_azimuth", "d_elevation", "d_tilt"))
         logit = out["aligned"].reshape(len(p_az)) if "aligned" in out else None
-        if len(p_az) == 2:  # [the pair, the mirrored pair]: turn the second back and average
+        if mirrored:  # rows [the pair, the mirrored pair]: turn the second back and average
+            assert len(p_az) == 2, "mirrored: a batch of the pair and its mirror"
             p_az = (p_az[0] + p_az[1, ::-1])[None] / 2
             p_el = (p_el[0] + p_el[1])[None] / 2
             p_tilt = (p_tilt[0] + p_tilt[1, ::-1])[None] / 2
@@ -489,19 +492,25 @@ class Aligner:
         t0 = time.perf_counter()
         rendered, r = self.render_template(renderer, estimate)
         t1 = time.perf_counter()
-        preps = [prepare_render(r.rgb, r.alpha, r.depth, rendered)]
-        desc_a = pf.descriptors
-        if mirrored is not None:
-            rgb, alpha, depth = (
-                np.ascontiguousarray(x[:, ::-1]) for x in (r.rgb, r.alpha, r.depth)
+        prep = prepare_render(r.rgb, r.alpha, r.depth, rendered)
+        if mirrored is None:
+            image, disparity, alpha = prep.image, prep.disparity, prep.alpha[None]
+            desc_a = pf.descriptors
+        else:  # the mirrored pair in the same calls: the render flipped, no second render
+            rgb, a, depth = (np.ascontiguousarray(x[:, ::-1]) for x in (r.rgb, r.alpha, r.depth))
+            m = prepare_render(rgb, a, depth, rendered.mirrored())
+            image, disparity = (
+                np.stack([prep.image, m.image]),
+                np.stack([prep.disparity, m.disparity]),
             )
-            preps.append(prepare_render(rgb, alpha, depth, rendered.mirrored()))
+            alpha = np.stack([prep.alpha, m.alpha])
             desc_a = np.concatenate([pf.descriptors, mirrored.descriptors])
-        fb = self.siamese(np.stack([p.image for p in preps]))
+        fb = self.siamese(image)
         t2 = time.perf_counter()
-        d_feat = self.cnn_d(np.stack([p.disparity for p in preps]))
-        alpha = np.stack([p.alpha for p in preps])
-        delta, conf = self.cnn_r(desc_a, fb["descriptors"], alpha, d_feat)
+        d_feat = self.cnn_d(disparity)
+        delta, conf = self.cnn_r(
+            desc_a, fb["descriptors"], alpha, d_feat, mirrored=mirrored is not None
+        )
         delta[0] = np.clip(delta[0], -max_azimuth_step, max_azimuth_step)
         t3 = time.perf_counter()
         updated = Viewpoint(
