@@ -3,8 +3,8 @@
 Photos are template renders at random views (40: ten per category); each photo is aligned
 with both settings, in alternating order, at the server's defaults otherwise (k = 1,
 τ = 1°, ``max_jump_deg`` 45). Prints the medians and their ratio; ``--json`` keeps every
-timing. Used for ``mirror_average`` (model card, session 13): ``ispa-bench`` times the
-server's default options only::
+timing. Used for ``mirror_average`` (docs/experiments/sessions.md, session 13):
+``ispa-bench`` times the server's default options only::
 
     python tools/bench_align_option.py mirror_average --json build/latency-mirror-average.json
 """

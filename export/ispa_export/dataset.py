@@ -93,7 +93,7 @@ RECIPES = {
 }  # fmt: skip
 """``shipped``: the photos the shipped networks were trained on (session 3). ``varied``:
 session 5's additions (more photos, distances, scaled shapes, JPEG, truncation), which
-measured worse on their own (model card, session 8, candidate G)."""
+measured worse on their own (docs/experiments/sessions.md, session 8, candidate G)."""
 DEFAULT_RECIPE = "shipped"
 DEFAULT_INDEX = Path("data/sweethome3d/index.json")
 """The meshes of the shipped set; others (``data/generated``) are added with ``--index``."""

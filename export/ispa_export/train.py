@@ -477,7 +477,7 @@ def train(cfg: TrainConfig) -> Path:
     torch.set_num_threads(cfg.threads)
     # Subnormal floats (Adam's second moments of tiny gradients during the warm-up) make
     # the CPU's arithmetic ~10x slower: a run measured 0.3 steps/s for its first 200+
-    # steps without this and 4.2 steps/s with it (model card, session 10).
+    # steps without this and 4.2 steps/s with it (docs/experiments/sessions.md, session 10).
     torch.set_flush_denormal(True)
     torch.manual_seed(cfg.seed)
     out = Path(cfg.out)

@@ -26,7 +26,7 @@ One alignment of a photo I_a against a session's template, with the paper's netw
 7. with ``guard_deg``, answer the direct classifier's estimate instead where it and
    CNN_G's most likely view agree within ``guard_deg`` and the loop ended farther than
    that from it: CNN_R walked away from two estimators that agree (on shapes unlike the
-   template it walks away even from the true view; model card, session 9).
+   template it walks away even from the true view; docs/experiments/sessions.md, session 9).
 """
 
 from __future__ import annotations

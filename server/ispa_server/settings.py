@@ -134,10 +134,11 @@ class ServerSettings(BaseSettings):
     default_max_jump_deg: float = Field(default=45.0, gt=0, le=180)
     """The largest azimuth turn of a refinement step after a hypothesis' first, for
     sessions that do not choose one, degrees (``AlignOptions.max_jump_deg``; 180: off).
-    45 suits the shipped networks (model card, session 12)."""
+    45 suits the shipped networks (docs/experiments/sessions.md, session 12)."""
     default_mirror_average: bool = False
     """Whether sessions that do not choose run CNN_R's left/right self-ensemble in every
-    step (``AlignOptions.mirror_average``; ~1.4× the latency; model card, session 13)."""
+    step (``AlignOptions.mirror_average``; ~1.4× the latency;
+    docs/experiments/sessions.md, session 13)."""
 
     @model_validator(mode="after")
     def _tls_pair(self) -> ServerSettings:
