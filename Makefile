@@ -65,8 +65,8 @@ data/sweethome3d/index.json: | venv
 INFINIGEN_VENV ?= .venv-infinigen
 # category:Factory:first-last seeds; two processes, split by category (see tools/infinigen/generate.py),
 # about 30 min on 2 cores. About 290 per category are kept (broken seeds are rejected), so that
-# with Sweet Home 3D's training split every category has 300+ training shapes (candidate K2 of the
-# model card was trained on exactly these; the shipped networks on none). Not used: Infinigen's
+# with Sweet Home 3D's training split every category has 300+ training shapes (the shipped networks,
+# K2 of the model card, were trained on exactly these). Not used: Infinigen's
 # BarChairFactory (no backrest by which the check could verify the front: all of seeds 0-59 were
 # rejected) and, unless asked, its BedFactory (a duvet by two cloth simulations, ~7 min an
 # asset): GENERATED_EXTRA=bed:BedFactory:0-9 joins process B.
@@ -76,6 +76,10 @@ INFINIGEN_VENV ?= .venv-infinigen
 GENERATED_A ?= chair:ChairFactory:0-169 chair:OfficeChairFactory:0-119 bed:BedFrameFactory:0-339 sofa:ArmChairFactory:0-79
 GENERATED_B ?= sofa:SofaFactory:0-219 diningtable:TableDiningFactory:0-309
 GENERATED_EXTRA ?=
+# Shell chairs on four legs (tools/infinigen/generate.py's ShellChairFactory, ~3 s an asset), a kind
+# no other factory makes; candidate K5 of the model card (session 14) was trained with them:
+# make generated GENERATED_SHELLS=chair:ShellChairFactory:0-59 (joins process A).
+GENERATED_SHELLS ?=
 
 $(INFINIGEN_VENV)/.installed:
 	/usr/bin/python3.11 -m venv $(INFINIGEN_VENV)
@@ -84,7 +88,7 @@ $(INFINIGEN_VENV)/.installed:
 	touch $@
 
 generated: venv $(INFINIGEN_VENV)/.installed ## Generate procedural training furniture with Infinigen (~30 min on 2 cores; resumable) into data/generated
-	$(INFINIGEN_VENV)/bin/python tools/infinigen/generate.py data/generated-raw $(GENERATED_A) > data/generated-a.log 2>&1 & \
+	$(INFINIGEN_VENV)/bin/python tools/infinigen/generate.py data/generated-raw $(GENERATED_A) $(GENERATED_SHELLS) > data/generated-a.log 2>&1 & \
 	$(INFINIGEN_VENV)/bin/python tools/infinigen/generate.py data/generated-raw $(GENERATED_B) $(GENERATED_EXTRA) > data/generated-b.log 2>&1 & wait
 	$(VENV)/bin/ispa-import generated data/generated-raw --out data/generated
 

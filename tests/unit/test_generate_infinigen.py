@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib.util
+import types
 from pathlib import Path
 
 import numpy as np
@@ -36,3 +37,29 @@ def test_checks_accept_a_chair_with_its_back_behind_and_reject_broken_ones() -> 
     table = np.random.default_rng(1).uniform([-0.8, -0.45, 0.0], [0.8, 0.45, 0.75], (300, 3))
     assert G.check("diningtable", table) is None
     assert "long side" in G.check("diningtable", table[:, [1, 0, 2]])
+
+
+def test_a_variant_forces_its_leg_style_and_leaves_other_draws_alone() -> None:
+    draws: list[object] = []
+
+    def choice(options, *args, **kwargs):  # noqa: ANN001, ANN202 - numpy's signature
+        draws.append(options)
+        return options[0]
+
+    module = types.SimpleNamespace(__name__="fake_office_chair", choice=choice)
+    assert G.VARIANTS["ShellChairFactory"] == ("OfficeChairFactory", "straight")
+    assert G.parse_spec("chair:ShellChairFactory:0-1")[1] == "ShellChairFactory"
+    with G.forced_leg_style(module, "straight"):
+        assert module.choice(["single_stand", "wheeled"]) == "straight"
+        assert module.choice([4, 32]) == 4  # the polygon count is still drawn
+    assert module.choice is choice  # restored
+    assert draws == [[4, 32]]
+
+
+def test_a_forced_leg_style_that_is_never_drawn_is_an_error() -> None:
+    module = types.SimpleNamespace(__name__="changed_factory", choice=lambda o: o[0])
+    with pytest.raises(RuntimeError, match="drew no leg style"):
+        with G.forced_leg_style(module, "straight"):
+            module.choice(["a", "b"])
+    with G.forced_leg_style(module, None):  # no variant: nothing forced, nothing checked
+        module.choice(["a", "b"])

@@ -6,7 +6,9 @@ Infinigen pins numpy 1.26 and Blender's module, neither of which the service use
 
     .venv-infinigen/bin/python tools/infinigen/generate.py OUT chair:ChairFactory:0-59 ...
 
-Each spec is ``category:Factory:first-last`` (seeds inclusive). Per asset: a fresh scene,
+Each spec is ``category:Factory:first-last`` (seeds inclusive); ``Factory`` is one of
+Infinigen's (``FACTORY_MODULES``) or one of our variants of them (``VARIANTS``: a factory with
+one of its draws forced, e.g. ``ShellChairFactory``). Per asset: a fresh scene,
 the factory's ``spawn_asset(seed)`` under ``FixedSeed(seed)``, modifiers applied and all
 mesh children joined, duplicate vertices welded and degenerate debris dropped, collapse-
 decimated to at most ``--max-faces`` triangles, rotated from Infinigen's frame (+z up,
@@ -30,6 +32,7 @@ generated`` asks it for fewer seeds; ``BedFrameFactory`` frames get a mattress o
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import json
 import os
@@ -48,6 +51,12 @@ FACTORY_MODULES = {
     "BedFrameFactory": "infinigen.assets.objects.seating.bedframe",
     "TableDiningFactory": "infinigen.assets.objects.tables.dining_table",
 }
+# Variants: our name → (Infinigen's factory, the leg style forced on it). Infinigen 1.15.5's
+# OfficeChairFactory draws its legs from ("single_stand", "wheeled") and leaves out its
+# "straight" style (four legs with stretchers; its note: seat and legs may not touch, which
+# does not show in a render): forced, it gives shell chairs on four legs, a kind of chair
+# the other factories do not make (the café chairs among Sweet Home 3D's held-out chairs).
+VARIANTS = {"ShellChairFactory": ("OfficeChairFactory", "straight")}
 MAX_EXTENT_M = 4.0
 MAX_HEIGHT_M = 2.5
 MIN_SIDE_M = 0.2
@@ -56,8 +65,9 @@ MIN_SIDE_M = 0.2
 def parse_spec(spec: str) -> tuple[str, str, list[int]]:
     """``chair:ChairFactory:0-59`` → ("chair", "ChairFactory", [0, …, 59])."""
     category, factory, seeds = spec.split(":")
-    if factory not in FACTORY_MODULES:
-        raise SystemExit(f"unknown factory {factory!r}; known: {sorted(FACTORY_MODULES)}")
+    if factory not in FACTORY_MODULES and factory not in VARIANTS:
+        known = sorted([*FACTORY_MODULES, *VARIANTS])
+        raise SystemExit(f"unknown factory {factory!r}; known: {known}")
     lo, _, hi = seeds.partition("-")
     return category, factory, list(range(int(lo), int(hi or lo) + 1))
 
@@ -147,10 +157,11 @@ class Generator:
         from mathutils import Matrix
 
         butil.clear_scene()
+        base, leg_style = VARIANTS.get(factory, (factory, None))
         with self.gin.unlock_config():
-            module = importlib.import_module(FACTORY_MODULES[factory])
-        with FixedSeed(seed):
-            fac = getattr(module, factory)(seed)
+            module = importlib.import_module(FACTORY_MODULES[base])
+        with FixedSeed(seed), forced_leg_style(module, leg_style):
+            fac = getattr(module, base)(seed)
             asset = fac.spawn_asset(seed)
             fac.finalize_assets(asset)
         obj = join_meshes(bpy, butil, asset)
@@ -196,6 +207,32 @@ class Generator:
         )  # fmt: skip
         part.rename(path)
         return None
+
+
+@contextlib.contextmanager
+def forced_leg_style(module, style: str | None):  # noqa: ANN001 - an Infinigen module
+    """While active, the module's draw of a leg style (``choice`` over its styles) gives
+    ``style``; every other draw is left alone. Fails if no leg style was drawn (a changed
+    Infinigen would otherwise quietly make the factory's usual chairs)."""
+    if style is None:
+        yield
+        return
+    draw = module.choice
+    forced = []
+
+    def choice(options, *args, **kwargs):  # noqa: ANN001, ANN202 - numpy.random.choice's
+        if isinstance(options, list) and options == ["single_stand", "wheeled"]:
+            forced.append(style)
+            return style
+        return draw(options, *args, **kwargs)
+
+    module.choice = choice
+    try:
+        yield
+    finally:
+        module.choice = draw
+    if not forced:
+        raise RuntimeError(f"{module.__name__} drew no leg style to force to {style!r}")
 
 
 def join_meshes(bpy, butil, root):  # noqa: ANN001, ANN201 - Blender objects
