@@ -18,8 +18,8 @@ server runs it unchanged; inside each file every member runs on the same inputs:
 ==================  ===========================================================
 
 Members trained with the old tilt sign (no ``viewpoint_convention`` in their manifest)
-have their tilt heads' bins reversed, which negates the tilt: the bins are symmetric
-about 0 (checked), so the ensemble answers in PASCAL3D+'s convention throughout.
+have their tilt heads' bins reversed, which negates the tilt (``MuLawBins.negated``: the
+bins are symmetric about 0), so the ensemble answers in PASCAL3D+'s convention throughout.
 
 Nodes that compute the same thing in two members (the frozen ImageNet trunk: the same
 operators on byte-identical weights) are computed once: initializers are shared by
@@ -111,9 +111,6 @@ def _check_compatible(members: list[Member]) -> None:
         for m in members[1:]:
             if m.manifest.raw.get(key) != first.get(key):
                 raise EnsembleError(f"{m.root}: manifest '{key}' differs from {members[0].root}'s")
-    centers = members[0].manifest.pose_bins[2].centers_deg()  # Δψ's bins, equal in every member
-    if any(m.manifest.tilt_sign < 0 for m in members) and not np.allclose(centers, -centers[::-1]):
-        raise EnsembleError("tilt bins are not symmetric: cannot convert an old tilt sign")
 
 
 SHARE_TOLERANCE = 1e-5

@@ -459,9 +459,9 @@ class Aligner:
         logit = out["aligned"].reshape(len(p_az)) if "aligned" in out else None
         if mirrored:  # rows [the pair, the mirrored pair]: turn the second back and average
             assert len(p_az) == 2, "mirrored: a batch of the pair and its mirror"
-            p_az = (p_az[0] + p_az[1, ::-1])[None] / 2
+            p_az = (p_az[0] + self.az_bins.negated(p_az[1]))[None] / 2
             p_el = (p_el[0] + p_el[1])[None] / 2
-            p_tilt = (p_tilt[0] + p_tilt[1, ::-1])[None] / 2
+            p_tilt = (p_tilt[0] + self.tilt_bins.negated(p_tilt[1]))[None] / 2
             logit = None if logit is None else logit.mean(keepdims=True)
         delta = np.array(
             [

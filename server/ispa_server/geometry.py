@@ -319,6 +319,11 @@ class MuLawBins:
         b = (np.arange(self.n) + 0.5) / self.n * 2.0 - 1.0
         return self.expand(b)
 
+    def negated(self, probs: np.ndarray) -> np.ndarray:
+        """Probabilities over the classes of Δ → those of −Δ: the classes are symmetric
+        about 0 (equal classes of [−1, 1] through an odd curve), so this reverses them."""
+        return probs[..., ::-1]
+
     def decode(self, index: np.ndarray | int) -> np.ndarray:
         """Class index → Δ in degrees (the class centre)."""
         return self.centers_deg()[np.asarray(index, dtype=np.int64)]

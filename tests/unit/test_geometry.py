@@ -534,3 +534,15 @@ def test_distance_for_fov_keeps_the_apparent_size() -> None:
     span = lambda dist, fov: np.tan(np.arcsin(r / dist)) / np.tan(np.radians(fov) / 2)  # noqa: E731
     assert span(d, 55.0) == pytest.approx(span(3.0, YFOV_DEG), rel=0.01)
     assert d < 1.6
+
+
+@ALL_BINS
+def test_negated_probabilities_decode_to_the_negated_difference(bins: MuLawBins) -> None:
+    np.testing.assert_allclose(bins.centers_deg(), -bins.centers_deg()[::-1], atol=1e-9)
+    rng = np.random.default_rng(0)
+    for peak in (bins.n // 2 - 3, bins.n // 2, bins.n // 2 + 1, 2):  # away from the ±r ends
+        p = rng.uniform(0.0, 0.2, bins.n)
+        p[peak] = 1.0
+        assert float(bins.decode_probs(bins.negated(p))) == pytest.approx(
+            -float(bins.decode_probs(p)), abs=1e-9
+        )
