@@ -19,7 +19,12 @@ Cache layout (one ``.npz`` per category under ``--cache``):
   than :data:`~ispa_server.rendering.TEMPLATE_MULTISAMPLE` gets its grid rebuilt;
 * ``feature_blocks``: how many trunk blocks the features went through (absent = all
   :data:`~ispa_export.networks.TRUNK_BLOCKS`).  ``--below-tuned`` caches the
-  activations below the block that ``ispa-train --tune-trunk`` fine-tunes.
+  activations below the block that ``ispa-train --tune-trunk`` fine-tunes;
+* ``input_size``: the network input side (absent = 160, the shipped networks'); with
+  ``--input-size 224`` the maps above are 14×14 (disparity 56×56) and the template grid
+  is rendered larger in proportion (:func:`~ispa_server.preprocess.template_render_side`);
+  the photos are rendered at :data:`PHOTO_RENDER_SIZE` whatever the input, like the
+  evaluation's.
 """
 
 from __future__ import annotations
@@ -42,7 +47,7 @@ from ispa_export.networks import TRUNK_BLOCKS, TUNED_BLOCKS, Trunk
 from ispa_export.synthesis import Augment, load_backgrounds, nocs_grid, synthesize
 from ispa_server.geometry import Viewpoint, distance_for_fov
 from ispa_server.meshes import to_scene
-from ispa_server.preprocess import normalize, prepare_render
+from ispa_server.preprocess import INPUT_SIZE, normalize, prepare_render, template_render_side
 from ispa_server.rendering import PYRENDER_MULTISAMPLE, TEMPLATE_MULTISAMPLE, TemplateRenderer
 from ispa_server.templates import Template, TemplateRegistry
 
@@ -51,7 +56,8 @@ log = logging.getLogger(__name__)
 GRID_AZ_STEP = 2.5
 GRID_ELEVATIONS = tuple(float(e) for e in range(-10, 70, 5))  # 16 values
 PHOTO_RENDER_SIZE = 256
-TEMPLATE_RENDER_SIZE = 192
+TEMPLATE_RENDER_SIZE = template_render_side(INPUT_SIZE)
+"""The template grid's render side for the shipped input (192 for 160)."""
 SHAPE_SCALE_SIGMA = 0.15
 """Width, depth and height are scaled independently by exp(N(0, σ)), clipped to [0.7, 1.4]."""
 
@@ -120,6 +126,11 @@ def default_backgrounds() -> list[Path]:
     return out
 
 
+def input_size(cache: Mapping[str, Any]) -> int:
+    """Network input side a cache was made for (160 when not recorded)."""
+    return int(cache.get("input_size", INPUT_SIZE))
+
+
 def grid_viewpoints() -> list[Viewpoint]:
     """The template view grid: 2.5° azimuth × 5° elevation (144 × 16 = 2,304 views)."""
     azs = np.arange(-180.0 + GRID_AZ_STEP, 180.0 + 1e-9, GRID_AZ_STEP)
@@ -146,6 +157,7 @@ class CacheConfig:
     jpeg: float = RECIPES[DEFAULT_RECIPE].jpeg
     truncation: float = RECIPES[DEFAULT_RECIPE].truncation
     feature_blocks: int = TRUNK_BLOCKS
+    input_size: int = INPUT_SIZE
     photo_fov: tuple[float, float] | None = None
     """Draw each photo's field of view uniformly in this range (degrees), the camera
     moved so the object keeps its size (:func:`~ispa_server.geometry.distance_for_fov`);
@@ -171,16 +183,19 @@ class TrunkRunner:
     server uses, so the cached features are what serving computes.
     """
 
-    def __init__(self, threads: int = 1, blocks: int = TRUNK_BLOCKS) -> None:
+    def __init__(
+        self, threads: int = 1, blocks: int = TRUNK_BLOCKS, size: int = INPUT_SIZE
+    ) -> None:
         import tempfile
 
         import onnxruntime as ort
 
         self.blocks = blocks
+        self.size = size
         trunk = Trunk(pretrained=True, blocks=blocks).eval()
         with tempfile.TemporaryDirectory() as d:
             path = Path(d) / "trunk.onnx"
-            x = torch.zeros(1, 3, 160, 160)
+            x = torch.zeros(1, 3, size, size)
             torch.onnx.export(
                 trunk, (x,), str(path), input_names=["image"], output_names=["features"],
                 dynamic_axes={"image": {0: "batch"}, "features": {0: "batch"}},
@@ -195,15 +210,17 @@ class TrunkRunner:
         return self.session.run(None, {"image": x})[0].astype(np.float16)
 
 
-def build_grid(template: Template, trunk: TrunkRunner, batch: int = 64) -> dict[str, np.ndarray]:
-    """Render and featurize the template at every grid view."""
-    r = TemplateRenderer(template, TEMPLATE_RENDER_SIZE, multisample=TEMPLATE_MULTISAMPLE)
+def build_grid(
+    template: Template, trunk: TrunkRunner, batch: int = 64, size: int = INPUT_SIZE
+) -> dict[str, np.ndarray]:
+    """Render and featurize the template at every grid view, for a ``size``² input."""
+    r = TemplateRenderer(template, template_render_side(size), multisample=TEMPLATE_MULTISAMPLE)
     gvps = grid_viewpoints()
     feats, alpha, disp, nocs, mask, pending = [], [], [], [], [], []
     for vp in tqdm(gvps, desc=f"{template.category} grid", unit="view", mininterval=5):
         res = r.render(vp)
-        prep = prepare_render(res.rgb, res.alpha, res.depth, vp)
-        n, m = nocs_grid(res.depth, vp, prep.matrix)
+        prep = prepare_render(res.rgb, res.alpha, res.depth, vp, size)
+        n, m = nocs_grid(res.depth, vp, prep.matrix, crop_size=size)
         pending.append(prep.image)
         alpha.append(prep.alpha)
         disp.append(prep.disparity.astype(np.float16))
@@ -225,6 +242,7 @@ def build_grid(template: Template, trunk: TrunkRunner, batch: int = 64) -> dict[
         "template_id": np.asarray(template.id),
         "grid_multisample": np.asarray(r.multisample),
         "feature_blocks": np.asarray(trunk.blocks),
+        "input_size": np.asarray(size),
     }
 
 
@@ -281,7 +299,7 @@ def build_photos(
                 vp = Viewpoint(
                     vp.azimuth, vp.elevation, vp.tilt, distance_for_fov(vp.distance, fov)
                 )
-            ph = synthesize(rng, r, backgrounds, vp, augment=augment)
+            ph = synthesize(rng, r, backgrounds, vp, augment=augment, size=cfg.input_size)
             pending.append(normalize(ph.crop))
             vps.append(ph.viewpoint.angles().astype(np.float32))
             nocs.append(ph.nocs)
@@ -305,6 +323,7 @@ def build_photos(
         "photo_yfov": np.asarray(fovs, dtype=np.float32),
         "instances": np.asarray([e.id for _, e in entries]),
         "seed": np.asarray(cfg.seed),
+        "input_size": np.asarray(cfg.input_size),
     }
 
 
@@ -320,15 +339,17 @@ def build_category(
     With ``grid_only`` the photos of an existing cache are kept and only the template
     grid is recomputed (after a template or renderer change).
     """
-    trunk = TrunkRunner(blocks=cfg.feature_blocks)
+    trunk = TrunkRunner(blocks=cfg.feature_blocks, size=cfg.input_size)
     template = templates.for_category(cfg.category)
     path = out / f"{cfg.category}.npz"
     if grid_only:
         with np.load(path) as z:
             arrays = {k: z[k] for k in z.files if not k.startswith("grid_")}
+        if input_size(arrays) != cfg.input_size:
+            raise ValueError(f"{path}: photos made for a {input_size(arrays)}² input")
     else:
         arrays = build_photos(cfg, index_path, template, trunk)
-    arrays.update(build_grid(template, trunk, cfg.batch))
+    arrays.update(build_grid(template, trunk, cfg.batch, cfg.input_size))
     out.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp.npz")
     np.savez(tmp, **arrays)
@@ -394,12 +415,18 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--templates", type=Path, default=Path("templates"))
     ap.add_argument("--cache", type=Path, default=Path("data/cache/features"))
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument(
+        "--input-size", type=int, default=INPUT_SIZE,
+        help=f"network input side, a multiple of 16 (default {INPUT_SIZE}, the shipped networks')",
+    )  # fmt: skip
     ap.add_argument("--grid-only", action="store_true", help="recompute the template grid only")
     ap.add_argument(
         "--below-tuned", action="store_true",
         help="cache the activations below the trunk block that ispa-train --tune-trunk tunes",
     )  # fmt: skip
     args = ap.parse_args(argv)
+    if args.input_size % 16 or args.input_size < 64:
+        ap.error("--input-size must be a multiple of 16, at least 64")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     torch.set_num_threads(args.threads)
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
@@ -419,6 +446,11 @@ def main(argv: list[str] | None = None) -> None:
                         f"{path}: features from {feature_blocks(z)} trunk blocks, asked for "
                         f"{blocks}; use another --cache folder"
                     )
+                if input_size(z) != args.input_size:
+                    raise SystemExit(
+                        f"{path}: made for a {input_size(z)}² input, asked for "
+                        f"{args.input_size}²; use another --cache folder"
+                    )
             if not stale:
                 log.info("cached: %s", c)
                 continue
@@ -435,6 +467,7 @@ def main(argv: list[str] | None = None) -> None:
             jpeg=_given(args.jpeg, recipe.jpeg),
             truncation=_given(args.truncation, recipe.truncation),
             feature_blocks=blocks,
+            input_size=args.input_size,
             photo_fov=tuple(args.photo_fov) if args.photo_fov else None,
         )
         p = build_category(cfg, args.index, reg, args.cache, grid_only)

@@ -43,6 +43,8 @@ adds ~0.3 s.
 """
 DESCRIPTOR_DIM = 64
 GRID = 10
+"""Descriptor grid side of the shipped networks (160² input); the heads take ``grid`` for
+others (:func:`ispa_server.preprocess.grid_side`)."""
 COARSE_AZIMUTH_BINS = COARSE_BINS.azimuth_bins
 COARSE_ELEVATION_EDGES = COARSE_BINS.elevation_edges
 """Coarse elevation classes: [-10,0), [0,10), ..., [50,70] degrees (7 classes)."""
@@ -50,6 +52,11 @@ AUX_AZIMUTH_BINS = 36
 DIRECT_AZIMUTH_BINS = 360
 DIRECT_ELEVATION_BINS = 90  # 1° over [-10, 80)
 DIRECT_TILT_BINS = 60  # 1° over [-30, 30)
+
+
+def _halved(grid: int) -> int:
+    """Side of a ``grid``² map after a stride-2, padding-1 3×3 convolution."""
+    return (grid + 1) // 2
 
 
 def _conv(cin: int, cout: int, k: int = 3, s: int = 1) -> nn.Sequential:
@@ -176,15 +183,17 @@ class PoseEstimator(nn.Module):
         el_bins: int = 20,
         tilt_bins: int = 20,
         aux_bins: int = AUX_AZIMUTH_BINS,
+        grid: int = GRID,
     ) -> None:
         super().__init__()
-        self.inception = Inception(GRID * GRID, 128)
+        self.inception = Inception(grid * grid, 128)
         self.proc_a = _conv(DESCRIPTOR_DIM, 32, 1)
         self.proc_b = _conv(DESCRIPTOR_DIM, 32, 1)
         self.body = nn.Sequential(_conv(128 + 32 + 32 + 32, 128, 1), _conv(128, 128, s=2))
         self.fc = nn.Sequential(
-            nn.Flatten(), nn.Linear(128 * 5 * 5, 512), nn.ReLU(inplace=True), nn.Dropout(0.2)
-        )
+            nn.Flatten(), nn.Linear(128 * _halved(grid) ** 2, 512), nn.ReLU(inplace=True),
+            nn.Dropout(0.2),
+        )  # fmt: skip
         self.az = nn.Linear(512, az_bins)
         self.el = nn.Linear(512, el_bins)
         self.tilt = nn.Linear(512, tilt_bins)
@@ -206,12 +215,13 @@ class PoseEstimator(nn.Module):
 
 
 class _GlobalClassifier(nn.Module):
-    def __init__(self, outs: tuple[int, ...]) -> None:
+    def __init__(self, outs: tuple[int, ...], grid: int = GRID) -> None:
         super().__init__()
         self.body = nn.Sequential(_conv(TRUNK_CHANNELS, 96, 1), _conv(96, 128, s=2))
         self.fc = nn.Sequential(
-            nn.Flatten(), nn.Linear(128 * 5 * 5, 384), nn.ReLU(inplace=True), nn.Dropout(0.3)
-        )
+            nn.Flatten(), nn.Linear(128 * _halved(grid) ** 2, 384), nn.ReLU(inplace=True),
+            nn.Dropout(0.3),
+        )  # fmt: skip
         self.heads = nn.ModuleList(nn.Linear(384, n) for n in outs)
 
     def forward(self, feats: torch.Tensor) -> tuple[torch.Tensor, ...]:
@@ -222,15 +232,15 @@ class _GlobalClassifier(nn.Module):
 class CoarseClassifier(_GlobalClassifier):
     """CNN_G: trunk features of I_a → (16 azimuth logits, 7 elevation logits)."""
 
-    def __init__(self) -> None:
-        super().__init__((COARSE_AZIMUTH_BINS, len(COARSE_ELEVATION_EDGES) - 1))
+    def __init__(self, grid: int = GRID) -> None:
+        super().__init__((COARSE_AZIMUTH_BINS, len(COARSE_ELEVATION_EDGES) - 1), grid)
 
 
 class DirectClassifier(_GlobalClassifier):
     """Baseline: trunk features → (360 azimuth, 90 elevation, 60 tilt logits), 1° classes."""
 
-    def __init__(self) -> None:
-        super().__init__((DIRECT_AZIMUTH_BINS, DIRECT_ELEVATION_BINS, DIRECT_TILT_BINS))
+    def __init__(self, grid: int = GRID) -> None:
+        super().__init__((DIRECT_AZIMUTH_BINS, DIRECT_ELEVATION_BINS, DIRECT_TILT_BINS), grid)
 
 
 def soft_cross_entropy(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:

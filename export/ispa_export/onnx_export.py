@@ -23,7 +23,7 @@ from ispa_export import networks as N
 from ispa_export.train import Heads
 from ispa_server.geometry import AZIMUTH_BINS, ELEVATION_BINS, TILT_BINS
 from ispa_server.networks import TILT_CONVENTION, sha256
-from ispa_server.preprocess import DISPARITY_SHIFT, DISPARITY_SIZE, INPUT_SIZE
+from ispa_server.preprocess import DISPARITY_SHIFT, INPUT_SIZE, disparity_side, grid_side
 from ispa_server.rendering import PYRENDER_MULTISAMPLE, TEMPLATE_MULTISAMPLE
 
 log = logging.getLogger(__name__)
@@ -49,14 +49,17 @@ class _Direct(nn.Module):
         return self.m(features)
 
 
-def specs(heads: Heads) -> dict[str, tuple[nn.Module, dict[str, tuple[int, ...]], list[str]]]:
-    """name → (module, input shapes without batch, output names)."""
-    g, d = N.GRID, N.DESCRIPTOR_DIM
+def specs(
+    heads: Heads, input_size: int = INPUT_SIZE
+) -> dict[str, tuple[nn.Module, dict[str, tuple[int, ...]], list[str]]]:
+    """name → (module, input shapes without batch, output names), for a ``input_size``² input."""
+    g, d = grid_side(input_size), N.DESCRIPTOR_DIM
+    p = disparity_side(input_size)
     trunk = N.Trunk(pretrained=True, top=heads.trunk_top)
     return {
         "correspondence": (
             N.CorrespondenceNet(trunk, heads.descriptor),
-            {"image": (3, INPUT_SIZE, INPUT_SIZE)},
+            {"image": (3, input_size, input_size)},
             ["descriptors", "features"],
         ),
         "coarse": (
@@ -66,7 +69,7 @@ def specs(heads: Heads) -> dict[str, tuple[nn.Module, dict[str, tuple[int, ...]]
         ),
         "disparity": (
             heads.disparity,
-            {"disparity": (2, DISPARITY_SIZE, DISPARITY_SIZE)},
+            {"disparity": (2, p, p)},
             ["disparity_features"],
         ),
         "pose": (
@@ -150,12 +153,14 @@ def export(
     heads = Heads()
     meta: dict[str, Any] = {"trained": False}
     tuned = False
+    size = INPUT_SIZE
     template_ids: list[str] = []
     multisample = TEMPLATE_MULTISAMPLE
     if checkpoint is not None:
         state = torch.load(checkpoint, map_location="cpu", weights_only=False)
         tuned = bool(state["config"].get("tune_trunk", False))
-        heads = Heads(tuned)
+        size = int(state["config"].get("input_size", INPUT_SIZE))
+        heads = Heads(tuned, size)
         heads.load_state_dict(state["heads"])
         if heads.trunk_top is not None:
             heads.trunk_top.to(memory_format=torch.contiguous_format)  # type: ignore[call-overload]
@@ -173,7 +178,7 @@ def export(
     heads.eval()
     out.mkdir(parents=True, exist_ok=True)
     networks = {}
-    for name, (module, shapes, outputs) in specs(heads).items():
+    for name, (module, shapes, outputs) in specs(heads, size).items():
         diff = export_one(name, module, shapes, outputs, out)
         if diff >= PARITY_TOLERANCE:
             raise RuntimeError(f"{name}: onnxruntime differs from torch by {diff:.2e}")
@@ -189,10 +194,10 @@ def export(
         "format": "ispa-models/1",
         "networks": {k: v for k, v in networks.items() if k != "direct"},
         "baselines": {"direct": networks["direct"]},
-        "input_size": INPUT_SIZE,
+        "input_size": size,
         "normalization": "RGB, (x - 127) / 128, NCHW float32",
         "crop": "square around the object box, side = longer box side x 1.16",
-        "disparity": {"size": DISPARITY_SIZE, "shift_deg": list(DISPARITY_SHIFT)},
+        "disparity": {"size": disparity_side(size), "shift_deg": list(DISPARITY_SHIFT)},
         "bins": {
             "azimuth": {
                 "n": AZIMUTH_BINS.n,

@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 
 from ispa_server.geometry import YFOV_DEG, Viewpoint
-from ispa_server.preprocess import GRID, INPUT_SIZE, Box, mask_box, square_crop_matrix, warp
+from ispa_server.preprocess import INPUT_SIZE, Box, grid_side, mask_box, square_crop_matrix, warp
 from ispa_server.rendering import LightConfig, TemplateRenderer, backproject
 
 IMAGE_EXTS = {".jpg", ".jpeg", ".png", ".webp", ".bmp"}
@@ -202,19 +202,24 @@ class SyntheticPhoto:
 
 
 def nocs_grid(
-    depth: np.ndarray, vp: Viewpoint, matrix: np.ndarray, yfov_deg: float = YFOV_DEG
+    depth: np.ndarray,
+    vp: Viewpoint,
+    matrix: np.ndarray,
+    yfov_deg: float = YFOV_DEG,
+    crop_size: int = INPUT_SIZE,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Object-frame points at the descriptor-grid cell centres of a crop, and their mask
-    (of a render with field of view ``yfov_deg``)."""
+    """Object-frame points at the descriptor-grid cell centres of a ``crop_size``² crop,
+    and their mask (of a render with field of view ``yfov_deg``)."""
     size = depth.shape[0]
     pts, m = backproject(depth, vp, yfov_deg)
     xyz = np.zeros((size, size, 3), dtype=np.float32)
     xyz[m] = pts
     valid = m.astype(np.float32)
-    cell = INPUT_SIZE // GRID
-    centres = (np.arange(GRID) * cell + cell // 2).astype(int)
-    xyz_c = warp(xyz, matrix, nearest=True)[centres][:, centres]
-    val_c = warp(valid, matrix, nearest=True)[centres][:, centres]
+    grid = grid_side(crop_size)
+    cell = crop_size // grid
+    centres = (np.arange(grid) * cell + cell // 2).astype(int)
+    xyz_c = warp(xyz, matrix, crop_size, nearest=True)[centres][:, centres]
+    val_c = warp(valid, matrix, crop_size, nearest=True)[centres][:, centres]
     return xyz_c.transpose(2, 0, 1), val_c[None]
 
 
@@ -227,6 +232,7 @@ def synthesize(
     occlusion: float = 0.25,
     randomize: bool = True,
     augment: Augment | None = None,
+    size: int = INPUT_SIZE,
 ) -> SyntheticPhoto:
     """Render the renderer's current object as a photo: lit, textured, composited, cropped.
 
@@ -246,6 +252,8 @@ def synthesize(
         Randomize lighting and colours (False renders with the default light).
     augment : Augment, optional
         Training-only extras: textures, JPEG, truncated crops.
+    size : int
+        Side of the crop (the network input).
     """
     vp = vp or sample_viewpoint(rng)
     renderer.set_light(sample_light(rng) if randomize else LightConfig())
@@ -254,16 +262,16 @@ def synthesize(
         rgb = texture_object(rng, r.rgb, r.alpha, augment.textures)
     else:
         rgb = jitter_colors(rng, r.rgb, r.alpha) if randomize else r.rgb
-    size = renderer.size
-    bg = background_patch(rng, backgrounds, size)
+    full = renderer.size
+    bg = background_patch(rng, backgrounds, full)
     a = r.alpha[..., None]
     photo = (rgb * a + bg * (1 - a)).astype(np.uint8)
-    tight = mask_box(r.alpha) or Box(0, 0, size, size)
+    tight = mask_box(r.alpha) or Box(0, 0, full, full)
     if rng.random() < occlusion:
         w, h = tight.width * rng.uniform(0.2, 0.5), tight.height * rng.uniform(0.2, 0.5)
         x0 = rng.uniform(tight.x0, tight.x1 - w)
         y0 = rng.uniform(tight.y0, tight.y1 - h)
-        occ = background_patch(rng, backgrounds, size)
+        occ = background_patch(rng, backgrounds, full)
         x0i, y0i, x1i, y1i = int(x0), int(y0), int(x0 + w), int(y0 + h)
         photo[y0i:y1i, x0i:x1i] = occ[y0i:y1i, x0i:x1i]
     if randomize and rng.random() < 0.3:
@@ -276,7 +284,7 @@ def synthesize(
     box = jitter_box(rng, tight)
     if augment is not None and rng.random() < augment.truncation:
         box = truncate_box(rng, box)
-    m = square_crop_matrix(box)
-    crop = warp(photo, m)
-    nocs, mask = nocs_grid(r.depth, vp, m, renderer.yfov_deg)
+    m = square_crop_matrix(box, size)
+    crop = warp(photo, m, size)
+    nocs, mask = nocs_grid(r.depth, vp, m, renderer.yfov_deg, size)
     return SyntheticPhoto(crop=crop, full=photo, box=box, viewpoint=vp, nocs=nocs, mask=mask)

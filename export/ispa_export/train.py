@@ -46,7 +46,7 @@ from torch import nn
 from tqdm import tqdm
 
 from ispa_export import networks as N
-from ispa_export.dataset import feature_blocks, grid_multisample
+from ispa_export.dataset import feature_blocks, grid_multisample, input_size
 from ispa_server.geometry import (
     AZIMUTH_BINS,
     COARSE_BINS,
@@ -59,6 +59,7 @@ from ispa_server.geometry import (
     wrap_angle,
 )
 from ispa_server.parts import CATEGORIES
+from ispa_server.preprocess import INPUT_SIZE, grid_side
 
 log = logging.getLogger(__name__)
 
@@ -103,6 +104,8 @@ class TrainConfig:
     aligned_deg: float = 15.0
     tune_trunk: bool = False
     """Fine-tune the trunk's last block (the cache must hold the activations below it)."""
+    input_size: int = INPUT_SIZE
+    """Network input side; :func:`train` takes it from the caches (``dataset --input-size``)."""
     trunk_lr_scale: float = 0.3
     source_weights: tuple[tuple[str, float], ...] = ()
     """(instance-name prefix, weight) pairs: a training photo of an instance whose name
@@ -117,14 +120,15 @@ class Heads(nn.Module):
     With ``tune_trunk``, also ``trunk_top``: the trunk's last block, from ImageNet.
     """
 
-    def __init__(self, tune_trunk: bool = False) -> None:
+    def __init__(self, tune_trunk: bool = False, input_size: int = INPUT_SIZE) -> None:
         super().__init__()
+        grid = grid_side(input_size)
         self.trunk_top = N.trunk_top() if tune_trunk else None
         self.descriptor = N.DescriptorHead()
         self.disparity = N.DisparityNet()
-        self.pose = N.PoseEstimator(AZIMUTH_BINS.n, ELEVATION_BINS.n, TILT_BINS.n)
-        self.coarse = N.CoarseClassifier()
-        self.direct = N.DirectClassifier()
+        self.pose = N.PoseEstimator(AZIMUTH_BINS.n, ELEVATION_BINS.n, TILT_BINS.n, grid=grid)
+        self.coarse = N.CoarseClassifier(grid)
+        self.direct = N.DirectClassifier(grid)
         if self.trunk_top is not None:
             # Depthwise convolutions run ~1.6× faster channels-last on this CPU (measured).
             self.trunk_top.to(memory_format=torch.channels_last)  # type: ignore[call-overload]  # accepted at run time, absent from the stubs
@@ -167,6 +171,23 @@ def source_probabilities(
 
 
 PHOTO_KEYS = ("photo_feats", "photo_vp", "photo_nocs", "photo_mask")
+
+
+def caches_input_size(caches: list[str], categories: tuple[str, ...]) -> int:
+    """The network input side every category's cache in ``caches`` was made for.
+
+    Raises ValueError when they differ (160² and 224² features cannot be pooled).
+    """
+    sizes = {}
+    for folder in caches:
+        for c in categories:
+            path = Path(folder) / f"{c}.npz"
+            if path.is_file():
+                with np.load(path) as z:
+                    sizes[str(path)] = input_size(z)
+    if len(set(sizes.values())) > 1:
+        raise ValueError(f"caches made for different input sizes: {sizes}")
+    return next(iter(sizes.values()), INPUT_SIZE)
 
 
 def load_category(
@@ -483,7 +504,8 @@ def train(cfg: TrainConfig) -> Path:
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     ckpt = out / "checkpoint.pt"
-    heads = Heads(cfg.tune_trunk)
+    cfg.input_size = caches_input_size([cfg.cache, *cfg.more_caches], cfg.categories)
+    heads = Heads(cfg.tune_trunk, cfg.input_size)
     top = set(heads.trunk_top.parameters()) if heads.trunk_top is not None else set()
     groups = [{"params": [p for p in heads.parameters() if p not in top], "lr_scale": 1.0}]
     if top:

@@ -114,7 +114,7 @@ def load_setup(a: argparse.Namespace) -> Setup:
     # of one per core also made more estimates vary from run to run).
     threads = a.threads if a.threads is not None else settings.inference_threads
     models = ModelSet.load(a.models, threads=threads or None)
-    defaults = default_options(settings)
+    defaults = default_options(settings, models.manifest.input_size)
     options = AlignOptions(
         tau=defaults.tau,
         max_iterations=a.max_iterations or defaults.max_iterations,

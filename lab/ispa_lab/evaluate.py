@@ -52,7 +52,7 @@ from ispa_server.geometry import (
 from ispa_server.limits import DEFAULT_IMAGE_SIZE
 from ispa_server.meshes import load_canonical, to_scene
 from ispa_server.model_set import ModelSet
-from ispa_server.preprocess import Box
+from ispa_server.preprocess import INPUT_SIZE, Box, template_render_side
 from ispa_server.rendering import TemplateRenderer
 from ispa_server.settings import ServerSettings
 from ispa_server.templates import TemplateRegistry
@@ -62,6 +62,8 @@ log = logging.getLogger(__name__)
 PHOTO_SIZE = 256
 PHOTO_DISTANCE = 3.0
 TEMPLATE_SIZE = DEFAULT_IMAGE_SIZE
+"""Template render side for the shipped networks' 160² input (the server's default); other
+inputs render at :func:`~ispa_server.preprocess.template_render_side` of theirs."""
 GROSS_DEG = 90.0
 
 
@@ -313,6 +315,12 @@ class Evaluation:
         """The server's aligner with the models' bins."""
         return self.models.aligner()
 
+    @property
+    def template_size(self) -> int:
+        """Side the template is rendered at, as the networks were trained."""
+        size = self.models.manifest.input_size
+        return TEMPLATE_SIZE if size == INPUT_SIZE else template_render_side(size)
+
     def evaluate_one(
         self,
         tr: TemplateRenderer,
@@ -368,7 +376,7 @@ class Evaluation:
         rng = np.random.default_rng(seed)
         template = self.templates.for_category(category)
         tr = self.models.template_renderer(
-            template, TEMPLATE_SIZE, multisample=self.template_multisample
+            template, self.template_size, multisample=self.template_multisample
         )
         pr = TemplateRenderer(meshes[0][1], PHOTO_SIZE, yfov_deg=self.photo_fov_deg)
         distance = distance_for_fov(PHOTO_DISTANCE, self.photo_fov_deg)
@@ -404,7 +412,7 @@ class Evaluation:
         for category, group in sorted(by_cat.items()):
             template = self.templates.for_category(category)
             tr = self.models.template_renderer(
-                template, TEMPLATE_SIZE, multisample=self.template_multisample
+                template, self.template_size, multisample=self.template_multisample
             )
             try:
                 for ph in group:

@@ -50,7 +50,14 @@ from ispa_server.geometry import (
 )
 from ispa_server.limits import MAX_HYPOTHESES, MAX_ITERATIONS_RANGE
 from ispa_server.networks import Runner
-from ispa_server.preprocess import Box, mask_box, prepare_photo, prepare_render, square_crop_matrix
+from ispa_server.preprocess import (
+    INPUT_SIZE,
+    Box,
+    mask_box,
+    prepare_photo,
+    prepare_render,
+    square_crop_matrix,
+)
 from ispa_server.rendering import RenderResult, TemplateRenderer, render_or_fail
 from ispa_server.silhouette import photo_silhouette
 
@@ -354,6 +361,9 @@ class Aligner:
     direct : bool
         Whether the runner has the direct classifier (``direct``), for
         :attr:`AlignOptions.direct_start`.
+    input_size : int
+        Side of the networks' input crops (the manifest's
+        :attr:`~ispa_server.networks.Manifest.input_size`).
     """
 
     def __init__(
@@ -363,8 +373,10 @@ class Aligner:
         *,
         tilt_sign: float = 1.0,
         direct: bool = False,
+        input_size: int = INPUT_SIZE,
     ) -> None:
         self.runner = runner
+        self.input_size = input_size
         self.tilt_sign = tilt_sign
         self.has_direct = direct
         self.az_bins, self.el_bins, self.tilt_bins = bins
@@ -386,7 +398,7 @@ class Aligner:
             if box.x0 < 0 or box.y0 < 0 or box.x1 > w or box.y1 > h:
                 raise InvalidInput(f"box {vals} lies outside the {w}×{h} image")
         t0 = time.perf_counter()
-        x, m = prepare_photo(rgb, box)
+        x, m = prepare_photo(rgb, box, self.input_size)
         out = self.siamese(x)
         return PhotoFeatures(
             descriptors=out["descriptors"],
@@ -492,13 +504,13 @@ class Aligner:
         t0 = time.perf_counter()
         rendered, r = self.render_template(renderer, estimate)
         t1 = time.perf_counter()
-        prep = prepare_render(r.rgb, r.alpha, r.depth, rendered)
+        prep = prepare_render(r.rgb, r.alpha, r.depth, rendered, self.input_size)
         if mirrored is None:
             image, disparity, alpha = prep.image, prep.disparity, prep.alpha[None]
             desc_a = pf.descriptors
         else:  # the mirrored pair in the same calls: the render flipped, no second render
             rgb, a, depth = (np.ascontiguousarray(x[:, ::-1]) for x in (r.rgb, r.alpha, r.depth))
-            m = prepare_render(rgb, a, depth, rendered.mirrored())
+            m = prepare_render(rgb, a, depth, rendered.mirrored(), self.input_size)
             image, disparity = (
                 np.stack([prep.image, m.image]),
                 np.stack([prep.disparity, m.disparity]),
@@ -767,10 +779,9 @@ class Aligner:
             to_photo = self._render_to_photo(r.alpha, pf)
         return photo_silhouette(r.alpha, to_photo, pf.shape)
 
-    @staticmethod
-    def _render_to_photo(alpha: np.ndarray, pf: PhotoFeatures) -> np.ndarray:
+    def _render_to_photo(self, alpha: np.ndarray, pf: PhotoFeatures) -> np.ndarray:
         """(2, 3) map from a render's pixels to the photo's, through the loop's crops."""
         b = mask_box(alpha) or Box(0, 0, alpha.shape[1], alpha.shape[0])
-        m_b = np.vstack([square_crop_matrix(b), [0, 0, 1]])
+        m_b = np.vstack([square_crop_matrix(b, self.input_size), [0, 0, 1]])
         m_a = np.vstack([pf.matrix, [0, 0, 1]])
         return (np.linalg.inv(m_a) @ m_b)[:2]

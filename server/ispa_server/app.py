@@ -160,7 +160,7 @@ class IspaServer:
             )
             runner = self._batcher
         aligner = models.aligner(runner)
-        defaults = default_options(s)
+        defaults = default_options(s, models.manifest.input_size)
         # Templates are rendered exactly as the networks saw them in training.
         msaa = models.template_multisample
         build: Callable[[SessionSpec], Closeable]

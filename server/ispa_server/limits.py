@@ -6,8 +6,8 @@ from __future__ import annotations
 from ispa_server.geometry import COARSE_BINS
 
 DEFAULT_IMAGE_SIZE = 192
-"""Template render size of sessions that choose none (``ISPA_DEFAULT_IMAGE_SIZE``), pixels;
-also the size the lab measures at."""
+"""Template render size of sessions that choose none (``ISPA_DEFAULT_IMAGE_SIZE`` unset),
+pixels, for the shipped 160² networks; also the size the lab measures at."""
 DEFAULT_MAX_IMAGE_PIXELS = 4096 * 4096
 """Largest photo a server accepts by default (``ISPA_MAX_IMAGE_PIXELS``), pixels."""
 IMAGE_SIZE_RANGE = (96, 384)

@@ -69,6 +69,7 @@ class ModelSet:
             self.bins,
             tilt_sign=self.manifest.tilt_sign,
             direct="direct" in self.networks.names,
+            input_size=self.manifest.input_size,
         )
 
     def template_renderer(

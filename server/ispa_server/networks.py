@@ -1,6 +1,8 @@
 """The exported networks, run with onnxruntime (never torch).
 
-A model set is a folder with ``manifest.json`` and four ONNX files:
+A model set is a folder with ``manifest.json`` and four ONNX files (shapes of the shipped
+160² networks; a set made for another ``input_size`` S has S² images, (S/16)² maps and an
+(S/4)² disparity):
 
 ==================  =========================================  ==========================
 name                inputs (batch axis 0)                      outputs
@@ -29,6 +31,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from ispa_server.geometry import AZIMUTH_BINS, ELEVATION_BINS, TILT_BINS, MuLawBins
+from ispa_server.preprocess import INPUT_SIZE
 from ispa_server.rendering import PYRENDER_MULTISAMPLE
 
 NETWORK_NAMES = ("correspondence", "coarse", "disparity", "pose")
@@ -59,8 +62,8 @@ class Manifest:
 
     @property
     def input_size(self) -> int:
-        """Side of the network input in pixels."""
-        return int(self.raw["input_size"])
+        """Side of the network input in pixels (160, the shipped networks', when absent)."""
+        return int(self.raw.get("input_size", INPUT_SIZE))
 
     @property
     def template_ids(self) -> list[str]:

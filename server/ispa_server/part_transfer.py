@@ -13,8 +13,8 @@ silhouette (``docs/applications.md``), so the default has no superpixels.  The t
 baseline — pasting the aligned render's labels — is returned alongside, so the value of
 the transfer can be measured.
 
-Everything happens in the 160² crop frame of the photo and is mapped back to the
-photo's pixels at the end.  ``TransferSettings`` holds the knobs; its defaults are the
+Everything happens in the network-input crop frame of the photo (160² for the shipped
+networks) and is mapped back to the photo's pixels at the end.  ``TransferSettings`` holds the knobs; its defaults are the
 values chosen by measurement (``python -m ispa_lab.applications_eval parts``).
 """
 
@@ -43,8 +43,8 @@ class TransferSettings:
     Attributes
     ----------
     window_px : float
-        σ (crop pixels) of the Gaussian spatial prior on where a photo location's
-        match may lie in the aligned render.
+        σ (pixels of a 160² crop, scaled with the networks' input) of the Gaussian
+        spatial prior on where a photo location's match may lie in the aligned render.
     temperature : float
         Softmax temperature on descriptor cosine similarity; ``math.inf`` ignores the
         descriptors (each location takes the labels of the render near it).
@@ -216,17 +216,19 @@ def label_probabilities(
     all zeros when the render has no object cell.
     """
     g = MATCH_GRID
+    size = parts_b.shape[0]  # the crop side (the networks' input)
     lab_b = cv2.resize(parts_b, (g, g), interpolation=cv2.INTER_NEAREST).reshape(-1)
     on_b = lab_b > 0
     probs = np.zeros((g * g, n_labels), np.float32)
     if not on_b.any():
-        return np.zeros((INPUT_SIZE, INPUT_SIZE, n_labels), np.float32)
-    cell = INPUT_SIZE / g
+        return np.zeros((size, size, n_labels), np.float32)
+    cell = size / g
+    window = settings.window_px * size / INPUT_SIZE  # tuned in a 160² crop
     yy, xx = np.mgrid[0:g, 0:g]
     pos = (np.stack([xx.reshape(-1), yy.reshape(-1)], 1) + 0.5) * cell
     pos_b = pos[on_b] if fit is None else pos[on_b] * fit[0] + fit[1]
     d2 = ((pos[:, None, :] - pos_b[None, :, :]) ** 2).sum(-1)
-    logit = -d2 / (2.0 * settings.window_px**2)
+    logit = -d2 / (2.0 * window**2)
     if math.isfinite(settings.temperature):
         sim = _upsample(desc_a, g) @ _upsample(desc_b, g)[on_b].T  # (g², n_b)
         logit = logit + sim / settings.temperature
@@ -236,8 +238,8 @@ def label_probabilities(
     for c in range(1, n_labels):
         probs[:, c] = w[:, lab_b[on_b] == c].sum(axis=1)
     return cv2.resize(
-        probs.reshape(g, g, n_labels), (INPUT_SIZE, INPUT_SIZE), interpolation=cv2.INTER_LINEAR
-    ).reshape(INPUT_SIZE, INPUT_SIZE, n_labels)
+        probs.reshape(g, g, n_labels), (size, size), interpolation=cv2.INTER_LINEAR
+    ).reshape(size, size, n_labels)
 
 
 def box_fit(source: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
@@ -297,21 +299,22 @@ def transfer_parts(
     # The render, cropped to its own box exactly as the loop crops it, is both the source
     # of the descriptors F_b and the pasted baseline (same tilt as the estimate).
     tbox = mask_box(r.alpha) or Box(0, 0, r.alpha.shape[1], r.alpha.shape[0])
-    m_t = square_crop_matrix(tbox)
-    paste = warp(r.parts, m_t, nearest=True)
-    paste_alpha = warp(r.alpha, m_t, nearest=True) > 0.5
+    size = aligner.input_size
+    m_t = square_crop_matrix(tbox, size)
+    paste = warp(r.parts, m_t, size, nearest=True)
+    paste_alpha = warp(r.alpha, m_t, size, nearest=True) > 0.5
     paste = np.where(paste_alpha, paste, 0).astype(np.uint8)
     n_labels = n_parts + 1
     need_desc = math.isfinite(settings.temperature)
     t2 = time.perf_counter()
     if need_desc:
-        image = normalize(warp(r.rgb, m_t))
+        image = normalize(warp(r.rgb, m_t, size))
         fb = aligner.runner.run("correspondence", {"image": image[None]})["descriptors"][0]
     t3 = time.perf_counter()
-    crop_rgb = warp(rgb, pf.matrix)
+    crop_rgb = warp(rgb, pf.matrix, size)
     if settings.silhouette == "grabcut":
         h, w = pf.shape
-        inside = warp(np.ones((h, w), np.uint8), pf.matrix, nearest=True) > 0
+        inside = warp(np.ones((h, w), np.uint8), pf.matrix, size, nearest=True) > 0
         sil = grabcut_silhouette(crop_rgb, paste_alpha, inside)
     else:
         sil = paste_alpha.copy()

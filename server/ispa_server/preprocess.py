@@ -19,7 +19,8 @@ import numpy as np
 from ispa_server.geometry import Viewpoint, backproject, project
 
 INPUT_SIZE = 160
-"""Network input side in pixels (stride-16 descriptor maps are 10×10)."""
+"""Network input side in pixels of the shipped networks (stride-16 descriptor maps are
+10×10); a model set may use another (its manifest's ``input_size``, a multiple of 16)."""
 GRID = INPUT_SIZE // 16
 """Side of the descriptor grid."""
 DISPARITY_SIZE = 40
@@ -28,6 +29,23 @@ DISPARITY_SHIFT = (10.0, 10.0, 0.0)
 """Viewpoint offset of the virtual second view I_b' (degrees), as in the paper."""
 BOX_MARGIN = 0.08
 """Context kept around the object box on each side, as a fraction of its longer side."""
+
+
+def grid_side(input_size: int) -> int:
+    """Side of the stride-16 descriptor grid of a ``input_size``² network input."""
+    return input_size // 16
+
+
+def disparity_side(input_size: int) -> int:
+    """Side of CNN_D's disparity map for a ``input_size``² network input (a quarter)."""
+    return input_size // 4
+
+
+def template_render_side(input_size: int) -> int:
+    """Template render side that goes with a network input: 1.2× it, a multiple of 16
+    (192 for 160, as the shipped networks were trained; 272 for 224), so the object's
+    crop is enlarged about as much whatever the input."""
+    return int(round(1.2 * input_size / 16)) * 16
 
 
 @dataclass(frozen=True)
@@ -107,6 +125,7 @@ def disparity_map(
     matrix: np.ndarray,
     out_size: int = DISPARITY_SIZE,
     shift: tuple[float, float, float] = DISPARITY_SHIFT,
+    crop_size: int = INPUT_SIZE,
 ) -> np.ndarray:
     """Exact disparity between a render and its virtual neighbour view, in the crop frame.
 
@@ -124,6 +143,8 @@ def disparity_map(
         The crop matrix (from :func:`square_crop_matrix` on the render's alpha box).
     out_size : int
         Side of the output map.
+    crop_size : int
+        Side of the network input the matrix maps to.
 
     Returns
     -------
@@ -138,8 +159,8 @@ def disparity_map(
         p1 = project(points, vp.moved(shift), size)
         # Displacement in full-render pixels, scaled into crop pixels, relative to crop size.
         d = p1 - np.stack([u + 0.5, v + 0.5], axis=1)
-        flow[v, u] = (d * matrix[0, 0] / INPUT_SIZE).astype(np.float32)
-    crop = warp(flow, matrix, INPUT_SIZE, nearest=True)
+        flow[v, u] = (d * matrix[0, 0] / crop_size).astype(np.float32)
+    crop = warp(flow, matrix, crop_size, nearest=True)
     return cv2.resize(crop, (out_size, out_size), interpolation=cv2.INTER_AREA).transpose(2, 0, 1)
 
 
@@ -166,24 +187,31 @@ class PreparedRender:
 
 
 def prepare_render(
-    rgb: np.ndarray, alpha: np.ndarray, depth: np.ndarray, vp: Viewpoint
+    rgb: np.ndarray,
+    alpha: np.ndarray,
+    depth: np.ndarray,
+    vp: Viewpoint,
+    size: int = INPUT_SIZE,
 ) -> PreparedRender:
-    """Crop a template render to its own object box and build all network inputs."""
+    """Crop a template render to its own object box and build all network inputs
+    (for a ``size``² network input)."""
     box = mask_box(alpha) or Box(0, 0, alpha.shape[1], alpha.shape[0])
-    m = square_crop_matrix(box)
-    rgb_c = warp(rgb, m)
-    alpha_c = warp(alpha, m)
+    m = square_crop_matrix(box, size)
+    rgb_c = warp(rgb, m, size)
+    alpha_c = warp(alpha, m, size)
     return PreparedRender(
         image=normalize(rgb_c),
-        alpha=cell_mask(alpha_c)[None],
-        disparity=disparity_map(depth, vp, m),
+        alpha=cell_mask(alpha_c, grid_side(size))[None],
+        disparity=disparity_map(depth, vp, m, disparity_side(size), crop_size=size),
         matrix=m,
     )
 
 
-def prepare_photo(rgb: np.ndarray, box: Box | None) -> tuple[np.ndarray, np.ndarray]:
+def prepare_photo(
+    rgb: np.ndarray, box: Box | None, size: int = INPUT_SIZE
+) -> tuple[np.ndarray, np.ndarray]:
     """Crop a photo to the object box (whole image if None); return (3, S, S) input and matrix."""
     h, w = rgb.shape[:2]
     b = box or Box(0.0, 0.0, float(w), float(h))
-    m = square_crop_matrix(b)
-    return normalize(warp(rgb, m)), m
+    m = square_crop_matrix(b, size)
+    return normalize(warp(rgb, m, size)), m

@@ -21,7 +21,6 @@ from pydantic import Field, SecretStr, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from ispa_server.limits import (
-    DEFAULT_IMAGE_SIZE,
     DEFAULT_MAX_IMAGE_PIXELS,
     IMAGE_SIZE_RANGE,
     MAX_ITERATIONS_RANGE,
@@ -115,10 +114,12 @@ class ServerSettings(BaseSettings):
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
     """Level of the JSON-lines log written to stderr."""
 
-    default_image_size: int = Field(
-        default=DEFAULT_IMAGE_SIZE, ge=IMAGE_SIZE_RANGE[0], le=IMAGE_SIZE_RANGE[1]
+    default_image_size: int | None = Field(
+        default=None, ge=IMAGE_SIZE_RANGE[0], le=IMAGE_SIZE_RANGE[1]
     )
-    """Template render size of sessions that do not choose one, pixels."""
+    """Template render size of sessions that do not choose one, pixels; unset: the size the
+    networks were trained against (:data:`~ispa_server.limits.DEFAULT_IMAGE_SIZE` = 192 for
+    the shipped 160² networks, 1.2× the input side for others)."""
     default_max_iterations: int = Field(
         default=5, ge=MAX_ITERATIONS_RANGE[0], le=MAX_ITERATIONS_RANGE[1]
     )

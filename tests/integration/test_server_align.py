@@ -70,7 +70,8 @@ def test_create_session_reports_resolved_options(server: RunningServer) -> None:
         with client.session("sofa", max_iterations=3) as s:
             assert s.category == "sofa" and s.template_id.startswith("sofa")
             assert s.options.max_iterations == 3
-            assert s.options.image_size == server.app.settings.default_image_size
+            assert server.app.settings.default_image_size is None  # from the models:
+            assert s.options.image_size == 192  # what the shipped 160² networks trained on
             assert s.options.tau == (1.0, 1.0, 1.0)
             assert s.session_id.startswith("v1.")
 

@@ -6,6 +6,7 @@ import pytest
 
 pytest.importorskip("torch")
 import torch  # noqa: E402
+from torch.nn import functional as F  # noqa: E402
 
 from ispa_export import networks as N  # noqa: E402
 from ispa_server.geometry import AZIMUTH_BINS, ELEVATION_BINS, TILT_BINS  # noqa: E402
@@ -79,6 +80,22 @@ def test_pose_estimator_shapes() -> None:
     assert el.shape == (B, ELEVATION_BINS.n)
     assert tilt.shape == (B, TILT_BINS.n)
     assert aux.shape == (B, N.AUX_AZIMUTH_BINS)
+
+
+def test_heads_for_a_14x14_grid() -> None:
+    g = 14
+    d = [F.normalize(torch.randn(B, N.DESCRIPTOR_DIM, g, g), dim=1) for _ in range(2)]
+    disp = N.DisparityNet()(torch.randn(B, 2, 56, 56))
+    assert disp.shape == (B, 32, g, g)
+    az, *_ = N.PoseEstimator(AZIMUTH_BINS.n, ELEVATION_BINS.n, TILT_BINS.n, grid=g)(
+        d[0], d[1], torch.rand(B, 1, g, g), disp
+    )
+    assert az.shape == (B, AZIMUTH_BINS.n)
+    f = torch.randn(B, N.TRUNK_CHANNELS, g, g)
+    assert N.CoarseClassifier(g)(f)[0].shape == (B, N.COARSE_AZIMUTH_BINS)
+    assert N.DirectClassifier(g)(f)[0].shape == (B, N.DIRECT_AZIMUTH_BINS)
+    with pytest.raises(RuntimeError):  # a 10x10 head cannot take 14x14 maps
+        N.CoarseClassifier()(f)
 
 
 def test_coarse_and_direct_classifier_shapes() -> None:

@@ -22,11 +22,14 @@ from ispa_server.preprocess import (
     INPUT_SIZE,
     Box,
     disparity_map,
+    disparity_side,
+    grid_side,
     mask_box,
     normalize,
     prepare_photo,
     prepare_render,
     square_crop_matrix,
+    template_render_side,
     warp,
 )
 
@@ -169,6 +172,29 @@ def test_prepare_render_shapes() -> None:
     empty = prepare_render(rgb, np.zeros_like(alpha), np.zeros_like(depth), FRONT)
     assert np.allclose(empty.matrix, square_crop_matrix(Box(0, 0, SIZE, SIZE)))
     assert np.all(empty.disparity == 0) and np.all(empty.alpha == 0)
+
+
+def test_prepare_render_and_photo_for_a_larger_input() -> None:
+    alpha, depth = plane()
+    rgb = np.where(alpha[..., None] > 0, 200, 128).astype(np.uint8).repeat(3, axis=2)
+    p = prepare_render(rgb, alpha, depth, FRONT, 224)
+    assert p.image.shape == (3, 224, 224)
+    assert p.alpha.shape == (1, 14, 14) and p.disparity.shape == (2, 56, 56)
+    assert np.allclose(p.matrix, square_crop_matrix(mask_box(alpha), 224))  # type: ignore[arg-type]
+    small = prepare_render(rgb, alpha, depth, FRONT)
+    # The same object fraction of the crop, and disparities relative to the crop size:
+    assert p.alpha.mean() == pytest.approx(small.alpha.mean(), abs=0.02)
+    on, on_small = p.disparity[0] != 0, small.disparity[0] != 0
+    assert on_small.any()
+    assert p.disparity[0][on].mean() == pytest.approx(small.disparity[0][on_small].mean(), rel=0.05)
+    x, m = prepare_photo(rgb, None, 224)
+    assert x.shape == (3, 224, 224) and m[0, 0] == pytest.approx(224 / (SIZE * 1.16))
+
+
+def test_sides_that_go_with_an_input() -> None:
+    assert (grid_side(160), disparity_side(160), template_render_side(160)) == (10, 40, 192)
+    assert (grid_side(224), disparity_side(224), template_render_side(224)) == (14, 56, 272)
+    assert (GRID, DISPARITY_SIZE) == (grid_side(INPUT_SIZE), disparity_side(INPUT_SIZE))
 
 
 def test_nocs_grid_of_a_plane() -> None:

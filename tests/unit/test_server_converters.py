@@ -153,6 +153,11 @@ def test_settings_env_prefix_and_overrides(monkeypatch: pytest.MonkeyPatch) -> N
         ServerSettings(tls_cert=Path("cert.pem"))
     with pytest.raises(ValueError):
         ServerSettings(default_image_size=50)
+    monkeypatch.delenv("ISPA_DEFAULT_IMAGE_SIZE", raising=False)
+    # Unset, the template render size follows the networks' input: 1.2x, as trained.
+    assert default_options(ServerSettings()).image_size == 192
+    assert default_options(ServerSettings(), input_size=224).image_size == 272
+    assert default_options(ServerSettings(default_image_size=160), 224).image_size == 160
     monkeypatch.delenv("ISPA_DEFAULT_MAX_JUMP_DEG", raising=False)
     assert default_options(ServerSettings()).max_jump_deg == 45.0  # the shipped networks' rule
     monkeypatch.setenv("ISPA_DEFAULT_MAX_JUMP_DEG", "180")

@@ -36,21 +36,23 @@ N_AZ, N_EL = len(T.GRID_AZ), len(T.GRID_EL)
 CATS = ("chair", "sofa")
 
 
-def random_features(rng: np.random.Generator, n: int) -> np.ndarray:
-    """(n, 112, 10, 10) float16, non-negative like the trunk's; 64 distinct maps, repeated."""
-    block = np.abs(rng.standard_normal((64, 112, 10, 10), np.float32)).astype(np.float16)
-    return np.resize(block, (n, 112, 10, 10))
+def random_features(rng: np.random.Generator, n: int, s: int = 10) -> np.ndarray:
+    """(n, 112, s, s) float16, non-negative like the trunk's; 64 distinct maps, repeated."""
+    block = np.abs(rng.standard_normal((64, 112, s, s), np.float32)).astype(np.float16)
+    return np.resize(block, (n, 112, s, s))
 
 
-def write_cache(root: Path, category: int, name: str) -> None:
-    """One category's npz with every key build_photos + build_grid write."""
+def write_cache(root: Path, category: int, name: str, size: int | None = None) -> None:
+    """One category's npz with every key build_photos + build_grid write (``size``: the
+    input side recorded; None = not recorded, as in caches made before it was)."""
     rng = np.random.default_rng(category)
+    s, d = (size or 160) // 16, (size or 160) // 4
     g = D.grid_viewpoints()
     views = len(g)
-    photo_feats = random_features(rng, PHOTOS)
+    photo_feats = random_features(rng, PHOTOS, s)
     photo_feats[:, 0, 0, 0] = np.arange(PHOTOS)  # which photo
     photo_feats[:, 1, 0, 0] = category
-    grid_feats = random_features(rng, views)
+    grid_feats = random_features(rng, views, s)
     grid_feats[:, 0, 0, 0] = np.tile(np.arange(N_AZ), N_EL)  # azimuth index of the view
     grid_feats[:, 1, 0, 0] = np.repeat(np.arange(N_EL), N_AZ)  # elevation index
     grid_feats[:, 2, 0, 0] = category
@@ -58,21 +60,23 @@ def write_cache(root: Path, category: int, name: str) -> None:
     arrays: dict[str, Any] = {
         "photo_feats": photo_feats,
         "photo_vp": vps,
-        "photo_nocs": (rng.random((PHOTOS, 3, 10, 10)) - 0.5).astype(np.float16),
-        "photo_mask": (rng.random((PHOTOS, 1, 10, 10)) > 0.4).astype(np.float16),
+        "photo_nocs": (rng.random((PHOTOS, 3, s, s)) - 0.5).astype(np.float16),
+        "photo_mask": (rng.random((PHOTOS, 1, s, s)) > 0.4).astype(np.float16),
         "photo_instance": np.repeat(np.arange(INSTANCES), PHOTOS // INSTANCES),
         "instances": np.asarray([f"{name}/i{k}" for k in range(INSTANCES)]),
         "seed": np.asarray(category),
         "grid_feats": grid_feats,
         "grid_vp": np.stack([v.angles() for v in g]).astype(np.float32),
-        "grid_alpha": (rng.random((views, 1, 10, 10)) > 0.3).astype(np.float16),
+        "grid_alpha": (rng.random((views, 1, s, s)) > 0.3).astype(np.float16),
         "grid_disp": np.resize(
-            (0.02 * rng.standard_normal((64, 2, 40, 40))).astype(np.float16), (views, 2, 40, 40)
+            (0.02 * rng.standard_normal((64, 2, d, d))).astype(np.float16), (views, 2, d, d)
         ),
-        "grid_nocs": (rng.random((views, 3, 10, 10)) - 0.5).astype(np.float16),
-        "grid_mask": (rng.random((views, 1, 10, 10)) > 0.4).astype(np.float16),
+        "grid_nocs": (rng.random((views, 3, s, s)) - 0.5).astype(np.float16),
+        "grid_mask": (rng.random((views, 1, s, s)) > 0.4).astype(np.float16),
         "template_id": np.asarray(f"{name}-template"),
     }
+    if size is not None:
+        arrays["input_size"] = np.asarray(size)
     np.savez(root / f"{name}.npz", **arrays)
 
 
@@ -623,7 +627,10 @@ def test_cli_trunk_rate_and_hard_negatives(monkeypatch: pytest.MonkeyPatch) -> N
 # -- the cache builder ------------------------------------------------------------------
 
 
-def test_build_photos_on_one_tiny_mesh(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+@pytest.mark.parametrize("size", [160, 224])
+def test_build_photos_on_one_tiny_mesh(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, size: int
+) -> None:
     import trimesh
 
     from ispa_server.rendering import RendererUnavailable
@@ -649,20 +656,24 @@ def test_build_photos_on_one_tiny_mesh(tmp_path: Path, monkeypatch: pytest.Monke
     def trunk(images: list[np.ndarray]) -> np.ndarray:
         x = np.stack(images)
         batches.append(x)
-        return np.ones((len(x), 112, 10, 10), np.float16)
+        return np.ones((len(x), 112, size // 16, size // 16), np.float16)
 
+    g = size // 16
     registry = TemplateRegistry.load(Path(__file__).resolve().parents[2] / "templates")
-    cfg = D.CacheConfig(category="chair", photos=4, seed=3, batch=3, shape_variants=1)
+    cfg = D.CacheConfig(
+        category="chair", photos=4, seed=3, batch=3, shape_variants=1, input_size=size
+    )
     try:
         out = D.build_photos(cfg, [tmp_path / "index.json"], registry.for_category("chair"), trunk)  # type: ignore[arg-type]
     except RendererUnavailable as exc:
         pytest.skip(f"no offscreen OpenGL: {exc}")
     assert [len(b) for b in batches] == [3, 1]
-    assert batches[0].shape[1:] == (3, 160, 160) and batches[0].dtype == np.float32
-    assert out["photo_feats"].shape == (4, 112, 10, 10) and out["photo_feats"].dtype == np.float16
+    assert batches[0].shape[1:] == (3, size, size) and batches[0].dtype == np.float32
+    assert out["photo_feats"].shape == (4, 112, g, g) and out["photo_feats"].dtype == np.float16
     assert out["photo_vp"].shape == (4, 3) and out["photo_vp"].dtype == np.float32
-    assert out["photo_nocs"].shape == (4, 3, 10, 10) and out["photo_nocs"].dtype == np.float16
-    assert out["photo_mask"].shape == (4, 1, 10, 10)
+    assert out["photo_nocs"].shape == (4, 3, g, g) and out["photo_nocs"].dtype == np.float16
+    assert out["photo_mask"].shape == (4, 1, g, g)
+    assert D.input_size(out) == size
     assert out["photo_mask"].sum() > 0  # the box is seen
     on = out["photo_mask"][:, 0] > 0
     assert np.all(
@@ -745,3 +756,44 @@ def test_scaled_variant_changes_proportions_and_stays_unit_diagonal() -> None:
     assert np.all(r[:, :2] / base[:2] >= 0.7 / 1.4 - 1e-9) and np.all(
         r[:, :2] / base[:2] <= 1.4 / 0.7 + 1e-9
     )
+
+
+# -- another input size ------------------------------------------------------------------
+
+
+def test_a_224_cache_trains_exports_and_serves_224_crops(tmp_path: Path) -> None:
+    """Input size flows from the cache through the checkpoint and the manifest to the
+    server's aligner: 14×14 descriptor maps, 56×56 disparity, 224² crops."""
+    from ispa_export import onnx_export as E
+    from ispa_server.model_set import ModelSet
+
+    root = tmp_path / "cache"
+    root.mkdir()
+    write_cache(root, 0, "chair", size=224)
+    ckpt = T.train(config(root, tmp_path / "run", steps=2, val_every=2))
+    state = torch.load(ckpt, map_location="cpu", weights_only=False)
+    assert state["config"]["input_size"] == 224
+    assert state["heads"]["pose.inception.b1.0.weight"].shape[1] == 14 * 14
+    manifest = E.export(ckpt, tmp_path / "models")
+    assert manifest["input_size"] == 224 and manifest["disparity"]["size"] == 56
+    assert manifest["networks"]["correspondence"]["inputs"]["image"] == ["batch", 3, 224, 224]
+    assert manifest["networks"]["pose"]["inputs"]["alpha_b"] == ["batch", 1, 14, 14]
+    models = ModelSet.load(tmp_path / "models", threads=1)
+    aligner = models.aligner()
+    assert aligner.input_size == 224
+    rgb = np.random.default_rng(0).integers(0, 256, (120, 90, 3), dtype=np.uint8)
+    pf = aligner.photo_features(rgb)
+    assert pf.descriptors.shape == (1, 64, 14, 14) and pf.features.shape == (1, 112, 14, 14)
+    assert pf.matrix[0, 0] == pytest.approx(224 / (120 * 1.16))  # the crop maps to 224²
+
+
+def test_caches_of_different_input_sizes_cannot_be_pooled(tmp_path: Path) -> None:
+    a, b = tmp_path / "a", tmp_path / "b"
+    a.mkdir()
+    b.mkdir()
+    write_cache(a, 0, "chair")  # predates the field: 160
+    write_cache(b, 0, "chair", size=224)
+    assert T.caches_input_size([str(a)], ("chair",)) == 160
+    assert T.caches_input_size([str(b)], ("chair",)) == 224
+    with pytest.raises(ValueError, match="different input sizes"):
+        T.caches_input_size([str(a), str(b)], ("chair",))
