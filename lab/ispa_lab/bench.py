@@ -83,6 +83,7 @@ from ispa_server.preprocess import (
     warp,
 )
 from ispa_server.rendering import TemplateRenderer
+from ispa_server.sessions import default_options
 from ispa_server.settings import ServerSettings
 from ispa_server.templates import TemplateRegistry
 
@@ -192,6 +193,12 @@ def served_max_jump() -> float:
     return ServerSettings(metrics_port=None).default_max_jump_deg
 
 
+def served_image_size(models: ModelSet) -> int:
+    """Template render size the server gives sessions that choose none, for these models
+    (192 for the shipped 160² networks; ``ISPA_DEFAULT_IMAGE_SIZE`` applies to both sides)."""
+    return default_options(ServerSettings(metrics_port=None), models.manifest.input_size).image_size
+
+
 def _server_args(cfg: BenchConfig, *extra: str) -> list[str]:
     return [
         "--models-dir",
@@ -232,7 +239,8 @@ def bench_latency(cfg: BenchConfig, photos: list[HeldOutPhoto]) -> dict[str, Any
     models = ModelSet.load(cfg.models, threads=SERVER_THREADS)
     timed = TimedRunner(models.networks)
     aligner = models.aligner(timed)
-    renderer = models.template_renderer(template, DEFAULT_SIZE)
+    size = served_image_size(models)
+    renderer = models.template_renderer(template, size)
     max_jump = served_max_jump()
     chairs = [p for p in photos if p.category == cfg.category] or photos
 
@@ -255,7 +263,7 @@ def bench_latency(cfg: BenchConfig, photos: list[HeldOutPhoto]) -> dict[str, Any
         inproc_cpu.append(cpu_seconds() - c0)
         return (t2 - t0) * 1000, (res, (t1 - t0) * 1000), list(timed.log)
 
-    out: dict[str, Any] = {"iterations": {}, "trials": trials, "image_size": DEFAULT_SIZE}
+    out: dict[str, Any] = {"iterations": {}, "trials": trials, "image_size": size}
     breakdown_runs: list[tuple[Any, float, list]] = []
     try:
         for batching in (True, False):
@@ -266,7 +274,7 @@ def bench_latency(cfg: BenchConfig, photos: list[HeldOutPhoto]) -> dict[str, Any
                 sid = stub.CreateSession(
                     pose_pb2.CreateSessionRequest(
                         category=cfg.category,
-                        options=pose_pb2.SessionOptions(image_size=DEFAULT_SIZE),
+                        options=pose_pb2.SessionOptions(image_size=size),
                     ),
                     timeout=120,
                 ).session_id
@@ -447,6 +455,7 @@ def bench_reference(cfg: BenchConfig, photos: list[HeldOutPhoto]) -> dict[str, A
     aligner = models.aligner()
     reference = ReferenceLoop(aligner)
     max_jump = served_max_jump()
+    size = served_image_size(models)
     rng = np.random.default_rng(cfg.seed)
     renderers: dict[str, TemplateRenderer] = {}
     ours_ms, ref_ms, ours_err, ref_err, iters = [], [], [], [], []
@@ -454,7 +463,7 @@ def bench_reference(cfg: BenchConfig, photos: list[HeldOutPhoto]) -> dict[str, A
         for i, p in enumerate(photos):
             if p.category not in renderers:
                 renderers[p.category] = models.template_renderer(
-                    registry.for_category(p.category), DEFAULT_SIZE
+                    registry.for_category(p.category), size
                 )
             r = renderers[p.category]
             if i == 0:  # warm both paths once
@@ -482,7 +491,7 @@ def bench_reference(cfg: BenchConfig, photos: list[HeldOutPhoto]) -> dict[str, A
     return {
         "photos": len(photos),
         "categories": sorted({p.category for p in photos}),
-        "image_size": DEFAULT_SIZE,
+        "image_size": size,
         "ours": {
             **_stats(ours_ms),
             "med_err_deg": round(med_err(ours_err), 2),

@@ -36,6 +36,8 @@ from ispa_server.preprocess import (
     INPUT_SIZE,
     Box,
     cell_mask,
+    disparity_side,
+    grid_side,
     mask_box,
     normalize,
     prepare_photo,
@@ -56,6 +58,7 @@ def flow_disparity(
     alpha_b: np.ndarray,
     matrix: np.ndarray,
     out_size: int = DISPARITY_SIZE,
+    crop_size: int = INPUT_SIZE,
 ) -> np.ndarray:
     """CNN_D's input from dense optical flow between a render and its shifted twin.
 
@@ -67,6 +70,8 @@ def flow_disparity(
         I_b's object mask; flow off the object is zeroed, as the exact map is.
     matrix : (2, 3) float
         I_b's crop matrix (render pixels → crop pixels).
+    out_size, crop_size : int
+        Side of the output map and of the networks' input crop.
 
     Returns
     -------
@@ -80,8 +85,8 @@ def flow_disparity(
         g1, g2, None, pyr_scale=0.5, levels=3, winsize=15, iterations=3, poly_n=5,
         poly_sigma=1.2, flags=0,
     )  # fmt: skip
-    flow = (flow * (alpha_b[..., None] > 0) * (matrix[0, 0] / INPUT_SIZE)).astype(np.float32)
-    crop = warp(flow, matrix, INPUT_SIZE, nearest=True)
+    flow = (flow * (alpha_b[..., None] > 0) * (matrix[0, 0] / crop_size)).astype(np.float32)
+    crop = warp(flow, matrix, crop_size, nearest=True)
     return cv2.resize(crop, (out_size, out_size), interpolation=cv2.INTER_AREA).transpose(2, 0, 1)
 
 
@@ -148,13 +153,14 @@ class ReferenceLoop:
             at, r = a.render_template(renderer, vp)
             r2 = renderer.render(at.moved(DISPARITY_SHIFT))
             t1 = time.perf_counter()
-            x_a, _ = prepare_photo(rgb, box)
+            s = a.input_size
+            x_a, _ = prepare_photo(rgb, box, s)
             fa = a.siamese(x_a)
             b = mask_box(r.alpha) or Box(0, 0, r.alpha.shape[1], r.alpha.shape[0])
-            m = square_crop_matrix(b)
-            image_b = normalize(warp(r.rgb, m))
-            alpha_b = cell_mask(warp(r.alpha, m))[None]
-            disparity = flow_disparity(r.rgb, r2.rgb, r.alpha, m)
+            m = square_crop_matrix(b, s)
+            image_b = normalize(warp(r.rgb, m, s))
+            alpha_b = cell_mask(warp(r.alpha, m, s), grid_side(s))[None]
+            disparity = flow_disparity(r.rgb, r2.rgb, r.alpha, m, disparity_side(s), s)
             fb = a.siamese(image_b)
             t2 = time.perf_counter()
             d_feat = a.cnn_d(disparity)
