@@ -14,8 +14,9 @@ baseline — pasting the aligned render's labels — is returned alongside, so t
 the transfer can be measured.
 
 Everything happens in the network-input crop frame of the photo (160² for the shipped
-networks) and is mapped back to the photo's pixels at the end.  ``TransferSettings`` holds the knobs; its defaults are the
-values chosen by measurement (``python -m ispa_lab.applications_eval parts``).
+networks) and is mapped back to the photo's pixels at the end.  ``TransferSettings``
+holds the knobs; its defaults are the values chosen by measurement (``python -m
+ispa_lab.applications_eval parts``).
 """
 
 from __future__ import annotations
