@@ -6,11 +6,9 @@ Life of a replica (:class:`IspaServer`)::
               PoseService calls UNAVAILABLE
     load()    templates, ONNX models (sha256-checked), one renderer warm-up;
               then health SERVING
-    stop()    health NOT_SERVING and new calls UNAVAILABLE, wait drain_delay_s, then
-              wait (at most grace_period_s) for the in-flight calls to finish while new
-              ones are still told UNAVAILABLE; the listener stops after that (calls still
-              running when the grace period ends are cancelled), then renderers and the
-              batcher close
+    stop()    health NOT_SERVING and new calls UNAVAILABLE, wait drain_delay_s,
+              server.stop(grace_period_s) lets in-flight calls finish (they are
+              cancelled after the grace period), then renderers and the batcher close
 
 Health is reported for ``""`` and ``"ispa.pose.v1.PoseService"``. Reflection lists
 the PoseService, health and reflection services.
@@ -56,8 +54,6 @@ from ispa_server.templates import TemplateRegistry
 
 SERVICE_NAME = pose_pb2.DESCRIPTOR.services_by_name["PoseService"].full_name
 HEALTH_NAMES = ("", SERVICE_NAME)
-_SETTLE_S = 0.5
-"""On stop, how long new calls are still refused after the last in-flight call ended."""
 
 log = logging.getLogger("ispa_server.app")
 
@@ -243,21 +239,8 @@ class IspaServer:
             self.servicer.drain()
             if self.settings.drain_delay_s > 0:
                 time.sleep(self.settings.drain_delay_s)
-            # The listener stops only once the in-flight calls ended: until then new calls
-            # are answered UNAVAILABLE ("draining", which clients retry elsewhere). A call
-            # arriving while gRPC itself shuts down is cut with CANCELLED instead, which
-            # clients do not retry; _SETTLE_S keeps refusing a little longer for callers
-            # that call again right after their answer.
-            deadline = time.monotonic() + grace
-            if self.servicer.calls.wait_idle(grace):
-                time.sleep(max(0.0, min(_SETTLE_S, deadline - time.monotonic())))
-            else:
-                log.warning(
-                    "grace period over; cancelling calls",
-                    extra={"calls": self.servicer.calls.running},
-                )
             if self._server is not None:
-                self._server.stop(max(0.0, deadline - time.monotonic())).wait()
+                self._server.stop(grace).wait()
             self._stopped.set()
             if self.core is not None:
                 self.core.store.close_all()

@@ -55,59 +55,24 @@ def _abort(context: grpc.ServicerContext, exc: BaseException) -> None:
 def _unary(method: Callable[..., T]) -> Callable[..., T]:
     @functools.wraps(method)
     def wrapped(self: PoseServicer, request: Any, context: grpc.ServicerContext) -> T:
-        with self.calls:
-            try:
-                return method(self, request, context)
-            except Exception as exc:
-                _abort(context, exc)
-                raise  # unreachable: abort raises
+        try:
+            return method(self, request, context)
+        except Exception as exc:
+            _abort(context, exc)
+            raise  # unreachable: abort raises
 
     return wrapped
-
-
-class CallCounter:
-    """How many PoseService calls are running; lets a drain wait for the last one.
-
-    ``with counter:`` brackets one call (a stream's for as long as its generator runs).
-    """
-
-    def __init__(self) -> None:
-        self._running = 0
-        self._changed = threading.Condition()
-
-    def __enter__(self) -> CallCounter:
-        with self._changed:
-            self._running += 1
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        with self._changed:
-            self._running -= 1
-            self._changed.notify_all()
-
-    @property
-    def running(self) -> int:
-        """Calls running now."""
-        with self._changed:
-            return self._running
-
-    def wait_idle(self, timeout: float) -> bool:
-        """Block until no call runs (True) or ``timeout`` seconds passed (False)."""
-        with self._changed:
-            return self._changed.wait_for(lambda: self._running == 0, timeout=max(0.0, timeout))
 
 
 class PoseServicer(pose_pb2_grpc.PoseServiceServicer):
     """Thin adapter from gRPC to :class:`PoseCore` (convert in, call, convert out).
 
     Until :meth:`attach` gives it a core every call is UNAVAILABLE ("starting"); after
-    :meth:`drain` every new call is UNAVAILABLE ("draining"). :attr:`calls` counts the
-    calls running, so a drain can wait for the in-flight ones before the listener stops.
+    :meth:`drain` every new call is UNAVAILABLE ("draining").
     """
 
     def __init__(self, max_image_pixels: int) -> None:
         self.max_image_pixels = max_image_pixels
-        self.calls = CallCounter()
         self._core: PoseCore | None = None
         self._draining = False
 
@@ -169,16 +134,15 @@ class PoseServicer(pose_pb2_grpc.PoseServiceServicer):
         self, request: pose_pb2.AlignRequest, context: Any
     ) -> Iterator[pose_pb2.AlignStreamResponse]:
         """Align one photo, streaming every step, then the final result."""
-        with self.calls:
-            try:
-                core = self.core
-                session_id = _session_id(request.session_id, context)
-                photo = conv.photo(request.image, request, "box", self.max_image_pixels)
-                overrides = conv.align_overrides(request)
-            except Exception as exc:
-                _abort(context, exc)
-                return
-            yield from _stream_alignment(core, session_id, photo, overrides, context)
+        try:
+            core = self.core
+            session_id = _session_id(request.session_id, context)
+            photo = conv.photo(request.image, request, "box", self.max_image_pixels)
+            overrides = conv.align_overrides(request)
+        except Exception as exc:
+            _abort(context, exc)
+            return
+        yield from _stream_alignment(core, session_id, photo, overrides, context)
 
     @_unary
     def EstimateRelativeViewpoint(

@@ -83,36 +83,6 @@ def test_health_not_serving_then_serving_then_not_serving_while_draining() -> No
     assert len(s.store) == 0  # renderers closed after the drain
 
 
-def test_drain_refuses_new_calls_until_the_in_flight_ones_end_then_stops() -> None:
-    """No drain delay: the listener still stands while a call is in flight, so a new call
-    is told UNAVAILABLE "draining" (retried elsewhere), not cut by gRPC's own shutdown
-    (CANCELLED, or a refused connection); the stop follows the last call, not the grace."""
-    settings = test_settings(drain_delay_s=0.0, grace_period_s=60.0, metrics_port=None)
-    with running_server(settings) as s:
-        with grpc.insecure_channel(s.target) as ch:
-            stub = pose_pb2_grpc.PoseServiceStub(ch)
-            sid = new_session(stub)
-            stream = long_stream(stub, sid, iterations=8)
-            next(stream)  # a call is in flight
-            stopper = threading.Thread(target=s.app.stop)
-            stopper.start()
-            time.sleep(0.2)
-            refused = []
-            for _ in range(3):
-                with pytest.raises(grpc.RpcError) as err:
-                    stub.ListTemplates(pose_pb2.ListTemplatesRequest(), timeout=5)
-                refused.append((err.value.code(), err.value.details()))
-            assert stopper.is_alive()  # still waiting for the stream
-            rest = list(stream)
-            ended = time.monotonic()
-            stopper.join(30)
-            stopped_after = time.monotonic() - ended
-    assert refused == [(grpc.StatusCode.UNAVAILABLE, refused[0][1])] * 3
-    assert "draining" in refused[0][1]
-    assert rest[-1].result.iterations == 8
-    assert not stopper.is_alive() and stopped_after < 10  # not the 60 s grace
-
-
 def test_cancelled_stream_stops_the_server_loop(
     server: RunningServer, stub: pose_pb2_grpc.PoseServiceStub
 ) -> None:
