@@ -432,6 +432,7 @@ class StreamOutcome:
     started_before_signal: bool
     code: C
     result: bool
+    started: bool = True  # a step arrived
 
 
 def test_sigterm_under_load_loses_no_in_flight_call(heldout_chair: HeldOutPhoto) -> None:
@@ -451,6 +452,7 @@ def test_sigterm_under_load_loses_no_in_flight_call(heldout_chair: HeldOutPhoto)
             while True:
                 before = False
                 got_result = False
+                got_step = False
                 code = C.OK
                 try:
                     stream = stub.AlignStream(req, metadata=((SESSION_HEADER, sid),), timeout=120)
@@ -458,10 +460,11 @@ def test_sigterm_under_load_loses_no_in_flight_call(heldout_chair: HeldOutPhoto)
                         if msg.HasField("step") and msg.step.index == 0:
                             before = not signalled.is_set()
                         got_result = got_result or msg.HasField("result")
+                        got_step = got_step or msg.HasField("step")
                 except grpc.RpcError as exc:
                     code = exc.code()
                 with lock:
-                    outcomes.append(StreamOutcome(before, code, got_result))
+                    outcomes.append(StreamOutcome(before, code, got_result, got_step))
                 if code is not C.OK:
                     return
 
@@ -481,7 +484,13 @@ def test_sigterm_under_load_loses_no_in_flight_call(heldout_chair: HeldOutPhoto)
     assert len(in_flight) >= len(sids), outcomes  # each client had at least one
     lost = [o for o in in_flight if not (o.code is C.OK and o.result)]
     assert not lost, lost
-    assert {o.code for o in outcomes} <= {C.OK, C.UNAVAILABLE}, outcomes
+    # A call made after the signal is refused (UNAVAILABLE) — or, when it reaches grpcio
+    # in the instant its server starts shutting down, before a handler picked it up,
+    # cancelled (grpc/grpc#41785; docs/deployment.md): never one that had started.
+    late = [o for o in outcomes if not o.started_before_signal]
+    assert {o.code for o in late} <= {C.OK, C.UNAVAILABLE, C.CANCELLED}, outcomes
+    assert all(o.result for o in late if o.code is C.OK)
+    assert not any(o.started for o in late if o.code is C.CANCELLED), outcomes
     print(f"SIGTERM under load: {len(in_flight)} in-flight streams all finished")
 
 
