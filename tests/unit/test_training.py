@@ -797,3 +797,13 @@ def test_caches_of_different_input_sizes_cannot_be_pooled(tmp_path: Path) -> Non
     assert T.caches_input_size([str(b)], ("chair",)) == 224
     with pytest.raises(ValueError, match="different input sizes"):
         T.caches_input_size([str(a), str(b)], ("chair",))
+
+
+def test_dataset_refuses_to_add_another_input_size_to_a_cache(tmp_path: Path) -> None:
+    write_cache(tmp_path, 0, "chair")  # a 160² cache (size not recorded)
+    templates = Path(__file__).resolve().parents[2] / "templates"
+    args = ["--category", "chair", "--cache", str(tmp_path), "--templates", str(templates)]
+    with pytest.raises(SystemExit, match="made for a 160² input, asked for 224²"):
+        D.main([*args, "--input-size", "224"])
+    with pytest.raises(SystemExit):  # argparse: not a multiple of 16
+        D.main([*args, "--input-size", "200"])
