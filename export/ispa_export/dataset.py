@@ -56,8 +56,6 @@ log = logging.getLogger(__name__)
 GRID_AZ_STEP = 2.5
 GRID_ELEVATIONS = tuple(float(e) for e in range(-10, 70, 5))  # 16 values
 PHOTO_RENDER_SIZE = 256
-TEMPLATE_RENDER_SIZE = template_render_side(INPUT_SIZE)
-"""The template grid's render side for the shipped input (192 for 160)."""
 SHAPE_SCALE_SIGMA = 0.15
 """Width, depth and height are scaled independently by exp(N(0, σ)), clipped to [0.7, 1.4]."""
 

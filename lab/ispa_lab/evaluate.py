@@ -52,7 +52,7 @@ from ispa_server.geometry import (
 from ispa_server.limits import DEFAULT_IMAGE_SIZE
 from ispa_server.meshes import load_canonical, to_scene
 from ispa_server.model_set import ModelSet
-from ispa_server.preprocess import INPUT_SIZE, Box, template_render_side
+from ispa_server.preprocess import Box, template_render_side
 from ispa_server.rendering import TemplateRenderer
 from ispa_server.settings import ServerSettings
 from ispa_server.templates import TemplateRegistry
@@ -62,8 +62,9 @@ log = logging.getLogger(__name__)
 PHOTO_SIZE = 256
 PHOTO_DISTANCE = 3.0
 TEMPLATE_SIZE = DEFAULT_IMAGE_SIZE
-"""Template render side for the shipped networks' 160² input (the server's default); other
-inputs render at :func:`~ispa_server.preprocess.template_render_side` of theirs."""
+"""Template render side for the shipped networks' 160² input (the server's default); an
+evaluation renders at :func:`~ispa_server.preprocess.template_render_side` of its models'
+input (:attr:`Evaluation.template_size`), which is this for 160²."""
 GROSS_DEG = 90.0
 
 
@@ -318,8 +319,7 @@ class Evaluation:
     @property
     def template_size(self) -> int:
         """Side the template is rendered at, as the networks were trained."""
-        size = self.models.manifest.input_size
-        return TEMPLATE_SIZE if size == INPUT_SIZE else template_render_side(size)
+        return template_render_side(self.models.manifest.input_size)
 
     def evaluate_one(
         self,

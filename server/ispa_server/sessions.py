@@ -38,13 +38,7 @@ from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 from ispa_server.errors import InvalidSessionId, SessionLimitReached
-from ispa_server.limits import (
-    DEFAULT_IMAGE_SIZE,
-    IMAGE_SIZE_RANGE,
-    MAX_HYPOTHESES,
-    MAX_ITERATIONS_RANGE,
-    MAX_TAU_DEG,
-)
+from ispa_server.limits import IMAGE_SIZE_RANGE, MAX_HYPOTHESES, MAX_ITERATIONS_RANGE, MAX_TAU_DEG
 from ispa_server.preprocess import INPUT_SIZE, template_render_side
 from ispa_server.settings import ServerSettings
 
@@ -121,10 +115,8 @@ def default_options(settings: ServerSettings, input_size: int = INPUT_SIZE) -> S
     networks with a ``input_size``² input (the manifest's)."""
     tau = float(settings.default_tau_deg)
     image_size = settings.default_image_size
-    if image_size is None:
-        image_size = (
-            DEFAULT_IMAGE_SIZE if input_size == INPUT_SIZE else template_render_side(input_size)
-        )
+    if image_size is None:  # as trained: DEFAULT_IMAGE_SIZE for the shipped 160² networks
+        image_size = template_render_side(input_size)
     return SessionOptions(
         image_size=image_size,
         tau=(tau, tau, tau),

@@ -15,6 +15,7 @@ import pytest
 
 from ispa_export.synthesis import jitter_box, nocs_grid, sample_viewpoint, synthesize
 from ispa_server.geometry import Viewpoint, backproject, project
+from ispa_server.limits import DEFAULT_IMAGE_SIZE
 from ispa_server.preprocess import (
     BOX_MARGIN,
     DISPARITY_SIZE,
@@ -195,6 +196,8 @@ def test_sides_that_go_with_an_input() -> None:
     assert (grid_side(160), disparity_side(160), template_render_side(160)) == (10, 40, 192)
     assert (grid_side(224), disparity_side(224), template_render_side(224)) == (14, 56, 272)
     assert (GRID, DISPARITY_SIZE) == (grid_side(INPUT_SIZE), disparity_side(INPUT_SIZE))
+    # The server's default render size for the shipped networks is the one they trained at.
+    assert template_render_side(INPUT_SIZE) == DEFAULT_IMAGE_SIZE
 
 
 def test_nocs_grid_of_a_plane() -> None:
