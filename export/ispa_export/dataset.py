@@ -18,13 +18,16 @@ Cache layout (one ``.npz`` per category under ``--cache``):
   made before it was recorded).  A cache whose grid was rendered with other samples
   than :data:`~ispa_server.rendering.TEMPLATE_MULTISAMPLE` gets its grid rebuilt;
 * ``feature_blocks``: how many trunk blocks the features went through (absent = all
-  :data:`~ispa_export.networks.TRUNK_BLOCKS`).  ``--below-tuned`` caches the
+  the trunk's, :data:`~ispa_export.networks.TRUNKS`).  ``--below-tuned`` caches the
   activations below the block that ``ispa-train --tune-trunk`` fine-tunes;
 * ``input_size``: the network input side (absent = 160, the shipped networks'); with
   ``--input-size 224`` the maps above are 14×14 (disparity 56×56) and the template grid
   is rendered larger in proportion (:func:`~ispa_server.preprocess.template_render_side`);
   the photos are rendered at :data:`PHOTO_RENDER_SIZE` whatever the input, like the
-  evaluation's.
+  evaluation's;
+* ``trunk``: the ImageNet trunk the features come from (absent = ``lite0``, the shipped
+  networks'; ``--trunk lite2``: 120 channels instead of 112, see
+  :data:`~ispa_export.networks.TRUNKS`).
 """
 
 from __future__ import annotations
@@ -43,7 +46,7 @@ import torch
 from tqdm import tqdm
 
 from ispa_export.importer import read_index
-from ispa_export.networks import TRUNK_BLOCKS, TUNED_BLOCKS, Trunk
+from ispa_export.networks import DEFAULT_TRUNK, TRUNKS, TUNED_BLOCKS, Trunk
 from ispa_export.synthesis import Augment, load_backgrounds, nocs_grid, synthesize
 from ispa_server.geometry import Viewpoint, distance_for_fov
 from ispa_server.meshes import to_scene
@@ -129,6 +132,12 @@ def input_size(cache: Mapping[str, Any]) -> int:
     return int(cache.get("input_size", INPUT_SIZE))
 
 
+def trunk_name(cache: Mapping[str, Any]) -> str:
+    """The trunk (a :data:`~ispa_export.networks.TRUNKS` key) a cache's features come from
+    (``lite0`` when not recorded)."""
+    return str(cache.get("trunk", DEFAULT_TRUNK))
+
+
 def grid_viewpoints() -> list[Viewpoint]:
     """The template view grid: 2.5° azimuth × 5° elevation (144 × 16 = 2,304 views)."""
     azs = np.arange(-180.0 + GRID_AZ_STEP, 180.0 + 1e-9, GRID_AZ_STEP)
@@ -154,8 +163,10 @@ class CacheConfig:
     distances: tuple[float, float] = RECIPES[DEFAULT_RECIPE].distances
     jpeg: float = RECIPES[DEFAULT_RECIPE].jpeg
     truncation: float = RECIPES[DEFAULT_RECIPE].truncation
-    feature_blocks: int = TRUNK_BLOCKS
+    feature_blocks: int | None = None
+    """Trunk blocks the features go through; None = all of the trunk's (its stride-16 output)."""
     input_size: int = INPUT_SIZE
+    trunk: str = DEFAULT_TRUNK
     photo_fov: tuple[float, float] | None = None
     """Draw each photo's field of view uniformly in this range (degrees), the camera
     moved so the object keeps its size (:func:`~ispa_server.geometry.distance_for_fov`);
@@ -182,15 +193,20 @@ class TrunkRunner:
     """
 
     def __init__(
-        self, threads: int = 1, blocks: int = TRUNK_BLOCKS, size: int = INPUT_SIZE
+        self,
+        threads: int = 1,
+        blocks: int | None = None,
+        size: int = INPUT_SIZE,
+        trunk_name: str = DEFAULT_TRUNK,
     ) -> None:
         import tempfile
 
         import onnxruntime as ort
 
-        self.blocks = blocks
+        self.blocks = TRUNKS[trunk_name].blocks if blocks is None else blocks
         self.size = size
-        trunk = Trunk(pretrained=True, blocks=blocks).eval()
+        self.trunk_name = trunk_name
+        trunk = Trunk(pretrained=True, blocks=self.blocks, name=trunk_name).eval()
         with tempfile.TemporaryDirectory() as d:
             path = Path(d) / "trunk.onnx"
             x = torch.zeros(1, 3, size, size)
@@ -241,6 +257,7 @@ def build_grid(
         "grid_multisample": np.asarray(r.multisample),
         "feature_blocks": np.asarray(trunk.blocks),
         "input_size": np.asarray(size),
+        "trunk": np.asarray(trunk.trunk_name),
     }
 
 
@@ -251,7 +268,7 @@ def grid_multisample(cache: Mapping[str, Any]) -> int:
 
 def feature_blocks(cache: Mapping[str, Any]) -> int:
     """Trunk blocks a cache's features went through (all of them when not recorded)."""
-    return int(cache.get("feature_blocks", TRUNK_BLOCKS))
+    return int(cache.get("feature_blocks", TRUNKS[trunk_name(cache)].blocks))
 
 
 def training_entries(index_paths: Sequence[Path], category: str) -> list[tuple[Path, Any]]:
@@ -322,6 +339,7 @@ def build_photos(
         "instances": np.asarray([e.id for _, e in entries]),
         "seed": np.asarray(cfg.seed),
         "input_size": np.asarray(cfg.input_size),
+        "trunk": np.asarray(cfg.trunk),
     }
 
 
@@ -337,7 +355,7 @@ def build_category(
     With ``grid_only`` the photos of an existing cache are kept and only the template
     grid is recomputed (after a template or renderer change).
     """
-    trunk = TrunkRunner(blocks=cfg.feature_blocks, size=cfg.input_size)
+    trunk = TrunkRunner(blocks=cfg.feature_blocks, size=cfg.input_size, trunk_name=cfg.trunk)
     template = templates.for_category(cfg.category)
     path = out / f"{cfg.category}.npz"
     if grid_only:
@@ -345,6 +363,8 @@ def build_category(
             arrays = {k: z[k] for k in z.files if not k.startswith("grid_")}
         if input_size(arrays) != cfg.input_size:
             raise ValueError(f"{path}: photos made for a {input_size(arrays)}² input")
+        if trunk_name(arrays) != cfg.trunk:
+            raise ValueError(f"{path}: photo features from the {trunk_name(arrays)} trunk")
     else:
         arrays = build_photos(cfg, index_path, template, trunk)
     arrays.update(build_grid(template, trunk, cfg.batch, cfg.input_size))
@@ -417,6 +437,10 @@ def main(argv: list[str] | None = None) -> None:
         "--input-size", type=int, default=INPUT_SIZE,
         help=f"network input side, a multiple of 16 (default {INPUT_SIZE}, the shipped networks')",
     )  # fmt: skip
+    ap.add_argument(
+        "--trunk", choices=sorted(TRUNKS), default=DEFAULT_TRUNK,
+        help=f"ImageNet trunk of the features (default {DEFAULT_TRUNK}, the shipped networks')",
+    )  # fmt: skip
     ap.add_argument("--grid-only", action="store_true", help="recompute the template grid only")
     ap.add_argument(
         "--below-tuned", action="store_true",
@@ -431,7 +455,8 @@ def main(argv: list[str] | None = None) -> None:
     reg = TemplateRegistry.load(args.templates)
     if args.index is None:
         args.index = [DEFAULT_INDEX]
-    blocks = TRUNK_BLOCKS - TUNED_BLOCKS if args.below_tuned else TRUNK_BLOCKS
+    full = TRUNKS[args.trunk].blocks
+    blocks = full - TUNED_BLOCKS if args.below_tuned else full
     recipe = RECIPES[args.recipe]
     for c in args.category:
         path = args.cache / f"{c}.npz"
@@ -439,6 +464,11 @@ def main(argv: list[str] | None = None) -> None:
         if path.exists() and not grid_only:
             with np.load(path) as z:
                 stale = grid_multisample(z) != TEMPLATE_MULTISAMPLE
+                if trunk_name(z) != args.trunk:
+                    raise SystemExit(
+                        f"{path}: features from the {trunk_name(z)} trunk, asked for "
+                        f"{args.trunk}; use another --cache folder"
+                    )
                 if feature_blocks(z) != blocks:
                     raise SystemExit(
                         f"{path}: features from {feature_blocks(z)} trunk blocks, asked for "
@@ -466,6 +496,7 @@ def main(argv: list[str] | None = None) -> None:
             truncation=_given(args.truncation, recipe.truncation),
             feature_blocks=blocks,
             input_size=args.input_size,
+            trunk=args.trunk,
             photo_fov=tuple(args.photo_fov) if args.photo_fov else None,
         )
         p = build_category(cfg, args.index, reg, args.cache, grid_only)

@@ -39,6 +39,7 @@ import math
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -46,7 +47,7 @@ from torch import nn
 from tqdm import tqdm
 
 from ispa_export import networks as N
-from ispa_export.dataset import feature_blocks, grid_multisample, input_size
+from ispa_export.dataset import feature_blocks, grid_multisample, input_size, trunk_name
 from ispa_server.geometry import (
     AZIMUTH_BINS,
     COARSE_BINS,
@@ -106,6 +107,9 @@ class TrainConfig:
     """Fine-tune the trunk's last block (the cache must hold the activations below it)."""
     input_size: int = INPUT_SIZE
     """Network input side; :func:`train` takes it from the caches (``dataset --input-size``)."""
+    trunk: str = N.DEFAULT_TRUNK
+    """ImageNet trunk (:data:`~ispa_export.networks.TRUNKS`); :func:`train` takes it from the
+    caches (``dataset --trunk``)."""
     trunk_lr_scale: float = 0.3
     source_weights: tuple[tuple[str, float], ...] = ()
     """(instance-name prefix, weight) pairs: a training photo of an instance whose name
@@ -118,17 +122,22 @@ class Heads(nn.Module):
     """Everything that trains: descriptor head, CNN_D, CNN_R, CNN_G and the baseline.
 
     With ``tune_trunk``, also ``trunk_top``: the trunk's last block, from ImageNet.
+    ``trunk`` names the trunk whose features the heads take (its channels size them).
     """
 
-    def __init__(self, tune_trunk: bool = False, input_size: int = INPUT_SIZE) -> None:
+    def __init__(
+        self, tune_trunk: bool = False, input_size: int = INPUT_SIZE, trunk: str = N.DEFAULT_TRUNK
+    ) -> None:
         super().__init__()
         grid = grid_side(input_size)
-        self.trunk_top = N.trunk_top() if tune_trunk else None
-        self.descriptor = N.DescriptorHead()
+        channels = N.trunk_spec(trunk).channels
+        self.trunk = trunk
+        self.trunk_top = N.trunk_top(name=trunk) if tune_trunk else None
+        self.descriptor = N.DescriptorHead(channels)
         self.disparity = N.DisparityNet()
         self.pose = N.PoseEstimator(AZIMUTH_BINS.n, ELEVATION_BINS.n, TILT_BINS.n, grid=grid)
-        self.coarse = N.CoarseClassifier(grid)
-        self.direct = N.DirectClassifier(grid)
+        self.coarse = N.CoarseClassifier(grid, channels)
+        self.direct = N.DirectClassifier(grid, channels)
         if self.trunk_top is not None:
             # Depthwise convolutions run ~1.6× faster channels-last on this CPU (measured).
             self.trunk_top.to(memory_format=torch.channels_last)  # type: ignore[call-overload]  # accepted at run time, absent from the stubs
@@ -173,21 +182,37 @@ def source_probabilities(
 PHOTO_KEYS = ("photo_feats", "photo_vp", "photo_nocs", "photo_mask")
 
 
-def caches_input_size(caches: list[str], categories: tuple[str, ...]) -> int:
-    """The network input side every category's cache in ``caches`` was made for.
-
-    Raises ValueError when they differ (160² and 224² features cannot be pooled).
-    """
-    sizes = {}
+def _caches_agree(caches: list[str], categories: tuple[str, ...], read: Any, what: str) -> Any:
+    """``read(cache)`` of every category's cache in ``caches``, which must all agree
+    (ValueError naming ``what`` otherwise); None when no cache exists yet."""
+    values = {}
     for folder in caches:
         for c in categories:
             path = Path(folder) / f"{c}.npz"
             if path.is_file():
                 with np.load(path) as z:
-                    sizes[str(path)] = input_size(z)
-    if len(set(sizes.values())) > 1:
-        raise ValueError(f"caches made for different input sizes: {sizes}")
-    return next(iter(sizes.values()), INPUT_SIZE)
+                    values[str(path)] = read(z)
+    if len(set(values.values())) > 1:
+        raise ValueError(f"caches made for different {what}: {values}")
+    return next(iter(values.values()), None)
+
+
+def caches_input_size(caches: list[str], categories: tuple[str, ...]) -> int:
+    """The network input side every category's cache in ``caches`` was made for.
+
+    Raises ValueError when they differ (160² and 224² features cannot be pooled).
+    """
+    size = _caches_agree(caches, categories, input_size, "input sizes")
+    return INPUT_SIZE if size is None else int(size)
+
+
+def caches_trunk(caches: list[str], categories: tuple[str, ...]) -> str:
+    """The trunk every category's cache in ``caches`` was featurized with.
+
+    Raises ValueError when they differ (Lite0 and Lite2 features cannot be pooled).
+    """
+    name = _caches_agree(caches, categories, trunk_name, "trunks")
+    return N.DEFAULT_TRUNK if name is None else str(name)
 
 
 def load_category(
@@ -250,7 +275,7 @@ class PairSource:
     def __init__(self, cfg: TrainConfig) -> None:
         self.hard_negatives = cfg.hard_negatives
         self.cats = []
-        want = N.TRUNK_BLOCKS - (N.TUNED_BLOCKS if cfg.tune_trunk else 0)
+        want = N.trunk_spec(cfg.trunk).blocks - (N.TUNED_BLOCKS if cfg.tune_trunk else 0)
         for c in cfg.categories:
             z = load_category([cfg.cache, *cfg.more_caches], c, want, cfg.tune_trunk)
             inst = z["photo_instance"]
@@ -505,7 +530,8 @@ def train(cfg: TrainConfig) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     ckpt = out / "checkpoint.pt"
     cfg.input_size = caches_input_size([cfg.cache, *cfg.more_caches], cfg.categories)
-    heads = Heads(cfg.tune_trunk, cfg.input_size)
+    cfg.trunk = caches_trunk([cfg.cache, *cfg.more_caches], cfg.categories)
+    heads = Heads(cfg.tune_trunk, cfg.input_size, cfg.trunk)
     top = set(heads.trunk_top.parameters()) if heads.trunk_top is not None else set()
     groups = [{"params": [p for p in heads.parameters() if p not in top], "lr_scale": 1.0}]
     if top:

@@ -45,6 +45,30 @@ def test_pretrained_trunk_loads_weights_and_gives_finite_features() -> None:
     assert torch.isfinite(y).all() and y.abs().max() > 0
 
 
+def test_lite2_trunk_loads_its_own_imagenet_weights_with_120_channels() -> None:
+    lite2 = N.Trunk(pretrained=True, name="lite2").eval()
+    assert len(lite2.blocks) == N.TRUNKS["lite2"].blocks == 15
+    # Its stem is Lite2's ImageNet one, not Lite0's (both 32 channels wide).
+    assert not torch.equal(lite2.stem[0].weight, N.Trunk(pretrained=True).stem[0].weight)
+    x = torch.randn(1, 3, 64, 64, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        y = lite2(x)
+    assert y.shape == (1, 120, 4, 4)
+    assert torch.isfinite(y).all() and y.abs().max() > 0
+    with pytest.raises(ValueError, match="unknown trunk 'lite9'; one of lite0, lite2"):
+        N.Trunk(pretrained=False, name="lite9")
+
+
+def test_heads_for_the_lite2_trunk_take_120_channels() -> None:
+    f = torch.randn(B, 120, G, G)
+    assert N.DescriptorHead(120)(f).shape == (B, D, G, G)
+    az, el = N.CoarseClassifier(channels=120)(f)
+    assert az.shape == (B, N.COARSE_AZIMUTH_BINS)
+    assert N.DirectClassifier(channels=120)(f)[0].shape == (B, N.DIRECT_AZIMUTH_BINS)
+    with pytest.raises(RuntimeError):  # a Lite0-sized head cannot take them
+        N.CoarseClassifier()(f)
+
+
 def test_correspondence_net_on_a_network_input() -> None:
     net = N.CorrespondenceNet(N.Trunk(pretrained=False), N.DescriptorHead()).eval()
     with torch.no_grad():

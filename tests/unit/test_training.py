@@ -36,23 +36,29 @@ N_AZ, N_EL = len(T.GRID_AZ), len(T.GRID_EL)
 CATS = ("chair", "sofa")
 
 
-def random_features(rng: np.random.Generator, n: int, s: int = 10) -> np.ndarray:
-    """(n, 112, s, s) float16, non-negative like the trunk's; 64 distinct maps, repeated."""
-    block = np.abs(rng.standard_normal((64, 112, s, s), np.float32)).astype(np.float16)
-    return np.resize(block, (n, 112, s, s))
+def random_features(
+    rng: np.random.Generator, n: int, s: int = 10, channels: int = 112
+) -> np.ndarray:
+    """(n, C, s, s) float16, non-negative like the trunk's; 64 distinct maps, repeated."""
+    block = np.abs(rng.standard_normal((64, channels, s, s), np.float32)).astype(np.float16)
+    return np.resize(block, (n, channels, s, s))
 
 
-def write_cache(root: Path, category: int, name: str, size: int | None = None) -> None:
+def write_cache(
+    root: Path, category: int, name: str, size: int | None = None, trunk: str | None = None
+) -> None:
     """One category's npz with every key build_photos + build_grid write (``size``: the
-    input side recorded; None = not recorded, as in caches made before it was)."""
+    input side recorded, ``trunk`` the trunk; None = not recorded, as in caches made
+    before they were: 160², Lite0)."""
     rng = np.random.default_rng(category)
     s, d = (size or 160) // 16, (size or 160) // 4
+    c = N.TRUNKS[trunk or N.DEFAULT_TRUNK].channels
     g = D.grid_viewpoints()
     views = len(g)
-    photo_feats = random_features(rng, PHOTOS, s)
+    photo_feats = random_features(rng, PHOTOS, s, c)
     photo_feats[:, 0, 0, 0] = np.arange(PHOTOS)  # which photo
     photo_feats[:, 1, 0, 0] = category
-    grid_feats = random_features(rng, views, s)
+    grid_feats = random_features(rng, views, s, c)
     grid_feats[:, 0, 0, 0] = np.tile(np.arange(N_AZ), N_EL)  # azimuth index of the view
     grid_feats[:, 1, 0, 0] = np.repeat(np.arange(N_EL), N_AZ)  # elevation index
     grid_feats[:, 2, 0, 0] = category
@@ -77,6 +83,9 @@ def write_cache(root: Path, category: int, name: str, size: int | None = None) -
     }
     if size is not None:
         arrays["input_size"] = np.asarray(size)
+    if trunk is not None:
+        arrays["trunk"] = np.asarray(trunk)
+        arrays["feature_blocks"] = np.asarray(N.TRUNKS[trunk].blocks)
     np.savez(root / f"{name}.npz", **arrays)
 
 
@@ -807,3 +816,53 @@ def test_dataset_refuses_to_add_another_input_size_to_a_cache(tmp_path: Path) ->
         D.main([*args, "--input-size", "224"])
     with pytest.raises(SystemExit):  # argparse: not a multiple of 16
         D.main([*args, "--input-size", "200"])
+
+
+def test_a_lite2_cache_trains_exports_and_serves_120_channel_features(tmp_path: Path) -> None:
+    """The trunk flows from the cache through the checkpoint and the manifest to the
+    server: the exported correspondence network is Lite2's, its features 120 channels."""
+    from ispa_export import onnx_export as E
+    from ispa_server.model_set import ModelSet
+
+    root = tmp_path / "cache"
+    root.mkdir()
+    write_cache(root, 0, "chair", trunk="lite2")
+    ckpt = T.train(config(root, tmp_path / "run", steps=2, val_every=2))
+    state = torch.load(ckpt, map_location="cpu", weights_only=False)
+    assert state["config"]["trunk"] == "lite2"
+    assert state["heads"]["coarse.body.0.0.weight"].shape[1] == 120
+    manifest = E.export(ckpt, tmp_path / "models")
+    assert manifest["networks"]["coarse"]["inputs"]["features"] == ["batch", 120, 10, 10]
+    assert manifest["backbone"].startswith("efficientnet-lite2 ")
+    models = ModelSet.load(tmp_path / "models", threads=1)
+    rgb = np.random.default_rng(0).integers(0, 256, (120, 90, 3), dtype=np.uint8)
+    pf = models.aligner().photo_features(rgb)
+    assert pf.features.shape == (1, 120, 10, 10)
+    # The exported trunk computes what the dataset's cached Lite2 features are.
+    x = np.random.default_rng(1).normal(size=(3, 160, 160)).astype(np.float32)
+    cached = D.TrunkRunner(trunk_name="lite2")([x]).astype(np.float32)
+    import onnxruntime as ort
+
+    sess = ort.InferenceSession(str(tmp_path / "models" / "correspondence.onnx"))
+    served = sess.run(["features"], {"image": x[None]})[0]
+    np.testing.assert_allclose(served, cached, atol=0.05, rtol=0.01)  # float16 in the cache
+
+
+def test_caches_of_different_trunks_cannot_be_pooled(tmp_path: Path) -> None:
+    a, b = tmp_path / "a", tmp_path / "b"
+    a.mkdir()
+    b.mkdir()
+    write_cache(a, 0, "chair")  # predates the field: Lite0
+    write_cache(b, 0, "chair", trunk="lite2")
+    assert T.caches_trunk([str(a)], ("chair",)) == "lite0"
+    assert T.caches_trunk([str(b)], ("chair",)) == "lite2"
+    with pytest.raises(ValueError, match="different trunks"):
+        T.caches_trunk([str(a), str(b)], ("chair",))
+
+
+def test_dataset_refuses_to_add_another_trunk_to_a_cache(tmp_path: Path) -> None:
+    write_cache(tmp_path, 0, "chair")  # a Lite0 cache (trunk not recorded)
+    templates = Path(__file__).resolve().parents[2] / "templates"
+    args = ["--category", "chair", "--cache", str(tmp_path), "--templates", str(templates)]
+    with pytest.raises(SystemExit, match="from the lite0 trunk, asked for lite2"):
+        D.main([*args, "--trunk", "lite2"])
