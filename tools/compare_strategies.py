@@ -32,12 +32,11 @@ from pathlib import Path
 
 import numpy as np
 
-from ispa_lab.evaluate import TEMPLATE_SIZE, DirectBaseline
 from ispa_lab.heldout import CATEGORIES, heldout_photos
 from ispa_server.aligner import Aligner, AlignOptions, AlignResult
 from ispa_server.geometry import Viewpoint, geodesic_error_deg, symmetric_error_deg, wrap_angle
 from ispa_server.model_set import ModelSet
-from ispa_server.preprocess import Box
+from ispa_server.preprocess import Box, template_render_side
 from ispa_server.rendering import TemplateRenderer
 from ispa_server.templates import TemplateRegistry
 
@@ -49,7 +48,7 @@ def circular_mean(a: float, b: float) -> float:
 
 
 def strategies(
-    al: Aligner, direct: DirectBaseline, tr: TemplateRenderer, photo: np.ndarray, box: Box
+    al: Aligner, tr: TemplateRenderer, photo: np.ndarray, box: Box
 ) -> dict[str, Viewpoint]:
     """Every strategy's estimate for one photo."""
     opts = AlignOptions(tau=(1.0, 1.0, 1.0), max_iterations=5)
@@ -63,11 +62,11 @@ def strategies(
     keep("base", al.align_features(tr, pf, opts))
     keep("k2", al.align_features(tr, pf, replace(opts, hypotheses=2)))
     keep("flip", al.align_features(tr, pff, opts), mirror=True)
-    d = direct.predict(pf.features)
+    d = al.direct(pf)
     keep("dstart", al.align_features(tr, pf, replace(opts, start=d)))
     keep(
         "dstart_flip",
-        al.align_features(tr, pff, replace(opts, start=direct.predict(pff.features))),
+        al.align_features(tr, pff, replace(opts, start=al.direct(pff))),
         mirror=True,
     )
     out = {k: v for k, (v, _) in runs.items()}
@@ -103,7 +102,6 @@ def main() -> None:
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
     models = ModelSet.load(a.models)
     al = models.aligner()
-    direct = DirectBaseline(a.models, None)
     registry = TemplateRegistry.load(a.templates)
     t0 = time.perf_counter()
     photos = heldout_photos(a.index, [a.backgrounds], a.count * len(CATEGORIES), a.seed)
@@ -114,9 +112,11 @@ def main() -> None:
         for p in photos:
             template = registry.for_category(p.category)
             if p.category not in renderers:
-                renderers[p.category] = models.template_renderer(template, TEMPLATE_SIZE)
+                renderers[p.category] = models.template_renderer(
+                    template, template_render_side(models.manifest.input_size)
+                )
             tr = renderers[p.category]
-            for name, est in strategies(al, direct, tr, p.rgb, p.box).items():
+            for name, est in strategies(al, tr, p.rgb, p.box).items():
                 if template.symmetry > 1:
                     e = symmetric_error_deg(est, p.truth, template.symmetry)
                 else:

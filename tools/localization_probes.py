@@ -39,7 +39,7 @@ import trimesh
 
 from ispa_client.localization import fuse_estimates
 from ispa_export.synthesis import load_backgrounds, sample_viewpoint
-from ispa_lab.evaluate import TEMPLATE_SIZE, randomize_untextured
+from ispa_lab.evaluate import randomize_untextured
 from ispa_lab.heldout import CATEGORIES, heldout_photos, split_meshes
 from ispa_lab.localization import FRAME_SIZE, CameraSimulator
 from ispa_server.aligner import (
@@ -53,7 +53,7 @@ from ispa_server.geometry import (
 )
 from ispa_server.meshes import to_scene
 from ispa_server.model_set import ModelSet
-from ispa_server.preprocess import Box, prepare_render
+from ispa_server.preprocess import Box, prepare_render, template_render_side
 from ispa_server.rendering import TemplateRenderer
 from ispa_server.templates import Template, TemplateRegistry
 
@@ -70,7 +70,9 @@ class Probe:
     def template(self, category: str) -> tuple[Template, TemplateRenderer]:
         t = self.registry.for_category(category)
         if category not in self.renderers:
-            self.renderers[category] = self.models.template_renderer(t, TEMPLATE_SIZE)
+            self.renderers[category] = self.models.template_renderer(
+                t, template_render_side(self.models.manifest.input_size)
+            )
         return t, self.renderers[category]
 
     def close(self) -> None:
