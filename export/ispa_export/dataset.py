@@ -1,6 +1,6 @@
 """Training data: cached trunk features of synthetic photos and of a template view grid.
 
-The trunk (EfficientNet-Lite0 to stride 16) is frozen, so its features are computed
+The trunk (EfficientNet-Lite0 to stride 16, or Lite2 with ``--trunk lite2``) is frozen, so its features are computed
 once and cached; training pairs (I_a, I_b, Δ) are then drawn on the fly by pairing a
 cached photo of a *training instance* with the cached template view nearest to the
 photo's viewpoint plus a perturbation Δ.  This is what makes training fit in the CPU
@@ -8,11 +8,11 @@ budget (render ~10–25 ms + trunk ~20 ms per image, versus ~1 ms per pair for t
 
 Cache layout (one ``.npz`` per category under ``--cache``):
 
-* ``photo_feats`` (N, 112, 10, 10) float16, ``photo_vp`` (N, 3) float32 (az, el, tilt),
+* ``photo_feats`` (N, C, 10, 10) float16 (C: the trunk's channels, 112 for Lite0), ``photo_vp`` (N, 3) float32 (az, el, tilt),
   ``photo_nocs`` (N, 3, 10, 10), ``photo_mask`` (N, 1, 10, 10), ``photo_instance`` (N,) int,
   ``photo_yfov`` (N,) the lens of each photo (absent: all 30°, caches made before
   ``--photo-fov``) and ``instances`` (names; a few are kept for validation);
-* ``grid_feats`` (V, 112, 10, 10) float16, ``grid_vp`` (V, 3), ``grid_alpha`` (V, 1, 10, 10),
+* ``grid_feats`` (V, C, 10, 10) float16, ``grid_vp`` (V, 3), ``grid_alpha`` (V, 1, 10, 10),
   ``grid_disp`` (V, 2, 40, 40) float16, ``grid_nocs``, ``grid_mask`` and
   ``grid_multisample`` (the MSAA samples of the grid renders; absent = 4, the caches
   made before it was recorded).  A cache whose grid was rendered with other samples
@@ -365,6 +365,9 @@ def build_category(
             raise ValueError(f"{path}: photos made for a {input_size(arrays)}² input")
         if trunk_name(arrays) != cfg.trunk:
             raise ValueError(f"{path}: photo features from the {trunk_name(arrays)} trunk")
+        blocks = TRUNKS[cfg.trunk].blocks if cfg.feature_blocks is None else cfg.feature_blocks
+        if feature_blocks(arrays) != blocks:
+            raise ValueError(f"{path}: photo features from {feature_blocks(arrays)} trunk blocks")
     else:
         arrays = build_photos(cfg, index_path, template, trunk)
     arrays.update(build_grid(template, trunk, cfg.batch, cfg.input_size))

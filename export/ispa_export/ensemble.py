@@ -5,7 +5,7 @@ server runs it unchanged; inside each file every member runs on the same inputs:
 
 ==================  ===========================================================
 ``correspondence``  every member's ``descriptors`` and ``features``, concatenated
-                    along channels (M × 64 and M × 112)
+                    along channels (M × 64 and the members' trunk channels)
 ``coarse``          each member on its slice of ``features``; the outputs are the
                     log of the members' mean probabilities (the server's softmax
                     gives the mean back)
@@ -26,7 +26,8 @@ operators on byte-identical weights) are computed once: initializers are shared 
 content, and a node whose operator, attributes and inputs equal an earlier one's is
 replaced by it (common-subexpression elimination, done here rather than left to
 onnxruntime's optimizer because it only merges initializers that share a name). With a
-frozen trunk the ensemble's added cost is the members' heads only.
+frozen trunk the ensemble's added cost is the members' heads only (members with different
+trunks, e.g. Lite0 and Lite2, run both).
 
 Every file is checked against the members run separately in onnxruntime on random
 inputs (max abs diff < 1e-4), as ``ispa-export`` checks ONNX against torch.

@@ -222,7 +222,7 @@ def export(
             "rotation": "R = Rz(tilt) Rx(elevation - 90) Rz(-azimuth), world to camera",
         },
         "template_render": {"multisample": multisample},
-        "backbone": f"{spec.name} (ImageNet, PyPI {spec.weights}), cut at stride 16 "
+        "backbone": f"{spec.title} (ImageNet, PyPI {spec.weights}), cut at stride 16 "
         + f"({spec.channels} channels), "
         + (f"frozen but its last {N.TUNED_BLOCKS} block(s), fine-tuned" if tuned else "frozen"),
         "training": meta,

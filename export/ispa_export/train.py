@@ -1,6 +1,7 @@
 """Train the iSPA-Net heads on cached features (``ispa-train`` / ``make train``).
 
-Frozen: the EfficientNet-Lite0 trunk (ImageNet weights), all of it by default; with
+Frozen: the EfficientNet-Lite0 trunk (ImageNet weights; Lite2 for caches made with
+``dataset --trunk lite2``), all of it by default; with
 ``--tune-trunk`` its last block is trained too (at ``trunk_lr_scale`` × the rate, its
 batch norms kept at their ImageNet statistics, gradients through the photo branch only:
 the template branch runs the same weights without a graph), on a cache made with
@@ -541,6 +542,13 @@ def train(cfg: TrainConfig) -> Path:
     step = 0
     if ckpt.exists():
         state = torch.load(ckpt, map_location="cpu", weights_only=False)
+        was = state["config"].get("trunk", N.DEFAULT_TRUNK)
+        if was != cfg.trunk or state["config"].get("input_size", INPUT_SIZE) != cfg.input_size:
+            raise ValueError(
+                f"{ckpt} was trained on {was} features at "
+                f"{state['config'].get('input_size', INPUT_SIZE)}², the caches hold {cfg.trunk} "
+                f"at {cfg.input_size}²: train into another --out"
+            )
         heads.load_state_dict(state["heads"])
         opt.load_state_dict(state["opt"])
         rng.bit_generator.state = state["rng"]

@@ -329,7 +329,7 @@ class PhotoFeatures:
     """F_a and friends, computed once per request."""
 
     descriptors: np.ndarray  # (1, 64, 10, 10)
-    features: np.ndarray  # (1, 112, 10, 10)
+    features: np.ndarray  # (1, C, 10, 10): C the trunk's channels (Lite0 112, Lite2 120)
     matrix: np.ndarray  # (2, 3) photo pixels → crop pixels
     shape: tuple[int, int]  # photo (H, W)
     ms: float = 0.0

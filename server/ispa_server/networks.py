@@ -8,7 +8,7 @@ A model set is a folder with ``manifest.json`` and four ONNX files (shapes of th
 name                inputs (batch axis 0)                      outputs
 ==================  =========================================  ==========================
 ``correspondence``  ``image`` (N, 3, 160, 160)                 ``descriptors`` (N, 64, 10, 10),
-                                                               ``features`` (N, 112, 10, 10)
+                                                               ``features`` (N, C, 10, 10)
 ``coarse``          ``features``                               ``azimuth`` (N, 16), ``elevation`` (N, 7)
 ``disparity``       ``disparity`` (N, 2, 40, 40)               ``disparity_features`` (N, 32, 10, 10)
 ``pose``            ``desc_a``, ``desc_b``, ``alpha_b``         ``d_azimuth``, ``d_elevation``,

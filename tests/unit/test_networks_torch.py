@@ -48,7 +48,9 @@ def test_pretrained_trunk_loads_weights_and_gives_finite_features() -> None:
 def test_lite2_trunk_loads_its_own_imagenet_weights_with_120_channels() -> None:
     lite2 = N.Trunk(pretrained=True, name="lite2").eval()
     assert len(lite2.blocks) == N.TRUNKS["lite2"].blocks == 15
-    # Its stem is Lite2's ImageNet one, not Lite0's (both 32 channels wide).
+    # Its stem is Lite2's ImageNet one: not a random one, not Lite0's (both 32 wide).
+    torch.manual_seed(0)
+    assert not torch.equal(lite2.stem[0].weight, N.Trunk(False, name="lite2").stem[0].weight)
     assert not torch.equal(lite2.stem[0].weight, N.Trunk(pretrained=True).stem[0].weight)
     x = torch.randn(1, 3, 64, 64, generator=torch.Generator().manual_seed(1))
     with torch.no_grad():

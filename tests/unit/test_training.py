@@ -833,7 +833,7 @@ def test_a_lite2_cache_trains_exports_and_serves_120_channel_features(tmp_path: 
     assert state["heads"]["coarse.body.0.0.weight"].shape[1] == 120
     manifest = E.export(ckpt, tmp_path / "models")
     assert manifest["networks"]["coarse"]["inputs"]["features"] == ["batch", 120, 10, 10]
-    assert manifest["backbone"].startswith("efficientnet-lite2 ")
+    assert manifest["backbone"].startswith("EfficientNet-Lite2 (ImageNet")
     models = ModelSet.load(tmp_path / "models", threads=1)
     rgb = np.random.default_rng(0).integers(0, 256, (120, 90, 3), dtype=np.uint8)
     pf = models.aligner().photo_features(rgb)
@@ -866,3 +866,40 @@ def test_dataset_refuses_to_add_another_trunk_to_a_cache(tmp_path: Path) -> None
     args = ["--category", "chair", "--cache", str(tmp_path), "--templates", str(templates)]
     with pytest.raises(SystemExit, match="from the lite0 trunk, asked for lite2"):
         D.main([*args, "--trunk", "lite2"])
+
+
+def test_a_lite2_cache_below_its_tuned_block_tunes_lite2s_last_block(tmp_path: Path) -> None:
+    """--tune-trunk on Lite2 features: the cache holds 14 of its 15 blocks, the tuned block
+    is Lite2's last (120 → 120 channels), and the export puts it on top of Lite2's 14."""
+    from ispa_export import onnx_export as E
+
+    root = tmp_path / "below"
+    root.mkdir()
+    write_cache(root, 0, "chair", trunk="lite2")
+    with np.load(root / "chair.npz") as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays["feature_blocks"] = np.asarray(N.TRUNKS["lite2"].blocks - N.TUNED_BLOCKS)  # 14
+    np.savez(root / "chair.npz", **arrays)
+    with pytest.raises(ValueError, match="14 trunk blocks"):  # not for the untuned heads
+        T.PairSource(T.TrainConfig(categories=("chair",), cache=str(root), trunk="lite2"))
+    ckpt = T.train(config(root, tmp_path / "run", steps=2, val_every=2, tune_trunk=True))
+    state = torch.load(ckpt, map_location="cpu", weights_only=False)
+    assert state["config"]["trunk"] == "lite2"
+    assert state["heads"]["trunk_top.0._project_conv.weight"].shape[0] == 120
+    heads = T.Heads(True, trunk="lite2")
+    heads.load_state_dict(state["heads"])
+    trunk = E.specs(heads)["correspondence"][0].trunk  # type: ignore[union-attr]
+    assert len(trunk.blocks) == 15 and trunk.blocks[-1] is heads.trunk_top[0]  # type: ignore[index]
+
+
+def test_resuming_a_checkpoint_of_another_trunk_is_refused(tmp_path: Path) -> None:
+    a, b = tmp_path / "a", tmp_path / "b"
+    a.mkdir()
+    b.mkdir()
+    write_cache(a, 0, "chair")
+    write_cache(b, 0, "chair", trunk="lite2")
+    T.train(config(a, tmp_path / "run", steps=1, val_every=1))
+    with pytest.raises(
+        ValueError, match="trained on lite0 features at 160², the caches hold lite2"
+    ):
+        T.train(config(b, tmp_path / "run", steps=2, val_every=2))
