@@ -1,17 +1,19 @@
 """Training data: cached trunk features of synthetic photos and of a template view grid.
 
-The trunk (EfficientNet-Lite0 to stride 16, or Lite2 with ``--trunk lite2``) is frozen, so its features are computed
-once and cached; training pairs (I_a, I_b, Δ) are then drawn on the fly by pairing a
-cached photo of a *training instance* with the cached template view nearest to the
-photo's viewpoint plus a perturbation Δ.  This is what makes training fit in the CPU
-budget (render ~10–25 ms + trunk ~20 ms per image, versus ~1 ms per pair for the heads).
+The trunk (EfficientNet-Lite0 to stride 16, or Lite2 with ``--trunk lite2``) is frozen,
+so its features are computed once and cached; training pairs (I_a, I_b, Δ) are then
+drawn on the fly by pairing a cached photo of a *training instance* with the cached
+template view nearest to the photo's viewpoint plus a perturbation Δ.  This is what
+makes training fit in the CPU budget (render ~10–25 ms + trunk ~20 ms per image, versus
+~1 ms per pair for the heads).
 
 Cache layout (one ``.npz`` per category under ``--cache``):
 
-* ``photo_feats`` (N, C, 10, 10) float16 (C: the trunk's channels, 112 for Lite0), ``photo_vp`` (N, 3) float32 (az, el, tilt),
-  ``photo_nocs`` (N, 3, 10, 10), ``photo_mask`` (N, 1, 10, 10), ``photo_instance`` (N,) int,
-  ``photo_yfov`` (N,) the lens of each photo (absent: all 30°, caches made before
-  ``--photo-fov``) and ``instances`` (names; a few are kept for validation);
+* ``photo_feats`` (N, C, 10, 10) float16 (C: the trunk's channels, 112 for Lite0),
+  ``photo_vp`` (N, 3) float32 (az, el, tilt), ``photo_nocs`` (N, 3, 10, 10),
+  ``photo_mask`` (N, 1, 10, 10), ``photo_instance`` (N,) int, ``photo_yfov`` (N,) the
+  lens of each photo (absent: all 30°, caches made before ``--photo-fov``) and
+  ``instances`` (names; a few are kept for validation);
 * ``grid_feats`` (V, C, 10, 10) float16, ``grid_vp`` (V, 3), ``grid_alpha`` (V, 1, 10, 10),
   ``grid_disp`` (V, 2, 40, 40) float16, ``grid_nocs``, ``grid_mask`` and
   ``grid_multisample`` (the MSAA samples of the grid renders; absent = 4, the caches

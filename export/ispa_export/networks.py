@@ -81,12 +81,13 @@ TRUNK_CHANNELS = TRUNKS[DEFAULT_TRUNK].channels
 TRUNK_BLOCKS = TRUNKS[DEFAULT_TRUNK].blocks
 """EfficientNet-Lite0's blocks up to its last stride-16 one (the trunk's output)."""
 TUNED_BLOCKS = 1
-"""The trunk's last block (Lite0: 112 channels, expanded to 672), fine-tuned with ``--tune-trunk``.
+"""The trunk's last block (Lite0: 112 channels, expanded to 672), fine-tuned with
+``--tune-trunk``.
 
-One block, not the whole stride-16 stage (Lite0's 3 blocks): on this 2-core CPU a step with the stage
-trainable took ~1.9 s for the 192 images of a batch against ~0.3 s for the heads;
-one block in channels-last layout, with gradients through the photo branch only,
-adds ~0.3 s.
+One block, not the whole stride-16 stage (Lite0's 3 blocks): on this 2-core CPU a step
+with the stage trainable took ~1.9 s for the 192 images of a batch against ~0.3 s for
+the heads; one block in channels-last layout, with gradients through the photo branch
+only, adds ~0.3 s.
 """
 DESCRIPTOR_DIM = 64
 GRID = 10
