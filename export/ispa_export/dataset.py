@@ -48,7 +48,7 @@ import torch
 from tqdm import tqdm
 
 from ispa_export.importer import read_index
-from ispa_export.networks import DEFAULT_TRUNK, TRUNKS, TUNED_BLOCKS, Trunk
+from ispa_export.networks import DEFAULT_TRUNK, TRUNKS, TUNED_BLOCKS, Trunk, trunk_spec
 from ispa_export.synthesis import Augment, load_backgrounds, nocs_grid, synthesize
 from ispa_server.geometry import Viewpoint, distance_for_fov
 from ispa_server.meshes import to_scene
@@ -205,7 +205,7 @@ class TrunkRunner:
 
         import onnxruntime as ort
 
-        self.blocks = TRUNKS[trunk_name].blocks if blocks is None else blocks
+        self.blocks = trunk_spec(trunk_name).blocks if blocks is None else blocks
         self.size = size
         self.trunk_name = trunk_name
         trunk = Trunk(pretrained=True, blocks=self.blocks, name=trunk_name).eval()
@@ -367,8 +367,7 @@ def build_category(
             raise ValueError(f"{path}: photos made for a {input_size(arrays)}² input")
         if trunk_name(arrays) != cfg.trunk:
             raise ValueError(f"{path}: photo features from the {trunk_name(arrays)} trunk")
-        blocks = TRUNKS[cfg.trunk].blocks if cfg.feature_blocks is None else cfg.feature_blocks
-        if feature_blocks(arrays) != blocks:
+        if feature_blocks(arrays) != trunk.blocks:
             raise ValueError(f"{path}: photo features from {feature_blocks(arrays)} trunk blocks")
     else:
         arrays = build_photos(cfg, index_path, template, trunk)

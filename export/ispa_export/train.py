@@ -38,6 +38,7 @@ import json
 import logging
 import math
 import time
+from collections.abc import Callable, Hashable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -183,7 +184,9 @@ def source_probabilities(
 PHOTO_KEYS = ("photo_feats", "photo_vp", "photo_nocs", "photo_mask")
 
 
-def _caches_agree(caches: list[str], categories: tuple[str, ...], read: Any, what: str) -> Any:
+def _caches_agree(
+    caches: list[str], categories: tuple[str, ...], read: Callable[[Any], Hashable], what: str
+) -> Any:
     """``read(cache)`` of every category's cache in ``caches``, which must all agree
     (ValueError naming ``what`` otherwise); None when no cache exists yet."""
     values = {}
