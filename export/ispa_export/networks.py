@@ -308,9 +308,17 @@ class DirectClassifier(_GlobalClassifier):
         )
 
 
-def soft_cross_entropy(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """Cross-entropy against soft labels (geometric-structure-aware loss), batch mean."""
-    return -(target * F.log_softmax(logits, dim=1)).sum(dim=1).mean()
+def soft_cross_entropy(
+    logits: torch.Tensor, target: torch.Tensor, weight: torch.Tensor | None = None
+) -> torch.Tensor:
+    """Cross-entropy against soft labels (geometric-structure-aware loss), batch mean.
+
+    ``weight`` (N,): per-sample weights; the mean is then over the weighted samples.
+    """
+    per = -(target * F.log_softmax(logits, dim=1)).sum(dim=1)
+    if weight is None:
+        return per.mean()
+    return (per * weight).sum() / weight.sum().clamp_min(1.0)
 
 
 def contrastive_loss(

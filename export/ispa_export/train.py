@@ -40,6 +40,7 @@ import math
 import time
 from collections.abc import Callable, Hashable
 from dataclasses import asdict, dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -103,6 +104,10 @@ class TrainConfig:
     sigma_delta: float = 3.0
     hard_negatives: float = 0.2
     """Share of pairs whose template view is turned ±90° or 180° (± 10°) from the photo."""
+    pose_max_delta: float | None = None
+    """CNN_R as a local refiner: the azimuth difference of its pairs is drawn within ±this
+    many degrees (the inverse μ-law truncated there) and the hard negatives train the
+    scorer only.  ``None``: Δ over ±180° and every pair trains CNN_R (the shipped recipe)."""
     aligned_weight: float = 0.5
     aligned_deg: float = 15.0
     tune_trunk: bool = False
@@ -278,6 +283,7 @@ class PairSource:
 
     def __init__(self, cfg: TrainConfig) -> None:
         self.hard_negatives = cfg.hard_negatives
+        self.pose_max_delta = cfg.pose_max_delta
         self.cats = []
         want = N.trunk_spec(cfg.trunk).blocks - (N.TUNED_BLOCKS if cfg.tune_trunk else 0)
         for c in cfg.categories:
@@ -328,7 +334,9 @@ class PairSource:
 
         With ``fixed_daz`` every template view is the grid view nearest to the photo's
         viewpoint turned by that azimuth, at the photo's elevation (no hard negatives):
-        two calls with equally seeded generators pair the same photos.
+        two calls with equally seeded generators pair the same photos.  With the
+        config's ``pose_max_delta`` the batch also holds ``pose_w``: 1 for the pairs that
+        train CNN_R, 0 for the hard negatives (they train the scorer only).
         """
         ci = rng.integers(len(self.cats), size=batch)
         parts: dict[str, list] = {}
@@ -339,8 +347,12 @@ class PairSource:
             p = cat["train_p"] if split == "train" else None
             a = pool[rng.integers(len(pool), size=n)] if p is None else rng.choice(pool, n, p=p)
             va = cat["photo_vp"][a]
-            d_az = AZIMUTH_BINS.expand(rng.uniform(-1, 1, n))
+            u = rng.uniform(-1, 1, n)
+            if self.pose_max_delta is not None:
+                u = u * float(AZIMUTH_BINS.compress(self.pose_max_delta))
+            d_az = AZIMUTH_BINS.expand(u)
             d_el = ELEVATION_BINS.expand(rng.uniform(-1, 1, n))
+            hard = np.zeros(n, dtype=bool)
             if fixed_daz is not None:
                 d_az, d_el = np.full(n, -fixed_daz), np.zeros(n)
             elif self.hard_negatives > 0:
@@ -370,6 +382,8 @@ class PairSource:
                 "va": torch.from_numpy(va),
                 "vb": torch.from_numpy(vb),
             }
+            if self.pose_max_delta is not None:
+                t["pose_w"] = torch.from_numpy((~hard).astype(np.float32))
             for k, v in t.items():
                 parts.setdefault(k, []).append(v)
         out = {k: torch.cat(v).float() for k, v in parts.items()}
@@ -434,7 +448,11 @@ def forward(
     dfeat = heads.disparity(b["disp_b"])
     az, el, tilt, aux, aligned = heads.pose(da, db, b["alpha_b"], dfeat)
     ce = N.soft_cross_entropy
-    pose = ce(az, lab["d_az"]) + 0.5 * ce(el, lab["d_el"]) + 0.5 * ce(tilt, lab["d_tilt"])
+    w = b.get("pose_w")
+    # The local recipe (``pose_max_delta``) leaves the hard negatives out of CNN_R's Δ
+    # losses; its absolute-azimuth output and the scorer learn from every pair.
+    ce_r = ce if w is None else partial(N.soft_cross_entropy, weight=w)
+    pose = ce_r(az, lab["d_az"]) + 0.5 * ce_r(el, lab["d_el"]) + 0.5 * ce_r(tilt, lab["d_tilt"])
     pose = pose + 0.5 * ce(aux, lab["aux"])
     scorer = nn.functional.binary_cross_entropy_with_logits(aligned, lab["aligned"].float())
     k = max(1, len(da) // 4)  # a quarter of the batch is plenty of location pairs
@@ -467,6 +485,9 @@ def validate(heads: Heads, src: PairSource, cfg: TrainConfig) -> dict[str, float
         pred = AZIMUTH_BINS.decode_probs(p)
         true = b["delta"][:, 0].numpy()
         e = np.abs(np.asarray(wrap_angle(pred - true)))
+        if "pose_w" in b:  # the pairs CNN_R is trained for
+            keep = b["pose_w"].numpy() > 0
+            e, true = e[keep], true[keep]
         errs.append(e)
         small.append(e[np.abs(true) < 20])
         az_a = np.asarray(wrap_angle(b["va"][:, 0].numpy()))
@@ -657,6 +678,11 @@ def main(argv: list[str] | None = None) -> None:
         help="share of pairs whose template view is turned ±90° or 180°",
     )  # fmt: skip
     ap.add_argument(
+        "--pose-max-delta", type=float, default=0.0, metavar="DEG",
+        help="train CNN_R as a local refiner: pair azimuth differences within ±DEG, hard "
+        "negatives for the scorer only (0: ±180°, the shipped recipe)",
+    )  # fmt: skip
+    ap.add_argument(
         "--source-weight", action="append", default=None, metavar="PREFIX=W",
         help="draw training photos of instances named PREFIX… W times as often (repeatable; "
         "default: the shipped set's, "
@@ -690,6 +716,7 @@ def main(argv: list[str] | None = None) -> None:
         tune_trunk=a.tune_trunk,
         trunk_lr_scale=a.trunk_lr_scale,
         hard_negatives=a.hard_negatives,
+        pose_max_delta=a.pose_max_delta or None,
         source_weights=weights,
     )
     train(cfg)

@@ -218,6 +218,43 @@ def test_hard_negatives_turn_the_template_and_are_labelled_not_aligned(cache: Pa
     assert np.allclose(np.abs(turned["delta"][:, 0].numpy()), 180.0, atol=1.25 + 1e-4)
 
 
+def test_the_local_recipe_draws_small_deltas_and_keeps_hard_negatives_for_the_scorer(
+    cache: Path,
+) -> None:
+    cfg = T.TrainConfig(categories=("chair",), cache=str(cache), pose_max_delta=60.0)
+    b = T.PairSource(cfg).sample(np.random.default_rng(4), 512)
+    d = np.abs(b["delta"][:, 0].numpy())
+    w = b["pose_w"].numpy()
+    assert set(np.unique(w)) == {0.0, 1.0}
+    assert abs(float((w == 0).mean()) - cfg.hard_negatives) < 0.06
+    # CNN_R's pairs: within ±60° (+ the grid's half step); still mostly small.
+    assert d[w == 1].max() <= 60.0 + 1.25 + 1e-4 and np.median(d[w == 1]) < 20.0
+    assert d[w == 0].min() >= 80.0 - 1.25 - 1e-4  # the hard negatives turned 90° or 180°
+    wide = T.PairSource(T.TrainConfig(categories=("chair",), cache=str(cache)))
+    b = wide.sample(np.random.default_rng(4), 512)
+    assert "pose_w" not in b and np.abs(b["delta"][:, 0].numpy()).max() > 120.0
+
+
+def test_the_local_recipe_leaves_hard_negatives_out_of_cnn_rs_loss(cache: Path) -> None:
+    cfg = T.TrainConfig(categories=("chair",), cache=str(cache), pose_max_delta=60.0)
+    b = T.PairSource(cfg).sample(np.random.default_rng(5), 32)
+    torch.manual_seed(0)
+    heads = T.Heads().eval()
+    lab = T.labels(b, cfg.sigma_delta, cfg.aligned_deg)
+    pose = T.forward(heads, b, lab, cfg)[1]["pose"]
+    # Scrambling the Δ labels of the hard negatives changes nothing ...
+    hard = b["pose_w"] == 0
+    assert hard.any() and (~hard).any()
+    scrambled = {k: v.clone() for k, v in lab.items()}
+    for k in ("d_az", "d_el", "d_tilt"):
+        scrambled[k][hard] = scrambled[k][hard].flip(1)
+    assert torch.allclose(T.forward(heads, b, scrambled, cfg)[1]["pose"], pose)
+    # ... those of CNN_R's pairs do.
+    for k in ("d_az", "d_el", "d_tilt"):
+        scrambled[k][~hard] = scrambled[k][~hard].flip(1)
+    assert not torch.allclose(T.forward(heads, b, scrambled, cfg)[1]["pose"], pose)
+
+
 def test_validation_split_holds_only_the_last_instances(source: T.PairSource) -> None:
     inst = np.repeat(np.arange(INSTANCES), PHOTOS // INSTANCES)
     rng = np.random.default_rng(3)
@@ -628,9 +665,11 @@ def test_cli_trunk_rate_and_hard_negatives(monkeypatch: pytest.MonkeyPatch) -> N
     monkeypatch.setattr(T, "train", seen.append)
     T.main(["--tune-trunk", "--trunk-lr-scale", "0", "--hard-negatives", "0.1"])
     T.main([])
+    T.main(["--pose-max-delta", "60"])
     assert (seen[0].trunk_lr_scale, seen[0].hard_negatives) == (0.0, 0.1)
     d = T.TrainConfig()
     assert (seen[1].trunk_lr_scale, seen[1].hard_negatives) == (d.trunk_lr_scale, d.hard_negatives)
+    assert seen[1].pose_max_delta is None and seen[2].pose_max_delta == 60.0
 
 
 # -- the cache builder ------------------------------------------------------------------
