@@ -23,7 +23,9 @@ One shared network set serves all categories (the paper's iSPA-Net_S): the templ
 features tell the heads which category they look at.  A pair: photo a of a training
 instance at v_a; Δ drawn through the inverse μ-law so small differences are common;
 the template view nearest to v_a − Δ on the cached grid is I_b; the label is the
-correction v_a − v_b (tilt: ψ_a, since template views are untilted).
+correction v_a − v_b (tilt: ψ_a, since template views are untilted).  With
+``--pose-max-delta DEG`` CNN_R is trained as a local refiner: Δ's azimuth stays within
+±DEG and the hard negatives train the scorer only.
 
 Checkpoints every ``--ckpt-every`` steps to ``<out>/checkpoint.pt`` and resumes from
 it; validation on held-back training instances every ``--val-every`` steps; a JSON-lines
