@@ -285,6 +285,10 @@ class PairSource:
 
     def __init__(self, cfg: TrainConfig) -> None:
         self.hard_negatives = cfg.hard_negatives
+        if cfg.pose_max_delta is not None and not 0 < cfg.pose_max_delta <= 180:
+            raise ValueError(
+                f"pose_max_delta must be in (0, 180] degrees, not {cfg.pose_max_delta}"
+            )
         self.pose_max_delta = cfg.pose_max_delta
         self.cats = []
         want = N.trunk_spec(cfg.trunk).blocks - (N.TUNED_BLOCKS if cfg.tune_trunk else 0)
@@ -453,7 +457,7 @@ def forward(
     w = b.get("pose_w")
     # The local recipe (``pose_max_delta``) leaves the hard negatives out of CNN_R's Δ
     # losses; its absolute-azimuth output and the scorer learn from every pair.
-    ce_r = ce if w is None else partial(N.soft_cross_entropy, weight=w)
+    ce_r = ce if w is None else partial(ce, weight=w)
     pose = ce_r(az, lab["d_az"]) + 0.5 * ce_r(el, lab["d_el"]) + 0.5 * ce_r(tilt, lab["d_tilt"])
     pose = pose + 0.5 * ce(aux, lab["aux"])
     scorer = nn.functional.binary_cross_entropy_with_logits(aligned, lab["aligned"].float())

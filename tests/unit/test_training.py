@@ -230,6 +230,8 @@ def test_the_local_recipe_draws_small_deltas_and_keeps_hard_negatives_for_the_sc
     # CNN_R's pairs: within ±60° (+ the grid's half step); still mostly small.
     assert d[w == 1].max() <= 60.0 + 1.25 + 1e-4 and np.median(d[w == 1]) < 20.0
     assert d[w == 0].min() >= 80.0 - 1.25 - 1e-4  # the hard negatives turned 90° or 180°
+    with pytest.raises(ValueError, match="pose_max_delta"):
+        T.PairSource(T.TrainConfig(categories=("chair",), cache=str(cache), pose_max_delta=-5.0))
     wide = T.PairSource(T.TrainConfig(categories=("chair",), cache=str(cache)))
     b = wide.sample(np.random.default_rng(4), 512)
     assert "pose_w" not in b and np.abs(b["delta"][:, 0].numpy()).max() > 120.0
