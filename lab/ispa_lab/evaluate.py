@@ -196,9 +196,10 @@ class Outcome:
         }
 
 
-def best_hypothesis_error(o: Outcome) -> float:
-    """Error of the hypothesis closest to the truth (the final estimate when none recorded)."""
-    return min(geodesic_error_deg(v, o.truth) for v in (o.hypotheses or [o.final]))
+def best_hypothesis_error(o: Outcome, symmetry: int = 1) -> float:
+    """Error of the hypothesis closest to the truth (the final estimate when none recorded),
+    modulo the template's ``symmetry`` (1: none; see ``symmetric_error_deg``)."""
+    return min(symmetric_error_deg(v, o.truth, symmetry) for v in (o.hypotheses or [o.final]))
 
 
 MISS_DEG = 30.0
@@ -465,6 +466,7 @@ class Evaluation:
                     "coarse": metrics(serr([o.coarse for o in os_])),
                     "final": metrics(sfinal := serr([o.final for o in os_])),
                     "gross_error_rate": round(float(np.mean(sfinal > GROSS_DEG)), 4),
+                    "oracle_hypothesis": metrics([best_hypothesis_error(o, sym) for o in os_]),
                 },
                 # Errors modulo the photographed instance's own symmetry too (a cradle
                 # looks the same from either end): what no photo can tell apart.
@@ -546,7 +548,10 @@ class Evaluation:
         out["symmetric"] = {
             "final": metrics(
                 [symmetric_error_deg(o.final, o.truth, sym[o.category]) for o in self.outcomes]
-            )
+            ),
+            "oracle_hypothesis": metrics(
+                [best_hypothesis_error(o, sym[o.category]) for o in self.outcomes]
+            ),
         }
         out["oracle_hypothesis"] = metrics([best_hypothesis_error(o) for o in self.outcomes])
         guarded = [float(o.guarded) for o in self.outcomes]
@@ -823,7 +828,7 @@ def main(argv: list[str] | None = None, evaluation: Callable[..., Evaluation] = 
         "%.2f; best hypothesis %.2f)%s",
         model_card_table(rep), p["count"], p["final"]["med_err_deg"], p["final"]["acc_pi_6"],
         p["symmetric"]["final"]["med_err_deg"], p["symmetric"]["final"]["acc_pi_6"],
-        p["oracle_hypothesis"]["acc_pi_6"],
+        p["symmetric"]["oracle_hypothesis"]["acc_pi_6"],
         f"; direct MedErr {p['direct']['med_err_deg']:.1f}°, Acc π/6 {p['direct']['acc_pi_6']:.2f}"
         if "direct" in p else "",
     )  # fmt: skip

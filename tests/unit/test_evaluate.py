@@ -166,8 +166,23 @@ def test_report_forgives_the_tables_half_turn(report: dict) -> None:
     assert t["symmetric"]["final"]["acc_pi_12"] == 1.0
     # The half-turn is no gross error modulo the symmetry; the chair's 120° still is.
     assert t["symmetric"]["gross_error_rate"] == 0.0
+    # The best hypothesis modulo the half-turn too: the 180° answer counts as right there.
+    assert t["oracle_hypothesis"] == metrics([180.0, 2.0])
+    assert t["symmetric"]["oracle_hypothesis"] == metrics([0.0, 2.0])
     assert t["by_mesh"]["diningtable-mesh"]["med_err_deg"] == pytest.approx(1.0, abs=1e-6)
     assert report["chair"]["symmetric"]["gross_error_rate"] == round(1 / 3, 4)
+
+
+def test_pooled_best_hypothesis_is_modulo_each_templates_symmetry() -> None:
+    outs = [
+        outcome("chair", 120.0, err_others=(3.0,)),
+        outcome("chair", 170.0, err_others=(100.0,)),
+        outcome("diningtable", 178.0, err_others=(90.0,)),
+    ]
+    p = evaluation(outs, {"chair": 1, "diningtable": 2}).pooled()
+    assert p["oracle_hypothesis"] == metrics([3.0, 100.0, 90.0])
+    # Only the table's half-turn is forgiven; the chair's 170° stays an error.
+    assert p["symmetric"]["oracle_hypothesis"] == metrics([3.0, 100.0, 2.0])
 
 
 def test_report_mean_averages_the_categories(report: dict) -> None:
