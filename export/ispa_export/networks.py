@@ -236,7 +236,12 @@ class DisparityNet(nn.Module):
 
 
 class PoseEstimator(nn.Module):
-    """CNN_R: correspondence + features + disparity → μ-law class logits."""
+    """CNN_R: correspondence + features + disparity → μ-law class logits.
+
+    The aligned logit (the scorer) is a linear layer on CNN_R's 512-d feature, or, with
+    ``scorer_branch``, a branch of its own on the fused correlation (two convolutions and
+    a hidden layer) that CNN_R's Δ losses do not shape.
+    """
 
     def __init__(
         self,
@@ -245,6 +250,7 @@ class PoseEstimator(nn.Module):
         tilt_bins: int = 20,
         aux_bins: int = AUX_AZIMUTH_BINS,
         grid: int = GRID,
+        scorer_branch: bool = False,
     ) -> None:
         super().__init__()
         self.inception = Inception(grid * grid, 128)
@@ -259,7 +265,20 @@ class PoseEstimator(nn.Module):
         self.el = nn.Linear(512, el_bins)
         self.tilt = nn.Linear(512, tilt_bins)
         self.aux = nn.Linear(512, aux_bins)
-        self.aligned = nn.Linear(512, 1)
+        self.scorer_branch = scorer_branch
+        self.aligned: nn.Module = (
+            nn.Sequential(
+                _conv(128 + 32 + 32 + 32, 128, 1),
+                _conv(128, 128, s=2),
+                nn.Flatten(),
+                nn.Linear(128 * _halved(grid) ** 2, 256),
+                nn.ReLU(inplace=True),
+                nn.Dropout(0.2),
+                nn.Linear(256, 1),
+            )  # fmt: skip
+            if scorer_branch
+            else nn.Linear(512, 1)
+        )
 
     def forward(
         self,
@@ -272,7 +291,8 @@ class PoseEstimator(nn.Module):
         s = self.inception(correlation(desc_a, desc_b)) * alpha_b
         x = torch.cat([s, self.proc_a(desc_a), self.proc_b(desc_b), disp_feat], dim=1)
         h = self.fc(self.body(x))
-        return self.az(h), self.el(h), self.tilt(h), self.aux(h), self.aligned(h)
+        aligned = self.aligned(x if self.scorer_branch else h)
+        return self.az(h), self.el(h), self.tilt(h), self.aux(h), aligned
 
 
 class _GlobalClassifier(nn.Module):

@@ -161,7 +161,12 @@ def export(
         state = torch.load(checkpoint, map_location="cpu", weights_only=False)
         tuned = bool(state["config"].get("tune_trunk", False))
         size = int(state["config"].get("input_size", INPUT_SIZE))
-        heads = Heads(tuned, size, str(state["config"].get("trunk", N.DEFAULT_TRUNK)))
+        heads = Heads(
+            tuned,
+            size,
+            str(state["config"].get("trunk", N.DEFAULT_TRUNK)),
+            bool(state["config"].get("scorer_branch", False)),
+        )
         heads.load_state_dict(state["heads"])
         if heads.trunk_top is not None:
             heads.trunk_top.to(memory_format=torch.contiguous_format)  # type: ignore[call-overload]

@@ -77,6 +77,15 @@ SHIPPED_SOURCE_WEIGHTS: tuple[tuple[str, float], ...] = ()
 
 GRID_AZ = np.arange(-177.5, 180.0 + 1e-9, 2.5)
 GRID_EL = np.arange(-10.0, 70.0, 5.0)
+SCORER_CANDIDATES = 8
+"""Template views per photo in a listwise scorer group (``scorer_groups``)."""
+
+
+def grid_index(az: np.ndarray, el: np.ndarray) -> np.ndarray:
+    """Index of the cached grid view nearest to each (azimuth, elevation) in degrees."""
+    ia = np.round((np.asarray(wrap_angle(az)) - GRID_AZ[0]) / 2.5).astype(int) % len(GRID_AZ)
+    ie = np.clip(np.round((el - GRID_EL[0]) / 5.0).astype(int), 0, len(GRID_EL) - 1)
+    return ie * len(GRID_AZ) + ia
 
 
 @dataclass
@@ -112,6 +121,14 @@ class TrainConfig:
     scorer only.  ``None``: Δ over ±180° and every pair trains CNN_R (the shipped recipe)."""
     aligned_weight: float = 0.5
     aligned_deg: float = 15.0
+    scorer_branch: bool = False
+    """The scorer as a branch of its own on the fused correlation instead of a linear layer
+    on CNN_R's feature (:class:`~ispa_export.networks.PoseEstimator`)."""
+    scorer_groups: int = 0
+    """Per step, this many training photos each with :data:`SCORER_CANDIDATES` template
+    views (one aligned, the others turned beyond 25°, by ±90° or by 180°), the scorer
+    trained to pick the aligned one (softmax over the group, weight ``aligned_weight``):
+    the choice the aligner asks of it among its hypotheses.  0: none (the shipped recipe)."""
     tune_trunk: bool = False
     """Fine-tune the trunk's last block (the cache must hold the activations below it)."""
     input_size: int = INPUT_SIZE
@@ -135,7 +152,11 @@ class Heads(nn.Module):
     """
 
     def __init__(
-        self, tune_trunk: bool = False, input_size: int = INPUT_SIZE, trunk: str = N.DEFAULT_TRUNK
+        self,
+        tune_trunk: bool = False,
+        input_size: int = INPUT_SIZE,
+        trunk: str = N.DEFAULT_TRUNK,
+        scorer_branch: bool = False,
     ) -> None:
         super().__init__()
         grid = grid_side(input_size)
@@ -144,7 +165,9 @@ class Heads(nn.Module):
         self.trunk_top = N.trunk_top(name=trunk) if tune_trunk else None
         self.descriptor = N.DescriptorHead(channels)
         self.disparity = N.DisparityNet()
-        self.pose = N.PoseEstimator(AZIMUTH_BINS.n, ELEVATION_BINS.n, TILT_BINS.n, grid=grid)
+        self.pose = N.PoseEstimator(
+            AZIMUTH_BINS.n, ELEVATION_BINS.n, TILT_BINS.n, grid=grid, scorer_branch=scorer_branch
+        )
         self.coarse = N.CoarseClassifier(grid, channels)
         self.direct = N.DirectClassifier(grid, channels)
         if self.trunk_top is not None:
@@ -368,9 +391,7 @@ class PairSource:
                 d_el = np.where(hard, rng.uniform(-5, 5, n), d_el)
             az_b = np.asarray(wrap_angle(va[:, 0] - d_az))
             el_b = np.clip(va[:, 1] - d_el, GRID_EL[0], GRID_EL[-1])
-            ia = np.round((az_b - GRID_AZ[0]) / 2.5).astype(int) % len(GRID_AZ)
-            ie = np.clip(np.round((el_b - GRID_EL[0]) / 5.0).astype(int), 0, len(GRID_EL) - 1)
-            g = ie * len(GRID_AZ) + ia
+            g = grid_index(az_b, el_b)
             vb = cat["grid_vp"][g]
             delta = np.stack(
                 [np.asarray(wrap_angle(va[:, 0] - vb[:, 0])), va[:, 1] - vb[:, 1], va[:, 2]], 1
@@ -394,6 +415,51 @@ class PairSource:
                 parts.setdefault(k, []).append(v)
         out = {k: torch.cat(v).float() for k, v in parts.items()}
         return out
+
+    def sample_groups(
+        self, rng: np.random.Generator, groups: int, split: str = "train"
+    ) -> dict[str, torch.Tensor]:
+        """``groups`` photos × :data:`SCORER_CANDIDATES` template views, group-major.
+
+        The first view of each group is within ±7.5° azimuth and ±5° elevation of the
+        photo; of the others, half are turned 25–180° either way, a quarter 180° ± 15° and
+        a quarter ±90° ± 15° (elevation ± 10°).  Keys: ``fa``, ``fb``, ``alpha_b``,
+        ``disp_b`` (the scorer's inputs) and ``delta_az`` (photo minus view azimuth).
+        """
+        k = SCORER_CANDIDATES
+        ci = rng.integers(len(self.cats), size=groups)
+        parts: dict[str, list[torch.Tensor]] = {}
+        for c in np.unique(ci):
+            cat = self.cats[c]
+            n = int((ci == c).sum())
+            pool = cat[f"{split}_idx"]
+            a = pool[rng.integers(len(pool), size=n)]
+            va = cat["photo_vp"][a]
+            d_az = np.empty((n, k))
+            d_el = rng.uniform(-10, 10, (n, k))
+            d_az[:, 0] = rng.uniform(-7.5, 7.5, n)
+            d_el[:, 0] = rng.uniform(-5, 5, n)
+            side = np.where(rng.random((n, k - 1)) < 0.5, -1.0, 1.0)
+            kind = rng.random((n, k - 1))
+            d_az[:, 1:] = np.where(
+                kind < 0.5,
+                side * rng.uniform(25, 180, (n, k - 1)),
+                np.where(kind < 0.75, 180.0, side * 90.0) + rng.uniform(-15, 15, (n, k - 1)),
+            )
+            g = grid_index(va[:, :1] - d_az, np.clip(va[:, 1:2] - d_el, GRID_EL[0], GRID_EL[-1]))
+            aa, gg = np.repeat(a, k), g.ravel()
+            t = {
+                "fa": cat["photo_feats"][aa],
+                "fb": cat["grid_feats"][gg],
+                "alpha_b": cat["grid_alpha"][gg],
+                "disp_b": cat["grid_disp"][gg],
+                "delta_az": torch.from_numpy(
+                    np.asarray(wrap_angle(np.repeat(va[:, 0], k) - cat["grid_vp"][gg, 0]))
+                ),
+            }
+            for key, v in t.items():
+                parts.setdefault(key, []).append(v)
+        return {key: torch.cat(v).float() for key, v in parts.items()}
 
 
 def labels(
@@ -477,6 +543,20 @@ def forward(
     }  # fmt: skip
 
 
+def scorer_group_logits(heads: Heads, g: dict[str, torch.Tensor]) -> torch.Tensor:
+    """The scorer's logits of a :meth:`PairSource.sample_groups` batch, (groups, K)."""
+    fa, fb = heads.features(g["fa"], g["fb"])
+    da, db = heads.descriptor(fa), heads.descriptor(fb)
+    aligned = heads.pose(da, db, g["alpha_b"], heads.disparity(g["disp_b"]))[4]
+    return aligned.reshape(-1, SCORER_CANDIDATES)
+
+
+def listwise_scorer_loss(heads: Heads, g: dict[str, torch.Tensor]) -> torch.Tensor:
+    """Cross-entropy of picking each group's aligned view (its first) by the scorer."""
+    logits = scorer_group_logits(heads, g)
+    return nn.functional.cross_entropy(logits, torch.zeros(len(logits), dtype=torch.long))
+
+
 @torch.no_grad()
 def validate(heads: Heads, src: PairSource, cfg: TrainConfig) -> dict[str, float]:
     """Pair-level validation on held-back training instances (fixed pairs)."""
@@ -515,8 +595,11 @@ def validate(heads: Heads, src: PairSource, cfg: TrainConfig) -> dict[str, float
             s[d] = forward(heads, bb, labels(bb, cfg.sigma_delta), cfg)[1]["aligned"].numpy()
         flip_ok.append((s[0.0] > s[180.0]).ravel())
         quarter_ok.append((s[0.0] > s[90.0]).ravel())
+    groups = src.sample_groups(np.random.default_rng(4242), 128, "val")
+    top1 = float((scorer_group_logits(heads, groups).argmax(1) == 0).float().mean())
     heads.train()
     return {
+        "val_scorer_top1_of_8": top1,
         "val_scorer_acc": float(np.mean(np.concatenate(agree))),
         "val_scorer_beats_flip": float(np.mean(np.concatenate(flip_ok))),
         "val_scorer_beats_quarter": float(np.mean(np.concatenate(quarter_ok))),
@@ -562,7 +645,7 @@ def train(cfg: TrainConfig) -> Path:
     ckpt = out / "checkpoint.pt"
     cfg.input_size = caches_input_size([cfg.cache, *cfg.more_caches], cfg.categories)
     cfg.trunk = caches_trunk([cfg.cache, *cfg.more_caches], cfg.categories)
-    heads = Heads(cfg.tune_trunk, cfg.input_size, cfg.trunk)
+    heads = Heads(cfg.tune_trunk, cfg.input_size, cfg.trunk, cfg.scorer_branch)
     top = set(heads.trunk_top.parameters()) if heads.trunk_top is not None else set()
     groups = [{"params": [p for p in heads.parameters() if p not in top], "lr_scale": 1.0}]
     if top:
@@ -578,6 +661,11 @@ def train(cfg: TrainConfig) -> Path:
                 f"{ckpt} was trained on {was} features at "
                 f"{state['config'].get('input_size', INPUT_SIZE)}², the caches hold {cfg.trunk} "
                 f"at {cfg.input_size}²: train into another --out"
+            )
+        if state["config"].get("scorer_branch", False) != cfg.scorer_branch:
+            raise ValueError(
+                f"{ckpt} has {'a' if cfg.scorer_branch else 'no'} scorer branch where this run "
+                f"has {'none' if cfg.scorer_branch else 'one'}: train into another --out"
             )
         heads.load_state_dict(state["heads"])
         opt.load_state_dict(state["opt"])
@@ -616,6 +704,9 @@ def train(cfg: TrainConfig) -> Path:
         b = src.sample(rng, cfg.batch)
         lab = labels(b, cfg.sigma_delta, cfg.aligned_deg)
         loss, parts = forward(heads, b, lab, cfg)
+        if cfg.scorer_groups > 0:
+            listwise = listwise_scorer_loss(heads, src.sample_groups(rng, cfg.scorer_groups))
+            loss = loss + cfg.aligned_weight * listwise
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -689,6 +780,15 @@ def main(argv: list[str] | None = None) -> None:
         "negatives for the scorer only (0: ±180°, the shipped recipe)",
     )  # fmt: skip
     ap.add_argument(
+        "--scorer-branch", action="store_true",
+        help="the scorer as a branch of its own instead of a linear layer on CNN_R's feature",
+    )  # fmt: skip
+    ap.add_argument(
+        "--scorer-groups", type=int, default=d.scorer_groups, metavar="N",
+        help=f"per step, N photos x {SCORER_CANDIDATES} views train the scorer to pick the "
+        "aligned one (0: none)",
+    )  # fmt: skip
+    ap.add_argument(
         "--source-weight", action="append", default=None, metavar="PREFIX=W",
         help="draw training photos of instances named PREFIX… W times as often (repeatable; "
         "default: the shipped set's, "
@@ -723,6 +823,8 @@ def main(argv: list[str] | None = None) -> None:
         trunk_lr_scale=a.trunk_lr_scale,
         hard_negatives=a.hard_negatives,
         pose_max_delta=a.pose_max_delta or None,
+        scorer_branch=a.scorer_branch,
+        scorer_groups=a.scorer_groups,
         source_weights=weights,
     )
     train(cfg)

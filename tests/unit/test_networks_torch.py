@@ -108,6 +108,26 @@ def test_pose_estimator_shapes() -> None:
     assert aux.shape == (B, N.AUX_AZIMUTH_BINS)
 
 
+def test_the_scorer_branch_has_its_own_weights_and_the_same_outputs() -> None:
+    torch.manual_seed(0)
+    m = N.PoseEstimator(AZIMUTH_BINS.n, ELEVATION_BINS.n, TILT_BINS.n, scorer_branch=True).eval()
+    inputs = (
+        unit_descriptors(0),
+        unit_descriptors(1),
+        torch.rand(B, 1, G, G),
+        torch.rand(B, 32, G, G),
+    )
+    az, el, tilt, aux, aligned = m(*inputs)
+    assert aligned.shape == (B, 1) and az.shape == (B, AZIMUTH_BINS.n)
+    # The Δ heads' gradients do not reach the branch; the scorer's do.
+    az.sum().backward()
+    assert all(p.grad is None for p in m.aligned.parameters())
+    m.zero_grad()
+    m(*inputs)[4].sum().backward()
+    assert all(p.grad is not None for p in m.aligned.parameters())
+    assert all(p.grad is None for p in m.fc.parameters())
+
+
 def test_heads_for_a_14x14_grid() -> None:
     g = 14
     d = [F.normalize(torch.randn(B, N.DESCRIPTOR_DIM, g, g), dim=1) for _ in range(2)]

@@ -460,6 +460,12 @@ class SmallBatches:
         self.splits.append(split)
         return self.src.sample(rng, 8, split, **kw)
 
+    group_splits: list[str]
+
+    def sample_groups(self, rng: np.random.Generator, groups: int, split: str = "train") -> dict:
+        self.group_splits = [*getattr(self, "group_splits", []), split]
+        return self.src.sample_groups(rng, 4, split)
+
 
 def test_validate_reports_finite_pair_metrics(source: T.PairSource) -> None:
     torch.manual_seed(0)
@@ -470,10 +476,12 @@ def test_validate_reports_finite_pair_metrics(source: T.PairSource) -> None:
     assert set(v) == {
         "val_daz_med", "val_daz_med_small", "val_coarse_acc", "val_direct_az_med",
         "val_scorer_acc", "val_scorer_beats_flip", "val_scorer_beats_quarter",
+        "val_scorer_top1_of_8",
     }  # fmt: skip
     assert 0 <= v["val_daz_med"] <= 180 and 0 <= v["val_direct_az_med"] <= 180
     assert 0 <= v["val_coarse_acc"] <= 1
     assert all(0 <= v[k] <= 1 for k in v if k.startswith("val_scorer"))
+    assert small.group_splits == ["val"]
     assert heads.training  # back in training mode
 
 
@@ -668,10 +676,13 @@ def test_cli_trunk_rate_and_hard_negatives(monkeypatch: pytest.MonkeyPatch) -> N
     T.main(["--tune-trunk", "--trunk-lr-scale", "0", "--hard-negatives", "0.1"])
     T.main([])
     T.main(["--pose-max-delta", "60"])
+    T.main(["--scorer-branch", "--scorer-groups", "4"])
     assert (seen[0].trunk_lr_scale, seen[0].hard_negatives) == (0.0, 0.1)
     d = T.TrainConfig()
     assert (seen[1].trunk_lr_scale, seen[1].hard_negatives) == (d.trunk_lr_scale, d.hard_negatives)
     assert seen[1].pose_max_delta is None and seen[2].pose_max_delta == 60.0
+    assert (seen[1].scorer_branch, seen[1].scorer_groups) == (False, 0)
+    assert (seen[3].scorer_branch, seen[3].scorer_groups) == (True, 4)
 
 
 # -- the cache builder ------------------------------------------------------------------
@@ -944,3 +955,81 @@ def test_resuming_a_checkpoint_of_another_trunk_is_refused(tmp_path: Path) -> No
         ValueError, match="trained on lite0 features at 160², the caches hold lite2"
     ):
         T.train(config(b, tmp_path / "run", steps=2, val_every=2))
+
+
+def test_scorer_groups_hold_one_aligned_view_then_turned_ones(cache: Path) -> None:
+    src = T.PairSource(T.TrainConfig(categories=("chair",), cache=str(cache)))
+    g = src.sample_groups(np.random.default_rng(6), 64)
+    k = T.SCORER_CANDIDATES
+    assert g["fa"].shape[0] == g["fb"].shape[0] == 64 * k
+    d = np.abs(g["delta_az"].numpy().reshape(64, k))
+    half_step = 1.25 + 1e-4  # the grid's azimuth step is 2.5°
+    assert d[:, 0].max() <= 7.5 + half_step
+    assert d[:, 1:].min() >= 25.0 - half_step
+    # Every group is one photo (the same features K times), and the turns cover 90° and 180°.
+    fa = g["fa"].reshape(64, k, -1)
+    assert torch.equal(fa[:, :1].expand_as(fa), fa)
+    assert (np.abs(d[:, 1:] - 180) < 15 + half_step).mean() > 0.2
+    assert (np.abs(d[:, 1:] - 90) < 15 + half_step).mean() > 0.2
+
+
+def test_a_scorer_branch_trained_listwise_exports_and_ranks_like_torch(
+    cache: Path, tmp_path: Path
+) -> None:
+    """--scorer-branch --scorer-groups: the scorer is its own branch (CNN_R's Δ outputs do
+    not depend on it), the listwise loss trains it, and pose.onnx's ``aligned`` is it."""
+    import onnxruntime as ort
+
+    from ispa_export import onnx_export as E
+
+    cfg = config(cache, tmp_path / "run", steps=2, val_every=2, scorer_branch=True, scorer_groups=2)
+    before = T.Heads(scorer_branch=True).state_dict()
+    ckpt = T.train(cfg)
+    state = torch.load(ckpt, map_location="cpu", weights_only=False)
+    assert state["config"]["scorer_branch"] and state["config"]["scorer_groups"] == 2
+    assert "pose.aligned.weight" not in state["heads"]  # no linear scorer on CNN_R's feature
+    branch = [k for k in state["heads"] if k.startswith("pose.aligned.")]
+    assert branch and all(not torch.equal(state["heads"][k], before[k]) for k in branch[-2:])
+    assert 0 <= state["config"]["history"][-1]["val_scorer_top1_of_8"] <= 1
+    # One step with and without the groups (the same pairs, the same dropout: the groups
+    # are drawn after them): the listwise loss is what moves the branch differently.
+    one = {
+        n: torch.load(
+            T.train(config(cache, tmp_path / n, steps=1, val_every=1, scorer_branch=True, **kw)),
+            map_location="cpu",
+            weights_only=False,
+        )["heads"]
+        for n, kw in (("with", {"scorer_groups": 2}), ("without", {}))
+    }
+    assert any(not torch.equal(one["with"][k], one["without"][k]) for k in branch)
+    assert torch.equal(
+        one["with"]["coarse.heads.0.weight"], one["without"]["coarse.heads.0.weight"]
+    )
+    heads = T.Heads(scorer_branch=True)
+    heads.load_state_dict(state["heads"])
+    heads.eval()
+    src = T.PairSource(cfg)
+    g = src.sample_groups(np.random.default_rng(0), 2)
+    with torch.no_grad():
+        want = T.scorer_group_logits(heads, g).numpy()
+        # CNN_R's Δ logits do not move when only the branch's last layer changes.
+        da, db = heads.descriptor(g["fa"]), heads.descriptor(g["fb"])
+        inputs = (da, db, g["alpha_b"], heads.disparity(g["disp_b"]))
+        az = heads.pose(*inputs)[0]
+        heads.pose.aligned[-1].bias += 1.0  # type: ignore[index]
+        az2, *_, aligned2 = heads.pose(*inputs)
+        heads.pose.aligned[-1].bias -= 1.0  # type: ignore[index]
+    assert torch.equal(az, az2) and np.allclose(aligned2.numpy().ravel(), want.ravel() + 1.0)
+    E.export(ckpt, tmp_path / "models")
+    sess = ort.InferenceSession(str(tmp_path / "models" / "pose.onnx"))
+    feeds = dict(zip([i.name for i in sess.get_inputs()], (x.numpy() for x in inputs), strict=True))
+    got = sess.run(["aligned"], feeds)[0].reshape(2, T.SCORER_CANDIDATES)
+    np.testing.assert_allclose(got, want, atol=1e-4)
+
+
+def test_resuming_without_the_scorer_branch_it_was_trained_with_is_refused(
+    cache: Path, tmp_path: Path
+) -> None:
+    T.train(config(cache, tmp_path / "run", steps=1, val_every=1, scorer_branch=True))
+    with pytest.raises(ValueError, match="scorer branch"):
+        T.train(config(cache, tmp_path / "run", steps=2, val_every=2))
