@@ -433,7 +433,8 @@ class PairSource:
             cat = self.cats[c]
             n = int((ci == c).sum())
             pool = cat[f"{split}_idx"]
-            a = pool[rng.integers(len(pool), size=n)]
+            p = cat["train_p"] if split == "train" else None  # the source weights, as in sample
+            a = pool[rng.integers(len(pool), size=n)] if p is None else rng.choice(pool, n, p=p)
             va = cat["photo_vp"][a]
             d_az = np.empty((n, k))
             d_el = rng.uniform(-10, 10, (n, k))
