@@ -53,6 +53,8 @@ from tqdm import tqdm
 
 from ispa_export import networks as N
 from ispa_export.dataset import feature_blocks, grid_multisample, input_size, trunk_name
+from ispa_export.make_templates import SYMMETRY
+from ispa_export.mining import refine_on_grid, wrong_views
 from ispa_server.geometry import (
     AZIMUTH_BINS,
     COARSE_BINS,
@@ -129,6 +131,15 @@ class TrainConfig:
     views (one aligned, the others turned beyond 25°, by ±90° or by 180°), the scorer
     trained to pick the aligned one (softmax over the group, weight ``aligned_weight``):
     the choice the aligner asks of it among its hypotheses.  0: none (the shipped recipe)."""
+    scorer_mined: bool = False
+    """The scorer groups' turned views give way to the views where the networks' own loop
+    ended wrong on the photo (:mod:`ispa_export.mining`): the choice the scorer faces."""
+    init_from: str | None = None
+    """A model-set folder (ONNX + manifest, e.g. ``models``) the heads start from instead of
+    random weights (:mod:`ispa_export.onnx_import`); a fresh run only."""
+    scorer_only: bool = False
+    """Train the scorer alone; every other head stays as it starts (with ``init_from``: as
+    the model set has it), its batch norms and dropout in evaluation mode."""
     tune_trunk: bool = False
     """Fine-tune the trunk's last block (the cache must hold the activations below it)."""
     input_size: int = INPUT_SIZE
@@ -174,9 +185,23 @@ class Heads(nn.Module):
             # Depthwise convolutions run ~1.6× faster channels-last on this CPU (measured).
             self.trunk_top.to(memory_format=torch.channels_last)  # type: ignore[call-overload]  # accepted at run time, absent from the stubs
 
+    def freeze_all_but_scorer(self) -> None:
+        """Only the scorer (``pose.aligned``) trains; the rest keeps its weights and stays
+        in evaluation mode (batch-norm statistics, dropout) whatever :meth:`train` says."""
+        self.scorer_only = True
+        for p in self.parameters():
+            p.requires_grad_(False)
+        for p in self.pose.aligned.parameters():
+            p.requires_grad_(True)
+        self.train(self.training)
+
     def train(self, mode: bool = True) -> Heads:
         """As :meth:`nn.Module.train`, but the tuned block's batch norms stay frozen."""
         super().train(mode)
+        if getattr(self, "scorer_only", False):
+            super().train(False)
+            self.pose.aligned.train(mode)
+            self.training = mode
         if self.trunk_top is not None:
             for m in self.trunk_top.modules():
                 if isinstance(m, nn.BatchNorm2d):
@@ -313,7 +338,7 @@ class PairSource:
                 f"pose_max_delta must be in (0, 180] degrees, not {cfg.pose_max_delta}"
             )
         self.pose_max_delta = cfg.pose_max_delta
-        self.cats = []
+        self.cats: list[dict[str, Any]] = []
         want = N.trunk_spec(cfg.trunk).blocks - (N.TUNED_BLOCKS if cfg.tune_trunk else 0)
         for c in cfg.categories:
             z = load_category([cfg.cache, *cfg.more_caches], c, want, cfg.tune_trunk)
@@ -344,6 +369,7 @@ class PairSource:
                     "grid_mask": torch.from_numpy(z["grid_mask"]),
                     "template_id": str(z["template_id"]),
                     "grid_multisample": grid_multisample(z),
+                    "symmetry": SYMMETRY.get(c, 1),
                 }
             )
         samples = {c["grid_multisample"] for c in self.cats}
@@ -368,13 +394,11 @@ class PairSource:
         train CNN_R, 0 for the hard negatives (they train the scorer only).
         """
         ci = rng.integers(len(self.cats), size=batch)
-        parts: dict[str, list] = {}
+        parts: dict[str, list[torch.Tensor]] = {}
         for c in np.unique(ci):
             cat = self.cats[c]
             n = int((ci == c).sum())
-            pool = cat[f"{split}_idx"]
-            p = cat["train_p"] if split == "train" else None
-            a = pool[rng.integers(len(pool), size=n)] if p is None else rng.choice(pool, n, p=p)
+            a = _draw_photos(rng, cat, n, split)
             va = cat["photo_vp"][a]
             u = rng.uniform(-1, 1, n)
             if self.pose_max_delta is not None:
@@ -411,20 +435,28 @@ class PairSource:
             }
             if self.pose_max_delta is not None:
                 t["pose_w"] = torch.from_numpy((~hard).astype(np.float32))
-            for k, v in t.items():
-                parts.setdefault(k, []).append(v)
-        out = {k: torch.cat(v).float() for k, v in parts.items()}
-        return out
+            _append(parts, t)
+        return _stack(parts)
 
     def sample_groups(
-        self, rng: np.random.Generator, groups: int, split: str = "train"
+        self,
+        rng: np.random.Generator,
+        groups: int,
+        split: str = "train",
+        mined_by: Heads | None = None,
     ) -> dict[str, torch.Tensor]:
         """``groups`` photos × :data:`SCORER_CANDIDATES` template views, group-major.
 
         The first view of each group is within ±7.5° azimuth and ±5° elevation of the
         photo; of the others, half are turned 25–180° either way, a quarter 180° ± 15° and
-        a quarter ±90° ± 15° (elevation ± 10°).  Keys: ``fa``, ``fb``, ``alpha_b``,
-        ``disp_b`` (the scorer's inputs) and ``delta_az`` (photo minus view azimuth).
+        a quarter ±90° ± 15° (elevation ± 10°); a turn the template's symmetry makes
+        aligned (a table's half-turn) is turned 90° further.  With ``mined_by``, the
+        turned views give way to the views where those heads' own loop ended wrong
+        (:func:`~ispa_export.mining.refine_on_grid` from CNN_G's top
+        :data:`SCORER_CANDIDATES` starts; each wrong end once, ends within 10° of each
+        other counting as one, in CNN_G's order).
+        Keys: ``fa``, ``fb``, ``alpha_b``, ``disp_b`` (the scorer's inputs), ``delta_az``
+        (photo minus view azimuth) and ``mined`` (1 for a view the loop ended at).
         """
         k = SCORER_CANDIDATES
         ci = rng.integers(len(self.cats), size=groups)
@@ -432,9 +464,7 @@ class PairSource:
         for c in np.unique(ci):
             cat = self.cats[c]
             n = int((ci == c).sum())
-            pool = cat[f"{split}_idx"]
-            p = cat["train_p"] if split == "train" else None  # the source weights, as in sample
-            a = pool[rng.integers(len(pool), size=n)] if p is None else rng.choice(pool, n, p=p)
+            a = _draw_photos(rng, cat, n, split)
             va = cat["photo_vp"][a]
             d_az = np.empty((n, k))
             d_el = rng.uniform(-10, 10, (n, k))
@@ -447,20 +477,66 @@ class PairSource:
                 side * rng.uniform(25, 180, (n, k - 1)),
                 np.where(kind < 0.75, 180.0, side * 90.0) + rng.uniform(-15, 15, (n, k - 1)),
             )
-            g = grid_index(va[:, :1] - d_az, np.clip(va[:, 1:2] - d_el, GRID_EL[0], GRID_EL[-1]))
+            el_b = np.clip(va[:, 1:2] - d_el, GRID_EL[0], GRID_EL[-1])
+            g = grid_index(va[:, :1] - d_az, el_b)
+            if cat["symmetry"] != 1:
+                same = ~wrong_views(cat, a, g[:, 1:], cat["symmetry"])
+                d_az[:, 1:] = np.where(same, d_az[:, 1:] + 90.0, d_az[:, 1:])
+                g = grid_index(va[:, :1] - d_az, el_b)
+            mined = np.zeros((n, k), dtype=bool)
+            if mined_by is not None:
+                last, _ = refine_on_grid(mined_by, cat, a, k)
+                wrong = wrong_views(cat, a, last, cat["symmetry"])
+                for i in range(n):
+                    ends = _distinct_views(cat["grid_vp"], last[i][wrong[i]])[: k - 1]
+                    g[i, 1 : 1 + len(ends)] = ends
+                    mined[i, 1 : 1 + len(ends)] = True
             aa, gg = np.repeat(a, k), g.ravel()
-            t = {
-                "fa": cat["photo_feats"][aa],
-                "fb": cat["grid_feats"][gg],
-                "alpha_b": cat["grid_alpha"][gg],
-                "disp_b": cat["grid_disp"][gg],
-                "delta_az": torch.from_numpy(
-                    np.asarray(wrap_angle(np.repeat(va[:, 0], k) - cat["grid_vp"][gg, 0]))
-                ),
-            }
-            for key, v in t.items():
-                parts.setdefault(key, []).append(v)
-        return {key: torch.cat(v).float() for key, v in parts.items()}
+            _append(
+                parts,
+                {
+                    "fa": cat["photo_feats"][aa],
+                    "fb": cat["grid_feats"][gg],
+                    "alpha_b": cat["grid_alpha"][gg],
+                    "disp_b": cat["grid_disp"][gg],
+                    "delta_az": torch.from_numpy(
+                        np.asarray(wrap_angle(np.repeat(va[:, 0], k) - cat["grid_vp"][gg, 0]))
+                    ),
+                    "mined": torch.from_numpy(mined.ravel()),
+                },
+            )
+        return _stack(parts)
+
+
+def _distinct_views(grid_vp: np.ndarray, views: np.ndarray, apart: float = 10.0) -> list[int]:
+    """``views`` (grid indices) in order, each one left out that lies within ``apart``
+    degrees of azimuth and elevation of one kept before it (the same end of the loop)."""
+    kept: list[int] = []
+    for x in views:
+        az, el = grid_vp[x, 0], grid_vp[x, 1]
+        if all(
+            abs(float(wrap_angle(az - grid_vp[y, 0]))) > apart or abs(el - grid_vp[y, 1]) > apart
+            for y in kept
+        ):
+            kept.append(int(x))
+    return kept
+
+
+def _draw_photos(rng: np.random.Generator, cat: dict[str, Any], n: int, split: str) -> np.ndarray:
+    """``n`` photo indices of one category's ``split``; training photos with the source weights."""
+    pool = cat[f"{split}_idx"]
+    p = cat["train_p"] if split == "train" else None
+    return pool[rng.integers(len(pool), size=n)] if p is None else rng.choice(pool, n, p=p)
+
+
+def _append(parts: dict[str, list[torch.Tensor]], t: dict[str, torch.Tensor]) -> None:
+    for key, v in t.items():
+        parts.setdefault(key, []).append(v)
+
+
+def _stack(parts: dict[str, list[torch.Tensor]]) -> dict[str, torch.Tensor]:
+    """One category's pieces after another, as float tensors (the batch's order)."""
+    return {key: torch.cat(v).float() for key, v in parts.items()}
 
 
 def labels(
@@ -514,7 +590,7 @@ def forward(
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """All losses for a batch; returns (total, parts)."""
     fa, fb = heads.features(b["fa"], b["fb"])
-    if heads.training and cfg.feature_dropout > 0:
+    if heads.training and cfg.feature_dropout > 0 and not cfg.scorer_only:
         drop = nn.functional.dropout2d
         fa, fb = drop(fa, cfg.feature_dropout), drop(fb, cfg.feature_dropout)
     da, db = heads.descriptor(fa), heads.descriptor(fb)
@@ -598,8 +674,10 @@ def validate(heads: Heads, src: PairSource, cfg: TrainConfig) -> dict[str, float
         quarter_ok.append((s[0.0] > s[90.0]).ravel())
     groups = src.sample_groups(np.random.default_rng(4242), 128, "val")
     top1 = float((scorer_group_logits(heads, groups).argmax(1) == 0).float().mean())
+    choice = validate_choice(heads, src)
     heads.train()
     return {
+        **choice,
         "val_scorer_top1_of_8": top1,
         "val_scorer_acc": float(np.mean(np.concatenate(agree))),
         "val_scorer_beats_flip": float(np.mean(np.concatenate(flip_ok))),
@@ -608,6 +686,33 @@ def validate(heads: Heads, src: PairSource, cfg: TrainConfig) -> dict[str, float
         "val_daz_med_small": float(np.median(np.concatenate(small))),
         "val_coarse_acc": float(np.mean(np.concatenate(coarse_ok))),
         "val_direct_az_med": float(np.median(np.concatenate(direct_err))),
+    }
+
+
+@torch.no_grad()
+def validate_choice(heads: Heads, src: PairSource, per_category: int = 32) -> dict[str, float]:
+    """The loop's choice on held-back photos, replayed on the grid (:mod:`~ispa_export.mining`).
+
+    ``val_choice_kK``: the share of photos where the hypothesis the scorer ranks first
+    among CNN_G's top K, each refined, ends within 30° (modulo the template's symmetry);
+    ``val_oracle_kK``: where any of them does.  K = 2 (the server's default) and 8.
+    """
+    rng = np.random.default_rng(2468)
+    right: dict[int, list[np.ndarray]] = {2: [], 8: []}
+    oracle: dict[int, list[np.ndarray]] = {2: [], 8: []}
+    for cat in src.cats:
+        pool = cat["val_idx"]
+        a = pool[rng.integers(len(pool), size=per_category)]
+        last, logit = refine_on_grid(heads, cat, a, 8)
+        ok = ~wrong_views(cat, a, last, cat["symmetry"])
+        for k in (2, 8):
+            pick = logit[:, :k].argmax(1)
+            right[k].append(np.asarray(ok[np.arange(len(a)), pick]))
+            oracle[k].append(np.asarray(ok[:, :k].any(1)))
+    return {
+        f"val_{name}_k{k}": float(np.mean(np.concatenate(d[k])))
+        for name, d in (("choice", right), ("oracle", oracle))
+        for k in (2, 8)
     }
 
 
@@ -646,9 +751,28 @@ def train(cfg: TrainConfig) -> Path:
     ckpt = out / "checkpoint.pt"
     cfg.input_size = caches_input_size([cfg.cache, *cfg.more_caches], cfg.categories)
     cfg.trunk = caches_trunk([cfg.cache, *cfg.more_caches], cfg.categories)
-    heads = Heads(cfg.tune_trunk, cfg.input_size, cfg.trunk, cfg.scorer_branch)
+    if cfg.init_from is not None and not ckpt.exists():
+        from ispa_export.onnx_import import heads_from_model_set  # imports this module
+
+        if cfg.tune_trunk:
+            raise ValueError("--init-from loads frozen-trunk model sets: leave out --tune-trunk")
+        heads = heads_from_model_set(cfg.init_from, cfg.scorer_branch)
+        if (heads.trunk, heads.pose.inception.b1[0].in_channels) != (
+            cfg.trunk,
+            grid_side(cfg.input_size) ** 2,
+        ):
+            raise ValueError(
+                f"{cfg.init_from} was trained on {heads.trunk} features of another size than "
+                f"the caches' ({cfg.trunk} at {cfg.input_size}²)"
+            )
+        log.info("heads start from the model set in %s", cfg.init_from)
+    else:
+        heads = Heads(cfg.tune_trunk, cfg.input_size, cfg.trunk, cfg.scorer_branch)
+    if cfg.scorer_only:
+        heads.freeze_all_but_scorer()
     top = set(heads.trunk_top.parameters()) if heads.trunk_top is not None else set()
-    groups = [{"params": [p for p in heads.parameters() if p not in top], "lr_scale": 1.0}]
+    trainable = [p for p in heads.parameters() if p.requires_grad and p not in top]
+    groups = [{"params": trainable, "lr_scale": 1.0}]
     if top:
         groups.append({"params": list(top), "lr_scale": cfg.trunk_lr_scale})
     opt = torch.optim.AdamW(groups, lr=cfg.lr, weight_decay=cfg.weight_decay)
@@ -706,7 +830,9 @@ def train(cfg: TrainConfig) -> Path:
         lab = labels(b, cfg.sigma_delta, cfg.aligned_deg)
         loss, parts = forward(heads, b, lab, cfg)
         if cfg.scorer_groups > 0:
-            listwise = listwise_scorer_loss(heads, src.sample_groups(rng, cfg.scorer_groups))
+            mined_by = heads if cfg.scorer_mined else None
+            g = src.sample_groups(rng, cfg.scorer_groups, mined_by=mined_by)
+            listwise = listwise_scorer_loss(heads, g)
             loss = loss + cfg.aligned_weight * listwise
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -790,6 +916,18 @@ def main(argv: list[str] | None = None) -> None:
         "aligned one (0: none)",
     )  # fmt: skip
     ap.add_argument(
+        "--scorer-mined", action="store_true",
+        help="the scorer groups' negatives are where the networks' own loop ends wrong",
+    )  # fmt: skip
+    ap.add_argument(
+        "--init-from", default=None, metavar="MODELS",
+        help="start the heads from this model set's ONNX networks (e.g. models)",
+    )  # fmt: skip
+    ap.add_argument(
+        "--scorer-only", action="store_true",
+        help="train the scorer alone (with --init-from: a shipped set's scorer retrained)",
+    )  # fmt: skip
+    ap.add_argument(
         "--source-weight", action="append", default=None, metavar="PREFIX=W",
         help="draw training photos of instances named PREFIX… W times as often (repeatable; "
         "default: the shipped set's, "
@@ -826,6 +964,9 @@ def main(argv: list[str] | None = None) -> None:
         pose_max_delta=a.pose_max_delta or None,
         scorer_branch=a.scorer_branch,
         scorer_groups=a.scorer_groups,
+        scorer_mined=a.scorer_mined,
+        init_from=a.init_from,
+        scorer_only=a.scorer_only,
         source_weights=weights,
     )
     train(cfg)

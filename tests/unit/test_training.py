@@ -462,9 +462,11 @@ class SmallBatches:
 
     group_splits: list[str]
 
-    def sample_groups(self, rng: np.random.Generator, groups: int, split: str = "train") -> dict:
+    def sample_groups(
+        self, rng: np.random.Generator, groups: int, split: str = "train", **kw: Any
+    ) -> dict:
         self.group_splits = [*getattr(self, "group_splits", []), split]
-        return self.src.sample_groups(rng, 4, split)
+        return self.src.sample_groups(rng, 4, split, **kw)
 
 
 def test_validate_reports_finite_pair_metrics(source: T.PairSource) -> None:
@@ -1033,3 +1035,237 @@ def test_resuming_without_the_scorer_branch_it_was_trained_with_is_refused(
     T.train(config(cache, tmp_path / "run", steps=1, val_every=1, scorer_branch=True))
     with pytest.raises(ValueError, match="scorer branch"):
         T.train(config(cache, tmp_path / "run", steps=2, val_every=2))
+
+
+# -- the loop on the grid, mined scorer groups, a model set trained further ----------------
+
+
+class GridHeads(torch.nn.Module):
+    """Stand-in heads whose loop on the test cache's grid is known in advance.
+
+    CNN_G ranks the 16 sectors from ``first_sector`` on; CNN_R reads the rendered view's
+    azimuth index from the planted codes and predicts Δ = ``goal(photo) − rendered``, or
+    ``step`` degrees every time where ``step`` is set; the scorer's logit is minus the
+    rendered view's azimuth distance from ``liked(photo)``.
+    """
+
+    def __init__(self, photo_vp: np.ndarray, turn: float = 0.0, step: float | None = None):
+        super().__init__()
+        self.photo_vp, self.turn, self.step = photo_vp, turn, step
+        self.first_sector = 0
+
+    def features(self, a: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return a, b
+
+    def descriptor(self, f: torch.Tensor) -> torch.Tensor:
+        return f[:, :2, :1, :1].clone()  # the codes: photo index / azimuth index
+
+    def disparity(self, d: torch.Tensor) -> torch.Tensor:
+        return d
+
+    def coarse(self, fa: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        az = -((torch.arange(16) - self.first_sector) % 16).float().expand(len(fa), 16)
+        return az.clone(), torch.zeros(len(fa), 7)
+
+    def pose(
+        self, da: torch.Tensor, db: torch.Tensor, *_: torch.Tensor
+    ) -> tuple[torch.Tensor, ...]:
+        photo = da[:, 0, 0, 0].long().numpy()
+        rendered = T.GRID_AZ[db[:, 0, 0, 0].long().numpy()]
+        goal = np.asarray(wrap_angle(self.photo_vp[photo, 0] + self.turn))
+        d = (
+            np.asarray(wrap_angle(goal - rendered))
+            if self.step is None
+            else np.full(len(photo), self.step)
+        )
+        logits = torch.from_numpy(np.log(AZIMUTH_BINS.soft_labels(d, 1.0) + 1e-9))
+        liked = -np.abs(np.asarray(wrap_angle(goal - rendered)))
+        zeros = torch.zeros(len(photo), ELEVATION_BINS.n)
+        zeros[:, ELEVATION_BINS.n // 2] = 10.0  # Δφ ≈ 0
+        return logits, zeros, zeros, zeros, torch.from_numpy(liked).float()[:, None]
+
+
+def category_source(cache: Path, category: str = "chair") -> T.PairSource:
+    return T.PairSource(T.TrainConfig(categories=(category,), cache=str(cache)))
+
+
+def test_the_loop_on_the_grid_ends_where_cnn_r_leads_every_start(cache: Path) -> None:
+    from ispa_export.mining import refine_on_grid
+
+    cat = category_source(cache).cats[0]
+    photos = np.arange(12)
+    heads = GridHeads(cat["photo_vp"], turn=90.0)
+    last, logit = refine_on_grid(heads, cat, photos, 4)
+    want = np.asarray(wrap_angle(cat["photo_vp"][photos, 0] + 90.0))
+    got = cat["grid_vp"][last, 0]
+    assert last.shape == (12, 4)
+    # Every start is led to the goal (within a grid step: Δ's bins and the grid's
+    # snapping): the first step is free, the later ones are small.
+    assert np.abs(np.asarray(wrap_angle(got - want[:, None]))).max() <= 2.5 + 1e-4
+    assert np.allclose(logit, -np.abs(np.asarray(wrap_angle(want[:, None] - got))))
+
+
+def test_the_loop_on_the_grid_refuses_a_later_step_beyond_max_jump(cache: Path) -> None:
+    from ispa_export.mining import refine_on_grid
+
+    cat = category_source(cache).cats[0]
+    heads = GridHeads(cat["photo_vp"], step=60.0)  # 60° every time: the second is refused
+    last, _ = refine_on_grid(heads, cat, np.arange(5), 3, max_jump=45.0)
+    starts = -180.0 + 22.5 * (np.arange(3) + 0.5)  # CNN_G's top three sectors' centres
+    np.testing.assert_allclose(
+        cat["grid_vp"][last[0], 0], T.GRID_AZ[T.grid_index(starts, 0.0) % N_AZ]
+    )
+    last, _ = refine_on_grid(heads, cat, np.arange(5), 3, iterations=2, max_jump=90.0)
+    first = cat["grid_vp"][T.grid_index(starts, 0.0), 0]  # the views the starts rendered
+    turned = np.asarray(wrap_angle(cat["grid_vp"][last[0], 0] - first))
+    assert np.abs(turned - 60.0).max() <= 2.5 + 1e-4  # the second view, 60° on
+
+
+def test_mined_groups_take_the_loops_wrong_ends_as_negatives(cache: Path) -> None:
+    src = category_source(cache)
+    cat = src.cats[0]
+    heads = GridHeads(cat["photo_vp"], turn=90.0)  # every start ends 90° off
+    g = src.sample_groups(np.random.default_rng(3), 16, mined_by=heads)
+    k = T.SCORER_CANDIDATES
+    d = np.asarray(g["delta_az"].numpy().reshape(16, k))
+    mined = g["mined"].numpy().reshape(16, k).astype(bool)
+    assert not mined[:, 0].any() and (mined.sum(1) == 1).all()  # one distinct wrong end
+    assert np.abs(np.asarray(wrap_angle(d[mined] + 90.0))).max() <= 2.5 + 1e-4
+    assert np.abs(d[:, 0]).max() <= 7.5 + 1.25 + 1e-4  # the aligned view stays first
+    # Where the loop ends right, nothing is mined and the turned views stay.
+    g = src.sample_groups(np.random.default_rng(3), 16, mined_by=GridHeads(cat["photo_vp"]))
+    assert not g["mined"].numpy().any()
+
+
+def test_scorer_groups_never_hold_a_turn_the_templates_symmetry_makes_aligned(
+    tmp_path: Path,
+) -> None:
+    write_cache(tmp_path, 0, "diningtable")
+    src = category_source(tmp_path, "diningtable")
+    g = src.sample_groups(np.random.default_rng(5), 64)
+    d = np.abs(np.asarray(wrap_angle(g["delta_az"].numpy().reshape(64, -1))))[:, 1:]
+    assert (np.minimum(d, 180.0 - d) >= 25.0 - 1.25 - 1e-4).all()
+    # A chair keeps its half-turns (its template has no symmetry).
+    write_cache(tmp_path, 0, "chair")
+    d = np.abs(
+        category_source(tmp_path).sample_groups(np.random.default_rng(5), 64)["delta_az"].numpy()
+    )
+    assert (np.abs(d - 180.0) < 15.0).mean() > 0.1
+
+
+def test_validation_replays_the_choice_among_refined_hypotheses(cache: Path) -> None:
+    src = category_source(cache)
+    cat = src.cats[0]
+    right = T.validate_choice(GridHeads(cat["photo_vp"]), src, per_category=8)  # type: ignore[arg-type]
+    assert right == {
+        "val_choice_k2": 1.0,
+        "val_choice_k8": 1.0,
+        "val_oracle_k2": 1.0,
+        "val_oracle_k8": 1.0,
+    }
+    wrong = T.validate_choice(GridHeads(cat["photo_vp"], turn=90.0), src, per_category=8)  # type: ignore[arg-type]
+    assert wrong["val_oracle_k8"] == 0.0 and wrong["val_choice_k8"] == 0.0
+
+
+@pytest.fixture(scope="module")
+def model_set(cache: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A tiny trained set (2 steps on the test cache), exported as the server loads it."""
+    from ispa_export import onnx_export as E
+
+    root = tmp_path_factory.mktemp("set")
+    ckpt = T.train(config(cache, root / "run", steps=2, val_every=2))
+    E.export(ckpt, root / "models")
+    return root / "models"
+
+
+def test_a_model_set_loads_back_into_heads_that_reproduce_its_networks(model_set: Path) -> None:
+    import onnxruntime as ort
+
+    from ispa_export.onnx_import import heads_from_model_set
+
+    heads = heads_from_model_set(model_set)
+    heads.eval()
+    rng = np.random.default_rng(1)
+    x = {
+        "desc_a": rng.standard_normal((3, N.DESCRIPTOR_DIM, 10, 10)).astype(np.float32),
+        "desc_b": rng.standard_normal((3, N.DESCRIPTOR_DIM, 10, 10)).astype(np.float32),
+        "alpha_b": (rng.random((3, 1, 10, 10)) > 0.5).astype(np.float32),
+        "disparity_features": rng.standard_normal((3, 32, 10, 10)).astype(np.float32),
+    }
+    got = ort.InferenceSession(str(model_set / "pose.onnx")).run(None, x)
+    with torch.no_grad():
+        want = heads.pose(*(torch.from_numpy(v) for v in x.values()))
+    for g, w in zip(got, want, strict=True):
+        np.testing.assert_allclose(g, w.numpy(), atol=1e-4)
+    feats = np.abs(rng.standard_normal((2, 112, 10, 10))).astype(np.float32)
+    got = ort.InferenceSession(str(model_set / "coarse.onnx")).run(None, {"features": feats})
+    with torch.no_grad():
+        want = heads.coarse(torch.from_numpy(feats))
+    for g, w in zip(got, want, strict=True):
+        np.testing.assert_allclose(g, w.numpy(), atol=1e-4)
+
+
+def test_loading_a_model_set_checks_what_it_loaded(
+    model_set: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from ispa_export import onnx_import as I
+
+    real = I._load_part
+    monkeypatch.setattr(  # CNN_D left at its random initialization
+        I,
+        "_load_part",
+        lambda m, mod, pre, skip: (
+            None if mod.__class__.__name__ == "DisparityNet" else real(m, mod, pre, skip)
+        ),
+    )
+    with pytest.raises(ValueError, match="disparity.onnx's disparity_features differs"):
+        I.heads_from_model_set(model_set)
+
+
+def test_a_model_sets_scorer_retrained_alone_leaves_every_other_output(
+    cache: Path, model_set: Path, tmp_path: Path
+) -> None:
+    """--init-from --scorer-only --scorer-branch --scorer-groups --scorer-mined: only the
+    scorer changes; the exported Δ, CNN_G and CNN_D outputs are the model set's."""
+    import onnxruntime as ort
+
+    from ispa_export import onnx_export as E
+
+    cfg = config(
+        cache, tmp_path / "run", steps=2, val_every=2, init_from=str(model_set),
+        scorer_only=True, scorer_branch=True, scorer_groups=2, scorer_mined=True,
+    )  # fmt: skip
+    ckpt = T.train(cfg)
+    E.export(ckpt, tmp_path / "models")
+    state = torch.load(ckpt, map_location="cpu", weights_only=False)
+    assert state["config"]["init_from"] == str(model_set) and state["config"]["scorer_only"]
+    assert 0 <= state["config"]["history"][-1]["val_choice_k8"] <= 1
+    rng = np.random.default_rng(2)
+    for name in ("pose", "coarse", "disparity", "correspondence"):
+        a = ort.InferenceSession(str(model_set / f"{name}.onnx"))
+        b = ort.InferenceSession(str(tmp_path / "models" / f"{name}.onnx"))
+        feeds = {
+            i.name: np.abs(rng.standard_normal([2, *i.shape[1:]])).astype(np.float32)
+            for i in a.get_inputs()
+        }
+        outs = [o.name for o in a.get_outputs()]
+        for o, x, y in zip(outs, a.run(None, feeds), b.run(outs, feeds), strict=True):
+            if o == "aligned":
+                assert not np.allclose(x, y, atol=1e-3)  # a new scorer
+            else:
+                np.testing.assert_allclose(x, y, atol=1e-4, err_msg=f"{name}.{o}")
+
+
+def test_cli_scorer_retraining_flags(monkeypatch: pytest.MonkeyPatch) -> None:
+    seen: list[T.TrainConfig] = []
+    monkeypatch.setattr(T, "train", seen.append)
+    T.main(["--init-from", "models", "--scorer-only", "--scorer-mined", "--scorer-groups", "4"])
+    c = seen[0]
+    assert (c.init_from, c.scorer_only, c.scorer_mined, c.scorer_groups) == (
+        "models",
+        True,
+        True,
+        4,
+    )
+    T.main([])
+    assert (seen[1].init_from, seen[1].scorer_only, seen[1].scorer_mined) == (None, False, False)
