@@ -10,7 +10,7 @@ PROTO := proto/ispa/pose/v1/pose.proto
 needs = @test -e $(1) || { echo "make $@: $(1) is missing: run 'make $(2)' first" >&2; exit 1; }
 
 .PHONY: help setup apt venv serve test test-full grpcurl lint typecheck proto proto-check data sweethome3d generated heldout-generated eval-generated templates cache-generated train-sh3d \
-        cache train export ensemble eval eval-plain eval-apps bench bench-render test-container clean
+        cache train export ensemble generated-scorer train-scorer eval eval-plain eval-apps bench bench-render test-container clean
 
 help: ## List the targets
 	@grep -hE '^[a-zA-Z_-]+:.*## ' $(MAKEFILE_LIST) | awk 'BEGIN {FS = ":.*## "} {printf "  \033[36m%-16s\033[0m %s\n", $$1, $$2}'
@@ -111,6 +111,29 @@ eval-generated: venv ## ispa-eval --meshes on each category of data/heldout-gene
 	    --backgrounds /usr/share/backgrounds/mate/nature --count 50 --seed 7 --guard $(EVAL_GUARD) --max-jump $(EVAL_MAX_JUMP) \
 	    --json build/eval-generated-$$c.json --records build/eval-generated-$$c.jsonl || exit 1; \
 	done
+
+# The scorer's shapes: Infinigen seeds that neither the shipped networks (above) nor the held-out
+# folder use, so the shipped CNN_R fails on them as on a user's furniture (~20 min on 2 cores).
+SCORER_A ?= chair:ChairFactory:1000-1039 chair:OfficeChairFactory:1000-1024 bed:BedFrameFactory:1000-1049
+SCORER_B ?= sofa:SofaFactory:1000-1034 sofa:ArmChairFactory:1000-1014 diningtable:TableDiningFactory:1000-1049
+generated-scorer: venv $(INFINIGEN_VENV)/.installed ## Generate the scorer's Infinigen shapes (seeds 1000+, unseen by the shipped networks) into data/generated-scorer
+	$(INFINIGEN_VENV)/bin/python tools/infinigen/generate.py data/generated-scorer-raw $(SCORER_A) > data/generated-scorer-a.log 2>&1 & \
+	$(INFINIGEN_VENV)/bin/python tools/infinigen/generate.py data/generated-scorer-raw $(SCORER_B) > data/generated-scorer-b.log 2>&1 & wait
+	$(VENV)/bin/ispa-import generated data/generated-scorer-raw --out data/generated-scorer
+
+# The shipped set with its scorer retrained alone, listwise, against the views where the shipped
+# loop ends wrong on shapes it never saw (docs/experiments/sessions.md, session 18).
+SCORER_RUN ?= runs/train-scorer
+SCORER_OUT ?= build/models-scorer
+SCORER_STEPS ?= 2000
+train-scorer: venv ## Retrain the shipped set's scorer alone (make cache generated-scorer first; resumes); exports to SCORER_OUT
+	$(call needs,data/cache/features/bed.npz,cache)
+	$(call needs,data/generated-scorer/index.json,generated-scorer)
+	test -e data/cache/features-scorer/sofa.npz -a -e data/cache/features-scorer/bed.npz || \
+	  $(MAKE) cache-generated GENERATED_INDEX=data/generated-scorer/index.json GENERATED_CACHE=data/cache/features-scorer
+	$(VENV)/bin/ispa-train --init-from models --scorer-only --scorer-branch --scorer-groups 8 --scorer-mined \
+	  --steps $(SCORER_STEPS) --cache data/cache/features --cache data/cache/features-scorer --out $(SCORER_RUN)
+	$(VENV)/bin/ispa-export --checkpoint $(SCORER_RUN)/checkpoint.pt --out $(SCORER_OUT)
 
 data: sweethome3d generated ## All training and evaluation meshes: Sweet Home 3D import + generated furniture
 

@@ -454,6 +454,7 @@ class SmallBatches:
 
     def __init__(self, src: T.PairSource) -> None:
         self.src = src
+        self.cats = src.cats  # the choice replay (validate_choice) reads them directly
         self.splits: list[str] = []
 
     def sample(self, rng: np.random.Generator, batch: int, split: str = "train", **kw: Any) -> dict:
@@ -478,9 +479,11 @@ def test_validate_reports_finite_pair_metrics(source: T.PairSource) -> None:
     assert set(v) == {
         "val_daz_med", "val_daz_med_small", "val_coarse_acc", "val_direct_az_med",
         "val_scorer_acc", "val_scorer_beats_flip", "val_scorer_beats_quarter",
-        "val_scorer_top1_of_8",
+        "val_scorer_top1_of_8", "val_choice_k2", "val_choice_k8", "val_oracle_k2",
+        "val_oracle_k8",
     }  # fmt: skip
     assert 0 <= v["val_daz_med"] <= 180 and 0 <= v["val_direct_az_med"] <= 180
+    assert v["val_choice_k2"] <= v["val_oracle_k2"] <= v["val_oracle_k8"]
     assert 0 <= v["val_coarse_acc"] <= 1
     assert all(0 <= v[k] <= 1 for k in v if k.startswith("val_scorer"))
     assert small.group_splits == ["val"]
