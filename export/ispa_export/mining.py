@@ -125,3 +125,17 @@ def wrong_views(
             > WRONG_DEG
         )
     return out
+
+
+def distinct_views(grid_vp: np.ndarray, views: np.ndarray, apart: float = 10.0) -> list[int]:
+    """``views`` (grid indices) in order, each one left out that lies within ``apart``
+    degrees of azimuth and elevation of one kept before it (the same end of the loop)."""
+    kept: list[int] = []
+    for x in views:
+        az, el = grid_vp[x, 0], grid_vp[x, 1]
+        if all(
+            abs(float(wrap_angle(az - grid_vp[y, 0]))) > apart or abs(el - grid_vp[y, 1]) > apart
+            for y in kept
+        ):
+            kept.append(int(x))
+    return kept

@@ -54,7 +54,7 @@ from tqdm import tqdm
 from ispa_export import networks as N
 from ispa_export.dataset import feature_blocks, grid_multisample, input_size, trunk_name
 from ispa_export.make_templates import SYMMETRY
-from ispa_export.mining import refine_on_grid, wrong_views
+from ispa_export.mining import distinct_views, refine_on_grid, wrong_views
 from ispa_server.geometry import (
     AZIMUTH_BINS,
     COARSE_BINS,
@@ -488,7 +488,7 @@ class PairSource:
                 last, _ = refine_on_grid(mined_by, cat, a, k)
                 wrong = wrong_views(cat, a, last, cat["symmetry"])
                 for i in range(n):
-                    ends = _distinct_views(cat["grid_vp"], last[i][wrong[i]])[: k - 1]
+                    ends = distinct_views(cat["grid_vp"], last[i][wrong[i]])[: k - 1]
                     g[i, 1 : 1 + len(ends)] = ends
                     mined[i, 1 : 1 + len(ends)] = True
             aa, gg = np.repeat(a, k), g.ravel()
@@ -506,20 +506,6 @@ class PairSource:
                 },
             )
         return _stack(parts)
-
-
-def _distinct_views(grid_vp: np.ndarray, views: np.ndarray, apart: float = 10.0) -> list[int]:
-    """``views`` (grid indices) in order, each one left out that lies within ``apart``
-    degrees of azimuth and elevation of one kept before it (the same end of the loop)."""
-    kept: list[int] = []
-    for x in views:
-        az, el = grid_vp[x, 0], grid_vp[x, 1]
-        if all(
-            abs(float(wrap_angle(az - grid_vp[y, 0]))) > apart or abs(el - grid_vp[y, 1]) > apart
-            for y in kept
-        ):
-            kept.append(int(x))
-    return kept
 
 
 def _draw_photos(rng: np.random.Generator, cat: dict[str, Any], n: int, split: str) -> np.ndarray:
