@@ -158,6 +158,10 @@ class Outcome:
     truth with ``--start-at-truth``)."""
     guarded: bool = False
     """The consensus guard (``--guard``) answered the direct estimate instead of the loop's."""
+    box: Box | None = None
+    """The box the photo was aligned in (None: the whole photo)."""
+    photo_size: tuple[int, int] | None = None
+    """The photo's (width, height) in pixels."""
 
     def instance_error_deg(self, symmetry: int = 1) -> float:
         """Final error modulo the template's ``symmetry`` and the instance's own."""
@@ -193,6 +197,10 @@ class Outcome:
             "instance_symmetry": self.instance_symmetry,
             "instance_symmetric_error_deg": round(self.instance_error_deg(symmetry), 3),
             "guarded": self.guarded,
+            "box": None
+            if self.box is None
+            else [round(float(x), 1) for x in (self.box.x0, self.box.y0, self.box.x1, self.box.y1)],
+            "photo_size": None if self.photo_size is None else list(self.photo_size),
         }
 
 
@@ -358,6 +366,8 @@ class Evaluation:
             scores=[c for _, c in res.alternatives] or [res.score],
             start=res.coarse,
             guarded=res.guarded,
+            box=box,
+            photo_size=(int(rgb.shape[1]), int(rgb.shape[0])),
         )
         if self.direct:
             out.direct = self.aligner.direct(pf)

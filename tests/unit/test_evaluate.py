@@ -25,6 +25,7 @@ from ispa_lab.evaluate import (
 )
 from ispa_server.aligner import AlignOptions
 from ispa_server.geometry import Viewpoint
+from ispa_server.preprocess import Box
 
 
 def test_metrics_on_known_errors() -> None:
@@ -268,6 +269,10 @@ def test_records_are_json_lines_of_every_estimate() -> None:
     assert len(r["hypotheses"]) == 2 == len(r["scores"])
     assert r["error_deg"] == pytest.approx(120.0, abs=1e-3)
     assert r["direct"] is None
+    assert r["box"] is None and r["photo_size"] is None  # the whole photo, size not given
+    o.box, o.photo_size = Box(10.0, 20.0, 110.0, 70.0), (160, 120)
+    r = json.loads(json.dumps(o.record()))
+    assert r["box"] == [10.0, 20.0, 110.0, 70.0] and r["photo_size"] == [160, 120]
     # Through the evaluation, errors modulo the template's symmetry come with it.
     t = outcome("diningtable", 178.0, err_direct=5.0)
     rs = evaluation([o, t], {"chair": 1, "diningtable": 2}).records()
