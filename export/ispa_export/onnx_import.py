@@ -103,6 +103,8 @@ def heads_from_model_set(models: str | Path, scorer_branch: bool = False) -> Hea
     if cfg.get("tune_trunk"):
         raise ValueError(f"{folder}: a tuned trunk cannot be loaded back (only frozen-trunk sets)")
     was_branch = bool(cfg.get("scorer_branch", False))
+    if was_branch and not scorer_branch:
+        raise ValueError(f"{folder}'s scorer is a branch of its own: load it with scorer_branch")
     heads = Heads(False, size, trunk, scorer_branch)
     new_scorer = scorer_branch and not was_branch
     for file, attr, prefix in _PARTS:

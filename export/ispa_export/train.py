@@ -25,7 +25,10 @@ instance at v_a; Δ drawn through the inverse μ-law so small differences are co
 the template view nearest to v_a − Δ on the cached grid is I_b; the label is the
 correction v_a − v_b (tilt: ψ_a, since template views are untilted).  With
 ``--pose-max-delta DEG`` CNN_R is trained as a local refiner: Δ's azimuth stays within
-±DEG and the hard negatives train the scorer only.
+±DEG and the hard negatives train the scorer only.  With ``--init-from MODELS
+--scorer-only`` a model set's networks are loaded back (:mod:`ispa_export.onnx_import`)
+and only its scorer trains; ``--scorer-mined`` takes the scorer groups' negatives from
+where the networks' own loop ends wrong (:mod:`ispa_export.mining`).
 
 Checkpoints every ``--ckpt-every`` steps to ``<out>/checkpoint.pt`` and resumes from
 it; validation on held-back training instances every ``--val-every`` steps; a JSON-lines

@@ -1272,3 +1272,16 @@ def test_cli_scorer_retraining_flags(monkeypatch: pytest.MonkeyPatch) -> None:
     )
     T.main([])
     assert (seen[1].init_from, seen[1].scorer_only, seen[1].scorer_mined) == (None, False, False)
+
+
+def test_a_set_with_a_scorer_branch_loads_only_with_its_branch(cache: Path, tmp_path: Path) -> None:
+    from ispa_export import onnx_export as E
+    from ispa_export.onnx_import import heads_from_model_set
+
+    ckpt = T.train(config(cache, tmp_path / "run", steps=1, val_every=1, scorer_branch=True))
+    E.export(ckpt, tmp_path / "models")
+    with pytest.raises(ValueError, match="scorer is a branch of its own"):
+        heads_from_model_set(tmp_path / "models")
+    heads = heads_from_model_set(tmp_path / "models", scorer_branch=True)  # the branch loads too
+    want = torch.load(ckpt, map_location="cpu", weights_only=False)["heads"]
+    assert torch.equal(heads.state_dict()["pose.aligned.6.weight"], want["pose.aligned.6.weight"])
