@@ -8,7 +8,7 @@ adds the folded bias and nothing else (unit scale, zero mean, unit variance).  L
 layers keep their names in the graphs and are loaded by name; convolutions, whose
 folded weights are renamed, in the graph's order, which is the modules' (every shape is
 checked).  :func:`heads_from_model_set` then compares the torch heads with onnxruntime
-on random inputs, as ``ispa-export`` does, and refuses a set it does not reproduce.
+on ``ispa-export``'s random inputs (:func:`~ispa_export.onnx_export.random_inputs`), and refuses a set it does not reproduce.
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ from onnx import numpy_helper
 from torch import nn
 
 from ispa_export import networks as N
-from ispa_export.onnx_export import PARITY_TOLERANCE, specs
+from ispa_export.onnx_export import PARITY_TOLERANCE, random_inputs, specs
 from ispa_export.train import Heads
 from ispa_server.preprocess import INPUT_SIZE
 
@@ -119,14 +119,11 @@ def heads_from_model_set(models: str | Path, scorer_branch: bool = False) -> Hea
 
 def _check_parity(heads: Heads, folder: Path, size: int, new_scorer: bool) -> None:
     heads.eval()
-    rng = np.random.default_rng(0)
     for name, (module, shapes, outputs) in specs(heads, size).items():
         sess = ort.InferenceSession(
             str(folder / f"{name}.onnx"), providers=["CPUExecutionProvider"]
         )
-        feeds = {k: rng.standard_normal((2, *s)).astype(np.float32) for k, s in shapes.items()}
-        if "alpha_b" in feeds:
-            feeds["alpha_b"] = (feeds["alpha_b"] > 0).astype(np.float32)
+        feeds = random_inputs(shapes, 2, 0)
         got = sess.run(None, feeds)
         module.eval()
         with torch.no_grad():
