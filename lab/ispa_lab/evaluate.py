@@ -162,6 +162,9 @@ class Outcome:
     """The box the photo was aligned in (None: the whole photo)."""
     photo_size: tuple[int, int] | None = None
     """The photo's (width, height) in pixels."""
+    models: str | None = None
+    """Folder of the model set that aligned the photo (``--models`` or the category's
+    ``--category-models``)."""
 
     def instance_error_deg(self, symmetry: int = 1) -> float:
         """Final error modulo the template's ``symmetry`` and the instance's own."""
@@ -197,6 +200,7 @@ class Outcome:
             "instance_symmetry": self.instance_symmetry,
             "instance_symmetric_error_deg": round(self.instance_error_deg(symmetry), 3),
             "guarded": self.guarded,
+            "models": self.models,
             "box": None
             if self.box is None
             else [round(float(x), 1) for x in (self.box.x0, self.box.y0, self.box.x1, self.box.y1)],
@@ -318,12 +322,40 @@ class Evaluation:
     start_at_truth: bool = False
     """Start the loop at each photo's true viewpoint (``--start-at-truth``), a diagnostic:
     how far CNN_R walks away from a perfect start is the loop's floor on these shapes."""
+    category_models: dict[str, ModelSet] = field(default_factory=dict)
+    """Per-category model sets (``--category-models C=DIR``): photos of C are aligned by
+    that set instead of ``models`` (per-category networks, the paper's iSPA-Net, against
+    one shared set, its iSPA-Net_S)."""
     outcomes: list[Outcome] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        for c, m in self.category_models.items():
+            if c not in self.templates.categories:
+                raise ValueError(f"no template of category {c!r} for its model set")
+            for what in ("input_size", "template_multisample"):
+                if getattr(m.manifest, what) != getattr(self.models.manifest, what):
+                    raise ValueError(
+                        f"{c}'s model set has another {what} than --models "
+                        f"({getattr(m.manifest, what)} against {getattr(self.models.manifest, what)})"
+                    )
+        self._aligners: dict[str, Aligner] = {}
 
     @functools.cached_property
     def aligner(self) -> Aligner:
         """The server's aligner with the models' bins."""
         return self.models.aligner()
+
+    def models_for(self, category: str) -> ModelSet:
+        """The model set that aligns photos of ``category``."""
+        return self.category_models.get(category, self.models)
+
+    def aligner_for(self, category: str) -> Aligner:
+        """:attr:`aligner`, or the aligner of the category's own model set."""
+        if category not in self.category_models:
+            return self.aligner
+        if category not in self._aligners:
+            self._aligners[category] = self.category_models[category].aligner()
+        return self._aligners[category]
 
     @property
     def template_size(self) -> int:
@@ -341,11 +373,12 @@ class Evaluation:
     ) -> Outcome:
         """Align one photo as the server does, record and return its :class:`Outcome`."""
         t0 = time.perf_counter()
-        pf = self.aligner.photo_features(rgb, box)
+        aligner = self.aligner_for(category)
+        pf = aligner.photo_features(rgb, box)
         opts = self.options
         if self.start_at_truth:
             opts = replace(opts, start=Viewpoint(truth.azimuth, truth.elevation, truth.tilt))
-        res = self.aligner.align_features(tr, pf, opts)
+        res = aligner.align_features(tr, pf, opts)
         ms = (time.perf_counter() - t0) * 1000
         steps = res.trajectory
         # The k = 1 answer is hypothesis 0; its first step is not kept when
@@ -354,7 +387,7 @@ class Evaluation:
             category=category,
             mesh=name,
             truth=truth,
-            coarse=self.aligner.coarse(pf, 1)[0][0],
+            coarse=aligner.coarse(pf, 1)[0][0],
             first=steps[0].updated,
             final=res.viewpoint,
             final_k1=res.alternatives[0][0] if res.alternatives else res.viewpoint,
@@ -368,9 +401,10 @@ class Evaluation:
             guarded=res.guarded,
             box=box,
             photo_size=(int(rgb.shape[1]), int(rgb.shape[0])),
+            models=str(self.models_for(category).networks.root),
         )
         if self.direct:
-            out.direct = self.aligner.direct(pf)
+            out.direct = aligner.direct(pf)
         self.outcomes.append(out)
         return out
 
@@ -386,7 +420,7 @@ class Evaluation:
         ``misses``, picture every photo more than 30° off (modulo the template's symmetry)."""
         rng = np.random.default_rng(seed)
         template = self.templates.for_category(category)
-        tr = self.models.template_renderer(
+        tr = self.models_for(category).template_renderer(
             template, self.template_size, multisample=self.template_multisample
         )
         pr = TemplateRenderer(meshes[0][1], PHOTO_SIZE, yfov_deg=self.photo_fov_deg)
@@ -422,7 +456,7 @@ class Evaluation:
             by_cat.setdefault(ph.category, []).append(ph)
         for category, group in sorted(by_cat.items()):
             template = self.templates.for_category(category)
-            tr = self.models.template_renderer(
+            tr = self.models_for(category).template_renderer(
                 template, self.template_size, multisample=self.template_multisample
             )
             try:
@@ -649,6 +683,27 @@ def write_model_card(path: Path, rep: dict[str, Any], command: str) -> None:
     path.write_text(head + begin + body + end + tail)
 
 
+def make_evaluation(
+    evaluation: Callable[..., Evaluation],
+    a: argparse.Namespace,
+    models: ModelSet,
+    category_models: dict[str, ModelSet],
+    opts: AlignOptions,
+) -> Evaluation:
+    """The CLI's :class:`Evaluation` (``evaluation`` is the class or a factory of one)."""
+    return evaluation(
+        models=models,
+        templates=TemplateRegistry.load(a.templates),
+        backgrounds=load_backgrounds(a.backgrounds) if a.photos is None else [],
+        options=opts,
+        direct=a.method in ("direct", "both"),
+        template_multisample=a.template_multisample,
+        photo_fov_deg=a.photo_fov,
+        start_at_truth=a.start_at_truth,
+        **({"category_models": category_models} if category_models else {}),
+    )
+
+
 def main(argv: list[str] | None = None, evaluation: Callable[..., Evaluation] = Evaluation) -> None:
     """CLI of ``ispa-eval``."""
     ap = argparse.ArgumentParser(prog="ispa-eval", description=__doc__)
@@ -672,6 +727,14 @@ def main(argv: list[str] | None = None, evaluation: Callable[..., Evaluation] = 
     ap.add_argument("--count", type=int, default=50, help="photos per category")
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--models", type=Path, default=Path("models"))
+    ap.add_argument(
+        "--category-models",
+        action="append",
+        default=[],
+        metavar="CATEGORY=DIR",
+        help="align the photos of CATEGORY with the model set in DIR instead of --models "
+        "(repeatable: per-category networks)",
+    )
     ap.add_argument("--templates", type=Path, default=Path("templates"))
     ap.add_argument("--max-iterations", type=int, default=10)
     ap.add_argument("--tau", type=float, default=1.0)
@@ -746,6 +809,14 @@ def main(argv: list[str] | None = None, evaluation: Callable[..., Evaluation] = 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
     models = ModelSet.load(a.models, threads=a.threads)
+    category_models: dict[str, ModelSet] = {}
+    for spec in a.category_models:
+        cat, sep, folder = spec.partition("=")
+        if not sep or not cat or not folder:
+            ap.error(f"--category-models takes CATEGORY=DIR, not {spec!r}")
+        if cat in category_models:
+            ap.error(f"--category-models names {cat} twice")
+        category_models[cat] = ModelSet.load(folder, threads=a.threads)
     if a.template_multisample is None:  # render templates as the networks saw them
         a.template_multisample = models.template_multisample
     opts = AlignOptions(
@@ -760,16 +831,10 @@ def main(argv: list[str] | None = None, evaluation: Callable[..., Evaluation] = 
         mirror_average=a.mirror_average,
         guard_deg=a.guard,
     )
-    ev = evaluation(
-        models=models,
-        templates=TemplateRegistry.load(a.templates),
-        backgrounds=load_backgrounds(a.backgrounds) if a.photos is None else [],
-        options=opts,
-        direct=a.method in ("direct", "both"),
-        template_multisample=a.template_multisample,
-        photo_fov_deg=a.photo_fov,
-        start_at_truth=a.start_at_truth,
-    )
+    try:
+        ev = make_evaluation(evaluation, a, models, category_models, opts)
+    except ValueError as exc:
+        ap.error(str(exc))
     rng = np.random.default_rng(a.seed)
     groups: dict[str, list[tuple[str, trimesh.Scene]]] = {}
     if a.photos is not None:

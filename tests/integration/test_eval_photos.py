@@ -283,3 +283,40 @@ def test_appearance_symmetry_sees_what_a_photo_can_tell_apart() -> None:
             assert appearance_symmetry(r) == order, name
     finally:
         r.close()
+
+
+def test_category_models_align_their_category_with_their_own_set(
+    photo_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``--category-models sofa=DIR``: the sofa photo is aligned by DIR's set, the chairs by
+    ``--models``; the records say which. DIR is a copy of the shipped set, so the answers
+    must equal a run without the option; a set of another input size is refused."""
+    import shutil
+
+    other = tmp_path / "sofa-models"
+    shutil.copytree(MODELS, other)
+    common = ["--photos", str(photo_dir), "--templates", str(TEMPLATES), "--models", str(MODELS),
+              "--max-iterations", "2", "--hypotheses", "1", "--threads", "1"]  # fmt: skip
+    runs = {}
+    for name, extra in (("plain", []), ("split", ["--category-models", f"sofa={other}"])):
+        rec = tmp_path / f"{name}.jsonl"
+        try:
+            main([*common, "--records", str(rec), *extra])
+        except RendererUnavailable as exc:
+            pytest.skip(f"no offscreen OpenGL: {exc}")
+        runs[name] = [json.loads(line) for line in rec.read_text().splitlines()]
+    by_cat = {r["category"]: r["models"] for r in runs["split"]}
+    assert by_cat == {"chair": str(MODELS), "sofa": str(other)}
+    assert {r["models"] for r in runs["plain"]} == {str(MODELS)}
+    assert [r["final"] for r in runs["split"]] == [r["final"] for r in runs["plain"]]
+
+    manifest = json.loads((other / "manifest.json").read_text())
+    manifest["input_size"] = 224
+    (other / "manifest.json").write_text(json.dumps(manifest))
+    capsys.readouterr()
+    with pytest.raises(SystemExit):
+        main([*common, "--category-models", f"sofa={other}"])
+    assert "another input_size than --models (224 against 160)" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main([*common, "--category-models", f"stool={MODELS}"])
+    assert "no template of category 'stool'" in capsys.readouterr().err
