@@ -30,6 +30,7 @@ from ispa_client.retry import RetryPolicy
 from ispa_client.types import (
     AlignmentResult,
     AlignmentStep,
+    HypothesisResult,
     PartsResult,
     RelativeViewpoint,
     ServingStatus,
@@ -47,6 +48,7 @@ __all__ = [
     "AlignStream",
     "AlignmentResult",
     "AlignmentStep",
+    "HypothesisResult",
     "AsyncAlignStream",
     "AsyncPoseClient",
     "AsyncSession",

@@ -14,6 +14,7 @@ from ispa_client.images import ImageLike, to_proto_image
 from ispa_client.types import (
     AlignmentResult,
     AlignmentStep,
+    HypothesisResult,
     PartsResult,
     RelativeViewpoint,
     SessionOptions,
@@ -224,6 +225,10 @@ def alignment(m: pose_pb2.AlignResponse) -> AlignmentResult:
         hypothesis=m.hypothesis,
         silhouette_png=m.silhouette_png,
         guarded=m.guarded,
+        hypotheses=tuple(
+            HypothesisResult(index=h.index, viewpoint=viewpoint(h.viewpoint), score=h.score)
+            for h in m.hypotheses
+        ),
     )
 
 

@@ -582,6 +582,13 @@ def _print_alignment(r: AlignmentResult) -> None:
     )
     if r.guarded:
         _out("final = the direct classifier's estimate (the consensus guard: the loop walked away)")
+    alt = r.runner_up()
+    if alt is not None:
+        v = alt.viewpoint
+        _out(
+            f"runner-up: hypothesis {alt.index}, az {v.azimuth:.1f} el {v.elevation:.1f} "
+            f"tilt {v.tilt:.1f}, score {alt.score:.2f} (of {len(r.hypotheses)} hypotheses)"
+        )
 
 
 def _progress(step: AlignmentStep) -> str:

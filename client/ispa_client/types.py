@@ -91,6 +91,18 @@ class AlignmentStep:
 
 
 @dataclass(frozen=True)
+class HypothesisResult:
+    """How one refined hypothesis ended (``AlignmentResult.hypotheses``)."""
+
+    index: int
+    """0-based hypothesis index, as in ``AlignmentStep.hypothesis``."""
+    viewpoint: Viewpoint
+    """Its final estimate."""
+    score: float
+    """Its alignment confidence in [0, 1]; the result is the hypothesis scored highest."""
+
+
+@dataclass(frozen=True)
 class AlignmentResult:
     """The outcome of one alignment."""
 
@@ -114,6 +126,15 @@ class AlignmentResult:
     guarded: bool = False
     """The consensus guard answered the direct classifier's estimate: ``viewpoint`` is then
     not the last step of ``trajectory``."""
+    hypotheses: tuple[HypothesisResult, ...] = ()
+    """How every hypothesis refined ended, in index order (one per start: the session's
+    ``coarse_hypotheses``, twice as many with ``flip_hypotheses``); the runners-up are the
+    alternatives the service weighed, e.g. a front/back turn."""
+
+    def runner_up(self) -> HypothesisResult | None:
+        """The best-scored hypothesis other than the returned one (None with one)."""
+        others = [h for h in self.hypotheses if h.index != self.hypothesis]
+        return max(others, key=lambda h: h.score) if others else None
 
     def silhouette(self) -> np.ndarray | None:
         """Decode ``silhouette_png``.

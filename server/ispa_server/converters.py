@@ -199,6 +199,10 @@ def align_response(a: Alignment) -> pose_pb2.AlignResponse:
         template_id=a.template_id,
         hypothesis=r.hypothesis,
         guarded=r.guarded,
+        hypotheses=[
+            pose_pb2.HypothesisResult(index=i, viewpoint=viewpoint_msg(v), score=float(c))
+            for i, (v, c) in enumerate(r.alternatives)
+        ],
     )
 
 

@@ -197,6 +197,7 @@ def test_flip_hypotheses_session_refines_each_start_and_its_turn(
         ) as s:
             assert s.options.flip_hypotheses is True and s.options.coarse_hypotheses == 2
             steps = list(s.align_stream(heldout_chair.rgb, box=heldout_chair.box))
+            r = s.align(heldout_chair.rgb, box=heldout_chair.box)
         with client.session("chair") as plain:
             assert plain.options.flip_hypotheses is False  # the server's default
     assert {st.hypothesis for st in steps} == {0, 1, 2, 3}
@@ -204,6 +205,17 @@ def test_flip_hypotheses_session_refines_each_start_and_its_turn(
     for h in (0, 1):  # hypotheses 2 and 3 are 0 and 1 turned by 180°
         gap = (starts[h + 2] - starts[h]) % 360.0
         assert gap == pytest.approx(180.0, abs=1e-6)
+    # The response lists how all four ended; the answer is the best scored of them, and
+    # each hypothesis ends where its own steps in the stream ended.
+    assert [h.index for h in r.hypotheses] == [0, 1, 2, 3]
+    best = max(r.hypotheses, key=lambda h: h.score)
+    assert r.hypothesis == best.index and r.score == pytest.approx(best.score)
+    assert r.viewpoint.azimuth == pytest.approx(best.viewpoint.azimuth, abs=1e-6)
+    last = {st.hypothesis: st.updated for st in steps}
+    for h in r.hypotheses:
+        assert h.viewpoint.azimuth == pytest.approx(last[h.index].azimuth, abs=1e-6)
+    alt = r.runner_up()
+    assert alt is not None and alt.index != r.hypothesis and alt.score <= r.score
 
 
 def test_stream_yields_every_iteration_then_the_unary_result(

@@ -173,6 +173,10 @@ class FakePose(pose_pb2_grpc.PoseServiceServicer):
                 decode_ms=1, features_ms=2, coarse_ms=3, render_ms=6, inference_ms=9, total_ms=22
             ),
             template_id="chair-0001",
+            hypotheses=[
+                pose_pb2.HypothesisResult(index=0, viewpoint=steps[-1].updated, score=0.8),
+                pose_pb2.HypothesisResult(index=1, viewpoint=_vp(-150.0, 12.0, 0.0), score=0.3),
+            ],
         )
         if request.return_silhouette:
             w, h = _image_size(request.image)
@@ -508,6 +512,8 @@ def test_cli_json_outputs_parse(target: str, capsys, png_path: str, tmp_path) ->
         "--json",
     )
     assert out["iterations"] == 2 and len(out["trajectory"]) == 2
+    assert [(h["index"], h["score"]) for h in out["hypotheses"]] == [(0, 0.8), (1, 0.3)]
+    assert out["hypotheses"][1]["viewpoint"]["azimuth"] == -150.0
     assert set(out["viewpoint"]) == {"azimuth", "elevation", "tilt", "distance"}
     assert "silhouette_png" not in out
 
@@ -540,6 +546,9 @@ def test_cli_human_output_and_overlay(target: str, capsys, png_path: str, tmp_pa
     assert cli_main([*args, "--overlay", str(overlay)]) == 0
     out = capsys.readouterr().out
     assert "final" in out and "converged after 3 iterations" in out
+    assert (
+        "runner-up: hypothesis 1, az -150.0 el 12.0 tilt 0.0, score 0.30 (of 2 hypotheses)" in out
+    )
     with Image.open(overlay) as im:
         assert im.size == (64, 48) and im.mode == "RGB"
     assert cli_main(["templates", "--server", target]) == 0

@@ -123,6 +123,16 @@ def test_align_response() -> None:
     t = msg.trajectory[0].timings
     assert (t.render_ms, t.inference_ms, t.total_ms) == (3.0, 3.0, 6.0)
     assert msg.silhouette_png == b"" and msg.timings.total_ms == 6
+    assert msg.hypotheses == []  # a result without alternatives lists none
+
+
+def test_align_response_lists_every_hypothesis_in_index_order() -> None:
+    others = ((Viewpoint(-170, 8, 0), 0.4), (Viewpoint(12, 6, 1), 0.7), (Viewpoint(95, 9, 2), 0.2))
+    r = dataclasses.replace(_result(), hypothesis=1, alternatives=others)
+    msg = conv.align_response(Alignment(r, "chair-chair"))
+    got = [(h.index, h.viewpoint.azimuth, h.viewpoint.tilt, h.score) for h in msg.hypotheses]
+    assert got == [(0, -170, 0, 0.4), (1, 12, 1, 0.7), (2, 95, 2, 0.2)]
+    assert msg.hypothesis == 1 and msg.hypotheses[msg.hypothesis].score == msg.score
 
 
 @pytest.mark.parametrize(

@@ -210,8 +210,18 @@ class AlignmentStep(_message.Message):
     hypothesis: int
     def __init__(self, index: _Optional[int] = ..., rendered: _Optional[_Union[Viewpoint, _Mapping]] = ..., delta: _Optional[_Union[ViewpointDelta, _Mapping]] = ..., updated: _Optional[_Union[Viewpoint, _Mapping]] = ..., timings: _Optional[_Union[StepTimings, _Mapping]] = ..., hypothesis: _Optional[int] = ...) -> None: ...
 
+class HypothesisResult(_message.Message):
+    __slots__ = ("index", "viewpoint", "score")
+    INDEX_FIELD_NUMBER: _ClassVar[int]
+    VIEWPOINT_FIELD_NUMBER: _ClassVar[int]
+    SCORE_FIELD_NUMBER: _ClassVar[int]
+    index: int
+    viewpoint: Viewpoint
+    score: float
+    def __init__(self, index: _Optional[int] = ..., viewpoint: _Optional[_Union[Viewpoint, _Mapping]] = ..., score: _Optional[float] = ...) -> None: ...
+
 class AlignResponse(_message.Message):
-    __slots__ = ("viewpoint", "trajectory", "converged", "iterations", "coarse", "score", "timings", "silhouette_png", "template_id", "hypothesis", "guarded")
+    __slots__ = ("viewpoint", "trajectory", "converged", "iterations", "coarse", "score", "timings", "silhouette_png", "template_id", "hypothesis", "guarded", "hypotheses")
     VIEWPOINT_FIELD_NUMBER: _ClassVar[int]
     TRAJECTORY_FIELD_NUMBER: _ClassVar[int]
     CONVERGED_FIELD_NUMBER: _ClassVar[int]
@@ -223,6 +233,7 @@ class AlignResponse(_message.Message):
     TEMPLATE_ID_FIELD_NUMBER: _ClassVar[int]
     HYPOTHESIS_FIELD_NUMBER: _ClassVar[int]
     GUARDED_FIELD_NUMBER: _ClassVar[int]
+    HYPOTHESES_FIELD_NUMBER: _ClassVar[int]
     viewpoint: Viewpoint
     trajectory: _containers.RepeatedCompositeFieldContainer[AlignmentStep]
     converged: bool
@@ -234,7 +245,8 @@ class AlignResponse(_message.Message):
     template_id: str
     hypothesis: int
     guarded: bool
-    def __init__(self, viewpoint: _Optional[_Union[Viewpoint, _Mapping]] = ..., trajectory: _Optional[_Iterable[_Union[AlignmentStep, _Mapping]]] = ..., converged: _Optional[bool] = ..., iterations: _Optional[int] = ..., coarse: _Optional[_Union[Viewpoint, _Mapping]] = ..., score: _Optional[float] = ..., timings: _Optional[_Union[Timings, _Mapping]] = ..., silhouette_png: _Optional[bytes] = ..., template_id: _Optional[str] = ..., hypothesis: _Optional[int] = ..., guarded: _Optional[bool] = ...) -> None: ...
+    hypotheses: _containers.RepeatedCompositeFieldContainer[HypothesisResult]
+    def __init__(self, viewpoint: _Optional[_Union[Viewpoint, _Mapping]] = ..., trajectory: _Optional[_Iterable[_Union[AlignmentStep, _Mapping]]] = ..., converged: _Optional[bool] = ..., iterations: _Optional[int] = ..., coarse: _Optional[_Union[Viewpoint, _Mapping]] = ..., score: _Optional[float] = ..., timings: _Optional[_Union[Timings, _Mapping]] = ..., silhouette_png: _Optional[bytes] = ..., template_id: _Optional[str] = ..., hypothesis: _Optional[int] = ..., guarded: _Optional[bool] = ..., hypotheses: _Optional[_Iterable[_Union[HypothesisResult, _Mapping]]] = ...) -> None: ...
 
 class AlignStreamResponse(_message.Message):
     __slots__ = ("step", "result")
