@@ -20,6 +20,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ispa_client.angles import geodesic_error_deg
+
 
 @dataclass(frozen=True)
 class Viewpoint:
@@ -131,9 +133,16 @@ class AlignmentResult:
     ``coarse_hypotheses``, twice as many with ``flip_hypotheses``); the runners-up are the
     alternatives the service weighed, e.g. a front/back turn."""
 
-    def runner_up(self) -> HypothesisResult | None:
-        """The best-scored hypothesis other than the returned one (None with one)."""
-        others = [h for h in self.hypotheses if h.index != self.hypothesis]
+    def runner_up(self, apart_deg: float = 30.0) -> HypothesisResult | None:
+        """The best-scored hypothesis that ended more than ``apart_deg`` (geodesic) from
+        the answer: the alternative the service weighed, e.g. a front/back turn. None
+        when every hypothesis ended near the answer (or there is one)."""
+        others = [
+            h
+            for h in self.hypotheses
+            if h.index != self.hypothesis
+            and geodesic_error_deg(h.viewpoint, self.viewpoint) > apart_deg
+        ]
         return max(others, key=lambda h: h.score) if others else None
 
     def silhouette(self) -> np.ndarray | None:

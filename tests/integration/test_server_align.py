@@ -214,7 +214,7 @@ def test_flip_hypotheses_session_refines_each_start_and_its_turn(
     last = {st.hypothesis: st.updated for st in steps}
     for h in r.hypotheses:
         assert h.viewpoint.azimuth == pytest.approx(last[h.index].azimuth, abs=1e-6)
-    alt = r.runner_up()
+    alt = r.runner_up(apart_deg=0.0)  # every other hypothesis counts
     assert alt is not None and alt.index != r.hypothesis and alt.score <= r.score
 
 

@@ -138,3 +138,28 @@ def test_error_class_fallback_and_str() -> None:
     e = errors.InvalidArgument("bad box")
     assert str(e) == "bad box" and e.code is None
     assert str(errors.NotFound("x", grpc.StatusCode.NOT_FOUND)) == "NOT_FOUND: x"
+
+
+def test_runner_up_is_the_best_scored_hypothesis_that_ended_elsewhere() -> None:
+    vp = types.Viewpoint
+
+    def result(*hyps: tuple[float, float], answer: int = 0) -> types.AlignmentResult:
+        hs = tuple(
+            types.HypothesisResult(index=i, viewpoint=vp(az, 10.0, 0.0), score=sc)
+            for i, (az, sc) in enumerate(hyps)
+        )
+        t = types.Timings(0, 0, 0, 0, 0, 0)
+        return types.AlignmentResult(
+            viewpoint=hs[answer].viewpoint, trajectory=(), converged=True, iterations=1,
+            coarse=hs[answer].viewpoint, score=hs[answer].score, timings=t,
+            hypothesis=answer, hypotheses=hs,
+        )  # fmt: skip
+
+    # The turned hypothesis at -150° is the runner-up, not the better-scored one that
+    # ended 5° from the answer.
+    r = result((30.0, 0.9), (35.0, 0.8), (-150.0, 0.4))
+    assert r.runner_up() == r.hypotheses[2]
+    assert r.runner_up(apart_deg=0.0) == r.hypotheses[1]
+    assert result((30.0, 0.9), (32.0, 0.5)).runner_up() is None  # they agree
+    assert result((30.0, 0.9)).runner_up() is None
+    assert result((-150.0, 0.4), (30.0, 0.9), answer=1).runner_up().index == 0
