@@ -9,7 +9,7 @@ PROTO := proto/ispa/pose/v1/pose.proto
 # $(call needs,FILE,TARGET): stop with one line when FILE, which TARGET makes, is missing.
 needs = @test -e $(1) || { echo "make $@: $(1) is missing: run 'make $(2)' first" >&2; exit 1; }
 
-.PHONY: help setup apt venv serve test test-full grpcurl lint typecheck proto proto-check data sweethome3d generated heldout-generated eval-generated templates cache-generated train-sh3d \
+.PHONY: help setup apt venv serve test test-full grpcurl lint typecheck proto proto-check data sweethome3d sweethome3d-nonfree cache-nonfree eval-nonfree generated heldout-generated eval-generated templates cache-generated train-sh3d \
         cache train export ensemble generated-scorer train-scorer eval eval-plain eval-apps bench bench-render test-container clean
 
 help: ## List the targets
@@ -62,6 +62,21 @@ sweethome3d: data/sweethome3d/index.json ## Import Sweet Home 3D furniture into 
 data/sweethome3d/index.json: | venv
 	$(VENV)/bin/ispa-import sweethome3d --out data/sweethome3d --cache data/cache
 
+# Debian's sweethome3d-furniture-nonfree (users' contributions, Free Art License 1.3): 27 training
+# and 24 held-out shapes by the committed export/ispa_export/sweethome3d_nonfree_split.json.
+# ispa-import fetches it with a private apt configuration when the machine's sources lack non-free.
+sweethome3d-nonfree: data/sweethome3d-nonfree/index.json ## Import Sweet Home 3D's non-free catalogs into data/sweethome3d-nonfree (train + held-out; ~1 min, 39 MB)
+
+data/sweethome3d-nonfree/index.json: | venv
+	$(VENV)/bin/ispa-import sweethome3d --library nonfree --out data/sweethome3d-nonfree --cache data/cache
+
+NONFREE_PHOTOS ?= 3000
+cache-nonfree: sweethome3d-nonfree ## Render and featurize the shipped recipe on the non-free training shapes into data/cache/features-nonfree
+	$(PY) -m ispa_export.dataset --category chair --category bed --photos $(NONFREE_PHOTOS) \
+	  --index data/sweethome3d-nonfree/index.json --cache data/cache/features-nonfree & \
+	$(PY) -m ispa_export.dataset --category sofa --category diningtable --photos $(NONFREE_PHOTOS) \
+	  --index data/sweethome3d-nonfree/index.json --cache data/cache/features-nonfree & wait
+
 INFINIGEN_VENV ?= .venv-infinigen
 # category:Factory:first-last seeds; two processes, split by category (see tools/infinigen/generate.py),
 # about 30 min on 2 cores. About 290 per category are kept (broken seeds are rejected), so that
@@ -104,6 +119,11 @@ heldout-generated: $(INFINIGEN_VENV)/.installed ## Generate the held-out Infinig
 # than 45 degrees (ISPA_DEFAULT_MAX_JUMP_DEG; EVAL_MAX_JUMP=180 takes every step).
 EVAL_GUARD ?= 0
 EVAL_MAX_JUMP ?= 45
+eval-nonfree: sweethome3d-nonfree ## make eval's protocol on the non-free catalogs' held-out shapes; writes build/eval-nonfree.json
+	$(VENV)/bin/ispa-eval --index data/sweethome3d-nonfree/index.json --split test \
+	  --backgrounds /usr/share/backgrounds/mate/nature --count 50 --seed 7 --guard $(EVAL_GUARD) --max-jump $(EVAL_MAX_JUMP) \
+	  --json build/eval-nonfree.json --records build/eval-nonfree.jsonl
+
 eval-generated: venv ## ispa-eval --meshes on each category of data/heldout-generated; writes build/eval-generated-<category>.json
 	$(call needs,data/heldout-generated/chair,heldout-generated)
 	for c in chair sofa diningtable bed; do \

@@ -8,6 +8,11 @@ Two sources:
   Sweet Home 3D's frame (y up, front +z) to ours (+z up, front −y) and writes GLB files
   plus ``index.json``.  The split (template / train / test) is fixed by the committed
   ``sweethome3d_split.json`` so held-out instances never leak into training.
+* ``ispa-import sweethome3d --library nonfree --out data/sweethome3d-nonfree`` does the
+  same for Debian's ``sweethome3d-furniture-nonfree`` (users' contributions under the Free
+  Art License 1.3, in Debian's non-free area, which it fetches with a private apt
+  configuration when the machine's sources lack that area): train and test instances
+  by ``sweethome3d_nonfree_split.json``, no templates.
 * ``ispa-import folder DIR --category chair --up z --front=-y`` converts any folder of
   OBJ/PLY/GLB/OFF meshes (users' own CAD models) the same way.
 * ``ispa-import generated DIR`` imports procedurally generated training meshes laid out as
@@ -23,6 +28,7 @@ import logging
 import re
 import subprocess
 import zipfile
+from collections import Counter
 from dataclasses import asdict, dataclass
 from importlib import resources
 from pathlib import Path
@@ -38,6 +44,27 @@ log = logging.getLogger(__name__)
 PACKAGE = "sweethome3d-furniture"
 SPLIT_FILE = "sweethome3d_split.json"
 SH3D_UP, SH3D_FRONT = "y", "+z"
+
+
+@dataclass(frozen=True)
+class Library:
+    """A Debian package of Sweet Home 3D catalogs and the committed split of its entries."""
+
+    package: str
+    split_file: str
+    area: str  # Debian archive area the package is in
+
+
+LIBRARIES = {
+    "free": Library(PACKAGE, SPLIT_FILE, "main"),
+    "nonfree": Library(
+        "sweethome3d-furniture-nonfree", "sweethome3d_nonfree_split.json", "non-free"
+    ),
+}
+# Where apt-get download looks when the machine's own sources lack the package's area.
+DEBIAN_MIRROR = "http://deb.debian.org/debian"
+DEBIAN_SUITE = "bookworm"
+DEBIAN_KEYRING = Path("/usr/share/keyrings/debian-archive-keyring.gpg")
 
 
 @dataclass(frozen=True)
@@ -76,6 +103,8 @@ LICENCES = {
     "KatorLegaz": "CC-BY-3.0-US (Andrew Kator & Jennifer Legaz)",
     "Reallusion": "CC-BY-3.0-US (Reallusion)",
     "Scopia": "CC-BY-3.0 (Scopia Visual Interfaces Systems)",
+    "Contributions": "Free-Art-1.3 (Sweet Home 3D contributors, named in debian/copyright)",
+    "LucaPresidente": "Free-Art-1.3 (LucaPresidente)",
 }
 
 
@@ -108,18 +137,55 @@ def parse_catalog(name: str, text: str) -> list[CatalogEntry]:
     return out
 
 
-def obtain_package(cache: Path) -> Path:
-    """Download and extract the Debian package into ``cache``; return the furniture folder."""
-    furniture = cache / "extracted" / "usr/share/sweethome3d/furniture"
+def obtain_package(cache: Path, library: Library = LIBRARIES["free"]) -> Path:
+    """Download and extract ``library``'s Debian package into ``cache``; return its furniture folder."""
+    # The free package keeps the folder it always had, so existing caches stay valid.
+    base = cache if library.package == PACKAGE else cache / library.package
+    furniture = base / "extracted" / "usr/share/sweethome3d/furniture"
     if furniture.is_dir() and any(furniture.glob("*.sh3f")):
         return furniture
-    cache.mkdir(parents=True, exist_ok=True)
-    debs = sorted(cache.glob(f"{PACKAGE}_*.deb"))
+    base.mkdir(parents=True, exist_ok=True)
+    debs = sorted(base.glob(f"{library.package}_*.deb"))
     if not debs:
-        subprocess.run(["apt-get", "download", PACKAGE], cwd=cache, check=True)
-        debs = sorted(cache.glob(f"{PACKAGE}_*.deb"))
-    subprocess.run(["dpkg-deb", "-x", str(debs[-1]), str(cache / "extracted")], check=True)
+        download_package(library, base)
+        debs = sorted(base.glob(f"{library.package}_*.deb"))
+    subprocess.run(["dpkg-deb", "-x", str(debs[-1]), str(base / "extracted")], check=True)
     return furniture
+
+
+def download_package(library: Library, dest: Path) -> None:
+    """``apt-get download`` the package into ``dest``.
+
+    A package outside Debian's main area (``non-free``) is usually not in the machine's
+    sources. Then apt fetches it through a private configuration under ``dest/apt``:
+    Debian's mirror and suite with that area, its own package lists, and the machine's
+    Debian archive keyring, so the download is verified as usual and the system's apt
+    setup is left alone.
+    """
+    if subprocess.run(["apt-get", "download", library.package], cwd=dest).returncode == 0:
+        return
+    if library.area == "main" or not DEBIAN_KEYRING.is_file():
+        raise RuntimeError(f"apt-get download {library.package} failed")
+    conf = dest.resolve() / "apt"
+    (conf / "sources.list.d").mkdir(parents=True, exist_ok=True)
+    (conf / "lists" / "partial").mkdir(parents=True, exist_ok=True)
+    (conf / "archives" / "partial").mkdir(parents=True, exist_ok=True)
+    (conf / "sources.list.d" / "debian.sources").write_text(
+        f"Types: deb\nURIs: {DEBIAN_MIRROR}\nSuites: {DEBIAN_SUITE}\n"
+        f"Components: {library.area}\nSigned-By: {DEBIAN_KEYRING}\n"
+    )
+    opts = [
+        "-o", "Dir::Etc::SourceList=/dev/null",
+        "-o", f"Dir::Etc::SourceParts={conf / 'sources.list.d'}",
+        "-o", f"Dir::State::Lists={conf / 'lists'}",
+        "-o", f"Dir::Cache={conf}",
+        "-o", "Dir::Cache::pkgcache=", "-o", "Dir::Cache::srcpkgcache=",
+    ]  # fmt: skip
+    log.info(
+        "fetching %s from %s %s/%s", library.package, DEBIAN_MIRROR, DEBIAN_SUITE, library.area
+    )
+    subprocess.run(["apt-get", *opts, "update", "-qq"], check=True)
+    subprocess.run(["apt-get", *opts, "download", library.package], cwd=dest, check=True)
 
 
 def sh3d_rotation(entry: CatalogEntry) -> np.ndarray:
@@ -175,16 +241,22 @@ def convert_entry(entry: CatalogEntry, root: Path) -> trimesh.Scene:
     return normalize_scene(scene, frame_rotation(SH3D_UP, SH3D_FRONT))
 
 
-def load_split() -> dict[str, dict[str, str]]:
-    """The committed split: catalog key → {"category", "split"}."""
-    text = resources.files("ispa_export").joinpath(SPLIT_FILE).read_text()
+def load_split(library: Library = LIBRARIES["free"]) -> dict[str, dict[str, str]]:
+    """The committed split: catalog key → {"category", "split"[, "shape"]}.
+
+    ``shape`` names the entry whose shape it repeats (a colour variant); both are always
+    in the same split.
+    """
+    text = resources.files("ispa_export").joinpath(library.split_file).read_text()
     return json.loads(text)["entries"]
 
 
-def import_sweethome3d(out: Path, cache: Path) -> list[IndexEntry]:
-    """Run the Sweet Home 3D import; write GLBs and ``index.json`` under ``out``."""
-    furniture = obtain_package(cache)
-    split = load_split()
+def import_sweethome3d(
+    out: Path, cache: Path, library: Library = LIBRARIES["free"]
+) -> list[IndexEntry]:
+    """Run the Sweet Home 3D import of ``library``; write GLBs and ``index.json`` under ``out``."""
+    furniture = obtain_package(cache, library)
+    split = load_split(library)
     todo: list[tuple[CatalogEntry, Path]] = []
     for sh3f in sorted(furniture.glob("*.sh3f")):
         root = cache / "catalogs" / sh3f.stem
@@ -195,6 +267,9 @@ def import_sweethome3d(out: Path, cache: Path) -> list[IndexEntry]:
         for e in parse_catalog(sh3f.stem, text):
             if e.key in split:
                 todo.append((e, root))
+    twice = sorted(k for k, n in Counter(e.key for e, _ in todo).items() if n > 1)
+    if twice:
+        raise RuntimeError(f"catalog keys in the split that name two entries: {twice}")
     missing = set(split) - {e.key for e, _ in todo}
     if missing:
         raise RuntimeError(
@@ -214,11 +289,11 @@ def import_sweethome3d(out: Path, cache: Path) -> list[IndexEntry]:
                 category=info["category"],
                 split=info["split"],
                 path=rel,
-                source=f"Debian {PACKAGE}: {e.catalog}/{e.model} ({e.name})",
+                source=f"Debian {library.package}: {e.catalog}/{e.model} ({e.name})",
                 licence=LICENCES.get(e.catalog, "see debian/copyright"),
             )
         )
-    write_index(out, index, {"source": PACKAGE, "frame": "+z up, front -y, unit diagonal"})
+    write_index(out, index, {"source": library.package, "frame": "+z up, front -y, unit diagonal"})
     return index
 
 
@@ -295,6 +370,13 @@ def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(prog="ispa-import", description=__doc__)
     sub = ap.add_subparsers(dest="cmd", required=True)
     a = sub.add_parser("sweethome3d", help="import Debian's sweethome3d-furniture")
+    a.add_argument(
+        "--library",
+        choices=sorted(LIBRARIES),
+        default="free",
+        help="free: sweethome3d-furniture (templates, train, test); nonfree: "
+        "sweethome3d-furniture-nonfree (train, test)",
+    )
     a.add_argument("--out", type=Path, default=Path("data/sweethome3d"))
     a.add_argument("--cache", type=Path, default=Path("data/cache"))
     b = sub.add_parser("folder", help="import a folder of OBJ/PLY/GLB/OFF meshes")
@@ -309,7 +391,7 @@ def main(argv: list[str] | None = None) -> None:
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     if args.cmd == "sweethome3d":
-        idx = import_sweethome3d(args.out, args.cache)
+        idx = import_sweethome3d(args.out, args.cache, LIBRARIES[args.library])
     elif args.cmd == "generated":
         idx = import_generated(args.src, args.out)
     else:

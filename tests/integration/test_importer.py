@@ -1,9 +1,11 @@
 """The mesh importers: Debian's Sweet Home 3D furniture and any folder of meshes.
 
-The Sweet Home 3D dataset is imported once per session into ``data/sweethome3d`` (the
-default ``ispa-import sweethome3d`` location, with its ``data/cache``), or reused when a
-previous run left ``data/sweethome3d/index.json`` there.  A fresh import downloads the
-``sweethome3d-furniture`` Debian package with ``apt-get download`` (~120 MB).
+The Sweet Home 3D datasets are imported once per session into ``data/sweethome3d`` and
+``data/sweethome3d-nonfree`` (the Makefile's locations, with their ``data/cache``), or
+reused when a previous run left their ``index.json`` there.  A fresh import downloads
+the ``sweethome3d-furniture`` Debian package with ``apt-get download`` (~120 MB) and
+``sweethome3d-furniture-nonfree`` (~39 MB; through a private apt configuration where
+the machine's sources lack Debian's non-free area, as CI's do).
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ import pytest
 import trimesh
 
 from ispa_export.importer import (
+    LIBRARIES,
     IndexEntry,
     import_folder,
     import_sweethome3d,
@@ -35,19 +38,38 @@ MIN_COUNTS = {
 }
 
 
-@pytest.fixture(scope="session")
-def sweethome3d() -> tuple[Path, list[IndexEntry]]:
-    """The imported dataset: (folder, index entries)."""
-    out = REPO / "data" / "sweethome3d"
+FOLDERS = {"free": "sweethome3d", "nonfree": "sweethome3d-nonfree"}
+
+
+def _imported(library: str) -> tuple[Path, list[IndexEntry]]:
+    out = REPO / "data" / FOLDERS[library]
     if not (out / "index.json").is_file():
-        import_sweethome3d(out, REPO / "data" / "cache")
+        import_sweethome3d(out, REPO / "data" / "cache", LIBRARIES[library])
     return out, read_index(out / "index.json")
 
 
 @pytest.fixture(scope="session")
-def scenes(sweethome3d: tuple[Path, list[IndexEntry]]) -> dict[str, trimesh.Scene]:
-    """Every imported mesh, loaded, by index id."""
-    root, entries = sweethome3d
+def sweethome3d() -> tuple[Path, list[IndexEntry]]:
+    """The imported free dataset: (folder, index entries)."""
+    return _imported("free")
+
+
+@pytest.fixture(scope="session")
+def nonfree() -> tuple[Path, list[IndexEntry]]:
+    """The imported non-free dataset: (folder, index entries)."""
+    return _imported("nonfree")
+
+
+@pytest.fixture(scope="session", params=sorted(FOLDERS))
+def library(request: pytest.FixtureRequest) -> tuple[Path, list[IndexEntry]]:
+    """Each imported dataset in turn."""
+    return _imported(request.param)
+
+
+@pytest.fixture(scope="session")
+def scenes(library: tuple[Path, list[IndexEntry]]) -> dict[str, trimesh.Scene]:
+    """Every mesh of ``library``, loaded, by index id."""
+    root, entries = library
     return {e.id: to_scene(trimesh.load(str(root / e.path), process=False)) for e in entries}
 
 
@@ -100,9 +122,9 @@ def test_shipped_templates_come_from_the_template_split(
 
 
 def test_every_mesh_is_canonical(
-    sweethome3d: tuple[Path, list[IndexEntry]], scenes: dict[str, trimesh.Scene]
+    library: tuple[Path, list[IndexEntry]], scenes: dict[str, trimesh.Scene]
 ) -> None:
-    root, entries = sweethome3d
+    root, entries = library
     bad = {}
     for e in entries:
         assert (root / e.path).is_file(), e.path
@@ -115,12 +137,12 @@ def test_every_mesh_is_canonical(
 
 
 def test_backs_of_seats_and_beds_face_plus_y(
-    sweethome3d: tuple[Path, list[IndexEntry]], scenes: dict[str, trimesh.Scene]
+    library: tuple[Path, list[IndexEntry]], scenes: dict[str, trimesh.Scene]
 ) -> None:
     # The tall part of a chair, sofa or bed (backrest, headboard) is behind it: the upper
     # 30% of the surface must not sit towards −y, where the front is.  A wrong front axis
     # on import would put it there.
-    _, entries = sweethome3d
+    _, entries = library
     back_y = {}
     for e in entries:
         if e.category not in ("chair", "sofa", "bed"):
@@ -135,11 +157,11 @@ def test_backs_of_seats_and_beds_face_plus_y(
 
 
 def test_textured_materials_are_not_multiplied_to_black(
-    sweethome3d: tuple[Path, list[IndexEntry]], scenes: dict[str, trimesh.Scene]
+    library: tuple[Path, list[IndexEntry]], scenes: dict[str, trimesh.Scene]
 ) -> None:
     # Blender's MTL export writes "Kd 0 0 0" next to "map_Kd"; Sweet Home 3D shows the
     # texture, but a glTF baseColorFactor of 0 multiplies it to black.
-    _, entries = sweethome3d
+    _, entries = library
     black = []
     for e in entries:
         for name, g in scenes[e.id].geometry.items():
@@ -149,6 +171,53 @@ def test_textured_materials_are_not_multiplied_to_black(
             if textured and factor is not None and np.max(factor[:3]) == 0:
                 black.append(f"{e.id} ({e.split}): {name}, {len(g.faces)} faces")
     assert not black, black
+
+
+def test_nonfree_index_follows_its_split_with_held_out_shapes_of_every_category(
+    nonfree: tuple[Path, list[IndexEntry]],
+) -> None:
+    _, entries = nonfree
+    split = load_split(LIBRARIES["nonfree"])
+    assert {e.id for e in entries} == set(split)
+    shapes: Counter[tuple[str, str]] = Counter()
+    for e in entries:
+        assert (e.category, e.split) == (split[e.id]["category"], split[e.id]["split"]), e.id
+        assert e.licence.startswith("Free-Art-1.3"), e.id
+        assert e.source.startswith("Debian sweethome3d-furniture-nonfree: "), e.id
+        if "shape" not in split[e.id]:
+            shapes[e.category, e.split] += 1
+    assert {e.split for e in entries} == {"train", "test"}  # templates stay the free package's
+    for category in MIN_COUNTS:
+        assert shapes[category, "train"] >= 4 and shapes[category, "test"] >= 3, (category, shapes)
+
+
+def _geometry_key(scene: trimesh.Scene) -> tuple[int, tuple[float, ...]]:
+    mesh = merged_mesh(scene)
+    return len(mesh.faces), tuple(np.round(mesh.extents, 3))
+
+
+def test_nonfree_colour_variants_are_their_shapes_and_no_shape_is_on_both_sides(
+    nonfree: tuple[Path, list[IndexEntry]],
+) -> None:
+    # A colour variant ("shape" in the split) repeats another entry's geometry and must be
+    # in its split; a variant the split does not name would leak a held-out shape.
+    root, entries = nonfree
+    split = load_split(LIBRARIES["nonfree"])
+    by_id = {e.id: e for e in entries}
+    geometry = {
+        e.id: _geometry_key(to_scene(trimesh.load(str(root / e.path), process=False)))
+        for e in entries
+    }
+    for key, info in split.items():
+        if "shape" in info:
+            assert info["shape"] in split, key
+            assert by_id[key].split == by_id[info["shape"]].split, key
+    for key in split:
+        if "shape" in split[key] and split[key]["category"] == by_id[split[key]["shape"]].category:
+            assert geometry[key][0] == geometry[split[key]["shape"]][0], key
+    train = {geometry[e.id] for e in entries if e.split == "train"}
+    leaked = [e.id for e in entries if e.split == "test" and geometry[e.id] in train]
+    assert not leaked, leaked
 
 
 def test_parse_catalog_reads_entries_and_skips_non_obj_models() -> None:
