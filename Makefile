@@ -155,7 +155,7 @@ train-scorer: venv ## Retrain the shipped set's scorer alone (make cache generat
 	  --steps $(SCORER_STEPS) --cache data/cache/features --cache data/cache/features-scorer --out $(SCORER_RUN)
 	$(VENV)/bin/ispa-export --checkpoint $(SCORER_RUN)/checkpoint.pt --out $(SCORER_OUT)
 
-data: sweethome3d generated ## All training and evaluation meshes: Sweet Home 3D import + generated furniture
+data: sweethome3d sweethome3d-nonfree generated ## All training and evaluation meshes: the two Sweet Home 3D imports + generated furniture
 
 templates: sweethome3d ## Rebuild the committed template store from the import
 	$(PY) -m ispa_export.make_templates --index data/sweethome3d/index.json --out templates

@@ -1,6 +1,6 @@
 """Import 3D furniture into the canonical frame and write a dataset index.
 
-Two sources:
+Sources:
 
 * ``ispa-import sweethome3d`` obtains Debian's ``sweethome3d-furniture`` package
   (``apt-get download``), extracts its ``.sh3f`` catalogs, maps catalog entries to our
