@@ -72,10 +72,8 @@ data/sweethome3d-nonfree/index.json: | venv
 
 NONFREE_PHOTOS ?= 3000
 cache-nonfree: sweethome3d-nonfree ## Render and featurize the shipped recipe on the non-free training shapes into data/cache/features-nonfree
-	$(PY) -m ispa_export.dataset --category chair --category bed --photos $(NONFREE_PHOTOS) \
-	  --index data/sweethome3d-nonfree/index.json --cache data/cache/features-nonfree & \
-	$(PY) -m ispa_export.dataset --category sofa --category diningtable --photos $(NONFREE_PHOTOS) \
-	  --index data/sweethome3d-nonfree/index.json --cache data/cache/features-nonfree & wait
+	$(MAKE) cache-generated GENERATED_INDEX=data/sweethome3d-nonfree/index.json \
+	  GENERATED_CACHE=data/cache/features-nonfree GENERATED_PHOTOS=$(NONFREE_PHOTOS)
 
 INFINIGEN_VENV ?= .venv-infinigen
 # category:Factory:first-last seeds; two processes, split by category (see tools/infinigen/generate.py),
@@ -200,10 +198,13 @@ train-sh3d: cache ## Train on Sweet Home 3D's cache alone (runs/train-sh3d), exp
 # GENERATED_INDEX: what `make generated` writes (or any `ispa-import generated` index).
 GENERATED_INDEX ?= data/generated/index.json
 GENERATED_CACHE ?= data/cache/features-generated
+# GENERATED_PHOTOS: photos per category (default: the recipe's, 6,000).
+GENERATED_PHOTOS ?=
+GENERATED_ARGS := --index $(GENERATED_INDEX) --cache $(GENERATED_CACHE) $(if $(GENERATED_PHOTOS),--photos $(GENERATED_PHOTOS))
 cache-generated: venv ## Render and featurize the shipped recipe on GENERATED_INDEX into GENERATED_CACHE (make generated first)
 	$(call needs,$(GENERATED_INDEX),generated)
-	$(PY) -m ispa_export.dataset --category chair --category bed --index $(GENERATED_INDEX) --cache $(GENERATED_CACHE) & \
-	$(PY) -m ispa_export.dataset --category sofa --category diningtable --index $(GENERATED_INDEX) --cache $(GENERATED_CACHE) & wait
+	$(PY) -m ispa_export.dataset --category chair --category bed $(GENERATED_ARGS) & \
+	$(PY) -m ispa_export.dataset --category sofa --category diningtable $(GENERATED_ARGS) & wait
 
 export: venv ## Export the trained networks (TRAIN_RUN, default runs/train) to MODELS_OUT (default models/; ONNX + manifest, parity-checked)
 	$(call needs,$(TRAIN_RUN)/checkpoint.pt,train)

@@ -338,7 +338,7 @@ class Evaluation:
                         f"{c}'s model set has another {what} than --models "
                         f"({getattr(m.manifest, what)} against {getattr(self.models.manifest, what)})"
                     )
-        self._aligners: dict[str, Aligner] = {}
+        self._aligners = {c: m.aligner() for c, m in self.category_models.items()}
 
     @functools.cached_property
     def aligner(self) -> Aligner:
@@ -351,11 +351,7 @@ class Evaluation:
 
     def aligner_for(self, category: str) -> Aligner:
         """:attr:`aligner`, or the aligner of the category's own model set."""
-        if category not in self.category_models:
-            return self.aligner
-        if category not in self._aligners:
-            self._aligners[category] = self.category_models[category].aligner()
-        return self._aligners[category]
+        return self._aligners[category] if category in self._aligners else self.aligner
 
     @property
     def template_size(self) -> int:
