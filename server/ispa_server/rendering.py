@@ -17,6 +17,7 @@ OSMesa ignores the RGBA flag.
 from __future__ import annotations
 
 import logging
+import math
 import os
 import subprocess
 import sys
@@ -58,6 +59,12 @@ _MSAA_LOCK = threading.Lock()
 
 _PLATFORM_LOCK = threading.Lock()
 _PLATFORM: str | None = None
+PROBE_TIMEOUT_ENV = "ISPA_RENDER_PROBE_TIMEOUT_S"
+"""How long one platform's probe (a subprocess drawing an 8×8 frame) may take, seconds.
+
+It takes 2–5 s on an idle machine. Default 60; a machine busy with other work can need more
+(a niced process beside a training run on 2 cores was seen past 60 s)."""
+DEFAULT_PROBE_TIMEOUT_S = 60.0
 _PROBE = (
     "import pyrender, numpy as np, trimesh;"
     "r = pyrender.OffscreenRenderer(8, 8);"
@@ -164,15 +171,18 @@ def select_platform() -> str:
             return _PLATFORM
         wanted = os.environ.get("PYOPENGL_PLATFORM")
         candidates = [wanted] if wanted else ["egl", "osmesa"]
+        timeout_s = probe_timeout_s()
         errors = []
+        timed_out = 0
         for name in candidates:
             env = {**os.environ, "PYOPENGL_PLATFORM": name}
             try:
                 proc = subprocess.run(
-                    [sys.executable, "-c", _PROBE], env=env, capture_output=True, timeout=60
+                    [sys.executable, "-c", _PROBE], env=env, capture_output=True, timeout=timeout_s
                 )
             except subprocess.TimeoutExpired:
-                errors.append(f"{name}: probe timed out")
+                errors.append(f"{name}: the probe did not finish within {timeout_s:g} s")
+                timed_out += 1
                 continue
             if proc.returncode == 0:
                 os.environ["PYOPENGL_PLATFORM"] = name
@@ -180,11 +190,27 @@ def select_platform() -> str:
                 return name
             tail = proc.stderr.decode(errors="replace").strip().splitlines()[-1:]
             errors.append(f"{name}: {tail[0] if tail else 'failed'}")
+        if timed_out == len(candidates):
+            hint = f"Is the machine busy? {PROBE_TIMEOUT_ENV} gives the probe longer."
+        else:
+            hint = "Install libegl1 libegl-mesa0 libgl1-mesa-dri (EGL) or libosmesa6 (OSMesa)."
         raise RendererUnavailable(
-            "no offscreen OpenGL platform works ("
-            + "; ".join(errors)
-            + "). Install libegl1 libegl-mesa0 libgl1-mesa-dri (EGL) or libosmesa6 (OSMesa)."
+            "no offscreen OpenGL platform works (" + "; ".join(errors) + "). " + hint
         )
+
+
+def probe_timeout_s() -> float:
+    """The platform probe's time limit: ``ISPA_RENDER_PROBE_TIMEOUT_S`` or 60 s."""
+    raw = os.environ.get(PROBE_TIMEOUT_ENV, "").strip()
+    if not raw:
+        return DEFAULT_PROBE_TIMEOUT_S
+    try:
+        value = float(raw)
+    except ValueError:
+        value = float("nan")
+    if not (value > 0 and math.isfinite(value)):  # NaN fails too
+        raise ValueError(f"{PROBE_TIMEOUT_ENV} must be a positive number of seconds, not {raw!r}")
+    return value
 
 
 @dataclass(frozen=True)

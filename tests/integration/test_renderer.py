@@ -451,3 +451,41 @@ def test_a_wider_lens_keeps_projection_and_backprojection_consistent(
     finally:
         wide.close()
         narrow.close()
+
+
+def test_a_probe_that_runs_out_of_time_says_so_and_not_that_a_library_is_missing(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A busy machine's slow probe gets a hint to wait longer; a broken platform gets the packages."""
+    from ispa_server import rendering
+
+    monkeypatch.setattr(rendering, "_PLATFORM", None)  # probe again, restored afterwards
+    monkeypatch.setenv("PYOPENGL_PLATFORM", "egl")
+    monkeypatch.setenv(rendering.PROBE_TIMEOUT_ENV, "0.001")  # no interpreter starts that fast
+    with pytest.raises(rendering.RendererUnavailable) as slow:
+        rendering.select_platform()
+    assert "did not finish within 0.001 s" in str(slow.value)
+    assert rendering.PROBE_TIMEOUT_ENV in str(slow.value) and "Install" not in str(slow.value)
+    assert rendering._PLATFORM is None  # nothing chosen: the next call probes again
+
+    monkeypatch.setenv(rendering.PROBE_TIMEOUT_ENV, "120")
+    monkeypatch.setenv("PYOPENGL_PLATFORM", "no-such-platform")
+    with pytest.raises(rendering.RendererUnavailable) as broken:
+        rendering.select_platform()
+    assert "Install libegl1" in str(broken.value)
+
+    monkeypatch.setenv("PYOPENGL_PLATFORM", "egl")
+    assert rendering.select_platform() == "egl"
+
+
+@pytest.mark.parametrize("raw", ["0", "-5", "soon", "nan", "inf"])
+def test_a_probe_timeout_that_is_not_a_positive_number_is_refused(
+    raw: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from ispa_server import rendering
+
+    monkeypatch.setenv(rendering.PROBE_TIMEOUT_ENV, raw)
+    with pytest.raises(ValueError, match=rendering.PROBE_TIMEOUT_ENV):
+        rendering.probe_timeout_s()
+    monkeypatch.delenv(rendering.PROBE_TIMEOUT_ENV)
+    assert rendering.probe_timeout_s() == rendering.DEFAULT_PROBE_TIMEOUT_S
