@@ -62,8 +62,9 @@ _PLATFORM: str | None = None
 PROBE_TIMEOUT_ENV = "ISPA_RENDER_PROBE_TIMEOUT_S"
 """How long one platform's probe (a subprocess drawing an 8×8 frame) may take, seconds.
 
-It takes 2–5 s on an idle machine. Default 60; a machine busy with other work can need more
-(a niced process beside a training run on 2 cores was seen past 60 s)."""
+It takes about 2 s (measured on 2 cores beside a training run). Default 60; a process
+starved of CPU can need more (one started with ``nice -n 19`` beside that training run, whose
+probe inherits the priority, was seen past 60 s)."""
 DEFAULT_PROBE_TIMEOUT_S = 60.0
 _PROBE = (
     "import pyrender, numpy as np, trimesh;"
