@@ -208,8 +208,8 @@ def probe_timeout_s() -> float:
     try:
         value = float(raw)
     except ValueError:
-        value = float("nan")
-    if not (value > 0 and math.isfinite(value)):  # NaN fails too
+        value = 0.0
+    if not 0 < value < math.inf:  # NaN fails too
         raise ValueError(f"{PROBE_TIMEOUT_ENV} must be a positive number of seconds, not {raw!r}")
     return value
 
