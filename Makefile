@@ -10,7 +10,7 @@ PROTO := proto/ispa/pose/v1/pose.proto
 needs = @test -e $(1) || { echo "make $@: $(1) is missing: run 'make $(2)' first" >&2; exit 1; }
 
 .PHONY: help setup apt venv serve test test-full grpcurl lint typecheck proto proto-check data sweethome3d sweethome3d-nonfree cache-nonfree eval-nonfree generated heldout-generated eval-generated templates cache-generated train-sh3d \
-        cache train export ensemble generated-scorer train-scorer eval eval-plain eval-apps bench bench-render test-container clean
+        cache train export ensemble generated-scorer train-scorer reliability eval eval-plain eval-apps bench bench-render test-container clean
 
 help: ## List the targets
 	@grep -hE '^[a-zA-Z_-]+:.*## ' $(MAKEFILE_LIST) | awk 'BEGIN {FS = ":.*## "} {printf "  \033[36m%-16s\033[0m %s\n", $$1, $$2}'
@@ -232,6 +232,31 @@ $(PLAIN_BACKGROUNDS)/.made: | venv
 eval-plain: sweethome3d $(PLAIN_BACKGROUNDS)/.made ## make eval's protocol over plain backgrounds (product photos); writes build/eval-plain.json
 	$(VENV)/bin/ispa-eval --index data/sweethome3d/index.json --split test --backgrounds $(PLAIN_BACKGROUNDS) \
 	  --count 50 --seed 7 --guard $(EVAL_GUARD) --max-jump $(EVAL_MAX_JUMP) --json build/eval-plain.json --records build/eval-plain.jsonl
+
+# The reliability model (AlignResponse.reliability, ispa_server.reliability) of RELIABILITY_MODELS:
+# fitted on photos of shapes those networks never trained on and that no evaluation above
+# measures (the non-free catalogs' training split over nature and plain backgrounds; the scorer's
+# Infinigen seeds 1000+), with the server's loop. Refit after every new model set: the server
+# refuses a reliability.json fitted for other networks. ~5 min on 2 cores.
+RELIABILITY_MODELS ?= models
+RELIABILITY_DIR ?= build/reliability
+RELIABILITY_EVAL = $(VENV)/bin/ispa-eval --models $(RELIABILITY_MODELS) --threads 1 --max-jump $(EVAL_MAX_JUMP) \
+  --count 50 --json /dev/null
+reliability: sweethome3d-nonfree $(PLAIN_BACKGROUNDS)/.made ## Fit the reliability model of RELIABILITY_MODELS (make generated-scorer first); writes its reliability.json
+	$(call needs,data/generated-scorer/index.json,generated-scorer)
+	mkdir -p $(RELIABILITY_DIR)
+	$(RELIABILITY_EVAL) --index data/sweethome3d-nonfree/index.json --split train --seed 100 \
+	  --backgrounds /usr/share/backgrounds/mate/nature --records $(RELIABILITY_DIR)/nonfree-100.jsonl & a=$$!; \
+	$(RELIABILITY_EVAL) --index data/sweethome3d-nonfree/index.json --split train --seed 101 \
+	  --backgrounds /usr/share/backgrounds/mate/nature --records $(RELIABILITY_DIR)/nonfree-101.jsonl; \
+	  b=$$?; wait $$a && test $$b = 0
+	$(RELIABILITY_EVAL) --index data/sweethome3d-nonfree/index.json --split train --seed 102 \
+	  --backgrounds $(PLAIN_BACKGROUNDS) --records $(RELIABILITY_DIR)/nonfree-plain-102.jsonl & a=$$!; \
+	$(RELIABILITY_EVAL) --index data/generated-scorer/index.json --split train --seed 100 \
+	  --backgrounds /usr/share/backgrounds/mate/nature --records $(RELIABILITY_DIR)/generated-scorer-100.jsonl; \
+	  b=$$?; wait $$a && test $$b = 0
+	$(PY) -m ispa_lab.reliability fit --models $(RELIABILITY_MODELS) $(RELIABILITY_DIR)/nonfree-100.jsonl \
+	  $(RELIABILITY_DIR)/nonfree-101.jsonl $(RELIABILITY_DIR)/nonfree-plain-102.jsonl $(RELIABILITY_DIR)/generated-scorer-100.jsonl
 
 eval-apps: sweethome3d ## Measure the applications (localization, part transfer) on held-out meshes; writes build/localize.json, build/parts.json
 	$(PY) -m ispa_lab.applications_eval localize --episodes 50 --survey 12 --survey 0 --strips build/strips --n-strips 1 --json build/localize.json & \

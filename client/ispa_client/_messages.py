@@ -229,6 +229,10 @@ def alignment(m: pose_pb2.AlignResponse) -> AlignmentResult:
             HypothesisResult(index=h.index, viewpoint=viewpoint(h.viewpoint), score=h.score)
             for h in m.hypotheses
         ),
+        reliability=m.reliability if m.HasField("reliability") else None,
+        reliability_criterion_deg=m.reliability_criterion_deg
+        if m.HasField("reliability_criterion_deg")
+        else None,
     )
 
 

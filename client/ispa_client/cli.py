@@ -580,6 +580,11 @@ def _print_alignment(r: AlignmentResult) -> None:
     _out(
         f"{state} after {r.iterations} iterations, score {r.score:.2f}, {r.timings.total_ms:.0f} ms"
     )
+    if r.reliability is not None:
+        _out(
+            f"reliability {r.reliability:.2f} (estimated probability that the final viewpoint "
+            f"is within {r.reliability_criterion_deg:.0f}° of the truth)"
+        )
     if r.guarded:
         _out("final = the direct classifier's estimate (the consensus guard: the loop walked away)")
     alt = r.runner_up()

@@ -132,6 +132,18 @@ class AlignmentResult:
     """How every hypothesis refined ended, in index order (one per start: the session's
     ``coarse_hypotheses``, twice as many with ``flip_hypotheses``); the runners-up are the
     alternatives the service weighed, e.g. a front/back turn."""
+    reliability: float | None = None
+    """The estimated probability in [0, 1] that ``viewpoint`` is right, i.e. within
+    ``reliability_criterion_deg`` of the truth; calibrated across photos, unlike
+    ``score``. None when the server's model set has no reliability model."""
+    reliability_criterion_deg: float | None = None
+    """What ``reliability`` counts as right, degrees (30 for the shipped models)."""
+
+    def trusted(self, at_least: float) -> bool:
+        """Whether ``reliability`` is known and at least ``at_least``: the answers a caller
+        keeps when it would rather ask again (another photo, a person) than act on a wrong
+        viewpoint."""
+        return self.reliability is not None and self.reliability >= at_least
 
     def runner_up(self, apart_deg: float = 30.0) -> HypothesisResult | None:
         """The best-scored hypothesis that ended more than ``apart_deg`` (geodesic) from

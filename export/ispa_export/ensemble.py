@@ -48,6 +48,7 @@ import onnx
 from onnx import TensorProto, helper, numpy_helper
 
 from ispa_server.networks import NETWORK_NAMES, TILT_CONVENTION, Manifest, sha256
+from ispa_server.reliability import RELIABILITY_FILE, discard_stale
 
 log = logging.getLogger(__name__)
 PARITY_TOLERANCE = 1e-4
@@ -404,6 +405,9 @@ def ensemble(roots: list[Path], out: Path) -> dict[str, Any]:
         "combination": "mean probabilities of every classifier; mean logit of the scorer",
     }
     (out / "manifest.json").write_text(json.dumps(manifest, indent=1))
+    if discard_stale(out, Manifest(manifest).network_digests):
+        log.info("removed %s: fitted for the networks this export replaced (make reliability "
+                 "fits one for these)", out / RELIABILITY_FILE)  # fmt: skip
     return manifest
 
 

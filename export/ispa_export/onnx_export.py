@@ -22,8 +22,9 @@ from torch import nn
 from ispa_export import networks as N
 from ispa_export.train import Heads
 from ispa_server.geometry import AZIMUTH_BINS, ELEVATION_BINS, TILT_BINS
-from ispa_server.networks import TILT_CONVENTION, sha256
+from ispa_server.networks import TILT_CONVENTION, Manifest, sha256
 from ispa_server.preprocess import DISPARITY_SHIFT, INPUT_SIZE, disparity_side, grid_side
+from ispa_server.reliability import RELIABILITY_FILE, discard_stale
 from ispa_server.rendering import PYRENDER_MULTISAMPLE, TEMPLATE_MULTISAMPLE
 
 log = logging.getLogger(__name__)
@@ -234,6 +235,9 @@ def export(
         **(extra or {}),
     }
     (out / "manifest.json").write_text(json.dumps(manifest, indent=1))
+    if discard_stale(out, Manifest(manifest).network_digests):
+        log.info("removed %s: fitted for the networks this export replaced (make reliability "
+                 "fits one for these)", out / RELIABILITY_FILE)  # fmt: skip
     return manifest
 
 

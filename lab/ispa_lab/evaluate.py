@@ -39,6 +39,7 @@ import numpy as np
 import trimesh
 
 from ispa_export.synthesis import load_backgrounds, sample_viewpoint, synthesize
+from ispa_lab.reliability import summary as reliability_summary
 from ispa_server.aligner import Aligner, AlignOptions
 from ispa_server.geometry import (
     YFOV_DEG,
@@ -165,6 +166,13 @@ class Outcome:
     models: str | None = None
     """Folder of the model set that aligned the photo (``--models`` or the category's
     ``--category-models``)."""
+    reliability: float | None = None
+    """The model set's reliability of ``final`` (``ispa_server.reliability``; None: none)."""
+    coarse_azimuth_p: list[float] = field(default_factory=list)
+    """CNN_G's azimuth probabilities (its sectors from −180°; with the direct baseline),
+    the reliability model's inputs with ``direct_azimuth_p`` (``python -m ispa_lab.reliability``)."""
+    direct_azimuth_p: list[float] = field(default_factory=list)
+    """The direct classifier's azimuth probabilities (360 1° classes from −180°)."""
 
     def instance_error_deg(self, symmetry: int = 1) -> float:
         """Final error modulo the template's ``symmetry`` and the instance's own."""
@@ -201,6 +209,9 @@ class Outcome:
             "instance_symmetric_error_deg": round(self.instance_error_deg(symmetry), 3),
             "guarded": self.guarded,
             "models": self.models,
+            "reliability": None if self.reliability is None else round(self.reliability, 5),
+            "coarse_azimuth_p": [round(float(p), 4) for p in self.coarse_azimuth_p],
+            "direct_azimuth_p": [round(float(p), 4) for p in self.direct_azimuth_p],
             "box": None
             if self.box is None
             else [round(float(x), 1) for x in (self.box.x0, self.box.y0, self.box.x1, self.box.y1)],
@@ -401,6 +412,11 @@ class Evaluation:
         )
         if self.direct:
             out.direct = aligner.direct(pf)
+            direct_p, coarse_p = aligner.azimuth_probabilities(pf)
+            out.direct_azimuth_p, out.coarse_azimuth_p = direct_p.tolist(), coarse_p.tolist()
+            out.reliability = aligner.reliability(
+                pf, res, self.templates.for_category(category).symmetry
+            )
         self.outcomes.append(out)
         return out
 
@@ -600,6 +616,15 @@ class Evaluation:
             out["direct"] = metrics(
                 [geodesic_error_deg(o.direct, o.truth) for o in self.outcomes if o.direct]
             )
+        rel = [o.reliability for o in self.outcomes]
+        model = self.models.reliability
+        if self.outcomes and model is not None and all(r is not None for r in rel):
+            right = np.array(
+                [symmetric_error_deg(o.final, o.truth, sym[o.category]) <= model.criterion_deg
+                 for o in self.outcomes]
+            )  # fmt: skip
+            score = np.array([max(o.scores) for o in self.outcomes])
+            out["reliability"] = reliability_summary(np.asarray(rel, np.float64), score, right)
         return out
 
     def accuracy_curve(self, category: str) -> tuple[np.ndarray, np.ndarray]:

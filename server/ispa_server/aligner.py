@@ -58,6 +58,7 @@ from ispa_server.preprocess import (
     prepare_render,
     square_crop_matrix,
 )
+from ispa_server.reliability import Reliability
 from ispa_server.rendering import RenderResult, TemplateRenderer, render_or_fail
 from ispa_server.silhouette import photo_silhouette
 
@@ -364,6 +365,8 @@ class Aligner:
     input_size : int
         Side of the networks' input crops (the manifest's
         :attr:`~ispa_server.networks.Manifest.input_size`).
+    reliability : Reliability, optional
+        The model set's reliability model (:meth:`reliability`); None: it has none.
     """
 
     def __init__(
@@ -374,8 +377,10 @@ class Aligner:
         tilt_sign: float = 1.0,
         direct: bool = False,
         input_size: int = INPUT_SIZE,
+        reliability: Reliability | None = None,
     ) -> None:
         self.runner = runner
+        self.reliability_model = reliability
         self.input_size = input_size
         self.tilt_sign = tilt_sign
         self.has_direct = direct
@@ -424,6 +429,26 @@ class Aligner:
             raise InvalidInput("this model set has no direct classifier")
         out = self.runner.run("direct", {"features": pf.features})
         return decode_direct(out["azimuth"], out["elevation"], out["tilt"])
+
+    def reliability(self, pf: PhotoFeatures, result: AlignResult, symmetry: int) -> float | None:
+        """The estimated probability that ``result`` is right (``ispa_server.reliability``).
+
+        None when the model set has no reliability model or no direct classifier.
+        ``symmetry`` is the aligned template's rotational symmetry about +z.
+        """
+        if self.reliability_model is None or not self.has_direct:
+            return None
+        direct_p, coarse_p = self.azimuth_probabilities(pf)
+        return self.reliability_model(result.viewpoint, result.score, direct_p, coarse_p, symmetry)
+
+    def azimuth_probabilities(self, pf: PhotoFeatures) -> tuple[np.ndarray, np.ndarray]:
+        """The direct classifier's azimuth probabilities (360 1° classes from −180°) and
+        CNN_G's (its sectors from −180°) for the photo; the reliability model's inputs."""
+        if not self.has_direct:
+            raise InvalidInput("this model set has no direct classifier")
+        direct = self.runner.run("direct", {"features": pf.features})["azimuth"][0]
+        coarse = self.cnn_g(pf.features)["azimuth"][0]
+        return softmax(np.asarray(direct, np.float64)), softmax(np.asarray(coarse, np.float64))
 
     # -- the networks, by the paper's names ------------------------------------------
     def siamese(self, image: np.ndarray) -> dict[str, np.ndarray]:

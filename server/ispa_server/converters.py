@@ -203,6 +203,8 @@ def align_response(a: Alignment) -> pose_pb2.AlignResponse:
             pose_pb2.HypothesisResult(index=i, viewpoint=viewpoint_msg(v), score=float(c))
             for i, (v, c) in enumerate(r.alternatives)
         ],
+        reliability=a.reliability,
+        reliability_criterion_deg=a.reliability_criterion_deg,
     )
 
 

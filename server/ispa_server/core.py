@@ -86,6 +86,10 @@ class Alignment:
     result: AlignResult
     template_id: str
     silhouette: np.ndarray | None = None
+    reliability: float | None = None
+    """P(the answer is right) by the model set's reliability model; None: it has none."""
+    reliability_criterion_deg: float | None = None
+    """What the reliability counts as right (degrees); None with ``reliability``."""
 
 
 @dataclass(frozen=True)
@@ -239,13 +243,23 @@ class PoseCore:
             opts = replace(opts, start=overrides.start)
             pf = self.aligner.photo_features(photo.rgb, photo.box)
             result = self._run(session.renderer, pf, opts, cancelled, on_step)
+            reliability = self.aligner.reliability(pf, result, template.symmetry)
             silhouette = None
             if overrides.return_silhouette:
                 silhouette = self.aligner.silhouette(session.renderer, result.viewpoint, pf)
         total_ms = (time.perf_counter() - t0) * 1000 + photo.decode_ms
         timings = for_request(result.timings, pf.ms, photo.decode_ms, total_ms)
         result = replace(result, timings=timings)
-        return Alignment(result=result, template_id=template.id, silhouette=silhouette)
+        model = self.aligner.reliability_model
+        return Alignment(
+            result=result,
+            template_id=template.id,
+            silhouette=silhouette,
+            reliability=reliability,
+            reliability_criterion_deg=None
+            if reliability is None or model is None
+            else model.criterion_deg,
+        )
 
     def relative_viewpoint(
         self,

@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING
 from ispa_server.aligner import Aligner
 from ispa_server.geometry import MuLawBins
 from ispa_server.networks import Manifest, NetworkSet, Runner
+from ispa_server.reliability import RELIABILITY_FILE, Reliability
 from ispa_server.rendering import TemplateRenderer
 
 if TYPE_CHECKING:
@@ -34,11 +35,19 @@ class ModelSet:
     """
 
     networks: NetworkSet
+    reliability: Reliability | None = None
+    """The folder's ``reliability.json`` (None: it has none); see ``ispa_server.reliability``."""
 
     @classmethod
     def load(cls, root: str | Path, *, threads: int | None = None, verify: bool = True) -> ModelSet:
-        """Load ``root`` (``manifest.json`` + ONNX files); see :class:`NetworkSet`."""
-        return cls(NetworkSet(root, threads=threads, verify=verify))
+        """Load ``root`` (``manifest.json`` + ONNX files, and ``reliability.json`` when
+        there); see :class:`NetworkSet`.  A malformed ``reliability.json``, or one fitted
+        for other networks, raises ValueError."""
+        networks = NetworkSet(root, threads=threads, verify=verify)
+        reliability = Reliability.load(root)
+        if reliability is not None:
+            reliability.check(networks.manifest.network_digests, str(Path(root) / RELIABILITY_FILE))
+        return cls(networks, reliability)
 
     @property
     def manifest(self) -> Manifest:
@@ -70,6 +79,7 @@ class ModelSet:
             tilt_sign=self.manifest.tilt_sign,
             direct="direct" in self.networks.names,
             input_size=self.manifest.input_size,
+            reliability=self.reliability,
         )
 
     def template_renderer(

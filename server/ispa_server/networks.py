@@ -88,6 +88,12 @@ class Manifest:
         return 1.0 if conv.get("tilt") == TILT_CONVENTION else -1.0
 
     @property
+    def network_digests(self) -> dict[str, str]:
+        """sha256 of every network the manifest lists, baselines included, by name."""
+        entries = {**self.raw.get("networks", {}), **(self.raw.get("baselines") or {})}
+        return {name: str(e["sha256"]) for name, e in sorted(entries.items())}
+
+    @property
     def bins(self) -> dict[str, dict[str, Any]]:
         """μ-law bin settings per head: {"azimuth": {"n", "mu", "range_deg"}, ...}."""
         return dict(self.raw["bins"])

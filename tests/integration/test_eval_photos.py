@@ -19,7 +19,9 @@ import pytest
 from conftest import MODELS, TEMPLATES
 
 from ispa_lab.evaluate import main, read_labelled_photos
+from ispa_lab.reliability import symmetries
 from ispa_server.geometry import Viewpoint, geodesic_error_deg
+from ispa_server.reliability import Reliability
 from ispa_server.rendering import RendererUnavailable, TemplateRenderer
 from ispa_server.templates import TemplateRegistry
 
@@ -92,6 +94,26 @@ def test_photos_report_counts_errors_and_pictures_the_misses(
     assert pictured == sorted(n.rsplit(".", 1)[0] + ".png" for n, e in errors.items() if e > 30)
     strip = cv2.imread(str(misses / "sofa.png"))
     assert strip is not None and strip.shape[1] > strip.shape[0]
+    # Each answer's reliability is the shipped model's on the record's own signals, and
+    # the report sums them up against what was right.
+    model = Reliability.load(MODELS)
+    assert model is not None
+    sym = symmetries(TEMPLATES)
+    for r in records.values():
+        want = model(
+            Viewpoint(*r["final"]),
+            max(r["scores"]),
+            r["direct_azimuth_p"],
+            r["coarse_azimuth_p"],
+            sym[r["category"]],
+        )
+        assert r["reliability"] == pytest.approx(want, abs=1e-4)
+    rel = rep["pooled"]["reliability"]
+    assert rel["count"] == 3
+    assert rel["mean_reliability"] == pytest.approx(
+        np.mean([r["reliability"] for r in records.values()]), abs=1e-3
+    )
+    assert rel["accuracy"] == pytest.approx(np.mean([e <= 30 for e in errors.values()]), abs=1e-3)
 
 
 def test_start_at_truth_starts_every_photo_at_its_label(photo_dir: Path, tmp_path: Path) -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import json
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -384,3 +385,79 @@ def test_an_ensemble_model_set_is_served_unchanged(
             strict=True,
         ):
             assert abs(wrap_angle(x - y)) < 0.05
+
+
+def _models_with(tmp_path, reliability: dict[str, Any] | None):
+    """The shipped model set's files linked into ``tmp_path``, with ``reliability`` as its
+    reliability.json (None: without one)."""
+    from conftest import MODELS
+
+    from ispa_server.reliability import RELIABILITY_FILE
+
+    out = tmp_path / "models"
+    out.mkdir(parents=True)
+    for f in MODELS.iterdir():
+        if f.is_file() and f.name != RELIABILITY_FILE:
+            (out / f.name).symlink_to(f.resolve())
+    if reliability is not None:
+        (out / RELIABILITY_FILE).write_text(json.dumps(reliability))
+    return out
+
+
+def test_align_answers_the_model_sets_reliability(
+    server: RunningServer, heldout_chair: HeldOutPhoto, tmp_path, capsys
+) -> None:
+    """The shipped set's reliability is a probability with its criterion, in the SDK and
+    the CLI. A set whose model gives the score weight 1 and nothing else must answer the
+    score itself (σ(logit s) = s: the signal reaches the model as the server scored it),
+    and a set without the file leaves the field unset."""
+    from conftest import running_server, test_settings
+
+    from ispa_client.cli import main as cli_main
+    from ispa_server.reliability import FEATURES, Reliability
+
+    shipped = Reliability.load(server.app.settings.models_dir)
+    assert shipped is not None, "the shipped model set carries reliability.json"
+    with PoseClient(server.target, timeout=60) as client:
+        with client.session("chair", max_iterations=5) as s:
+            r = s.align(heldout_chair.rgb, box=heldout_chair.box)
+    assert r.reliability is not None and 0.0 <= r.reliability <= 1.0
+    assert r.reliability_criterion_deg == shipped.criterion_deg
+    assert r.trusted(r.reliability) and not r.trusted(r.reliability + 1e-6)
+
+    score_only = {"features": list(FEATURES), "weights": [1.0, 0.0, 0.0], "bias": 0.0,
+                  "criterion_deg": 20.0, "networks": shipped.networks}  # fmt: skip
+    for spec in (score_only, None):
+        models = _models_with(tmp_path / str(spec is None), spec)
+        with running_server(test_settings(models_dir=models)) as other:
+            with PoseClient(other.target, timeout=60) as client:
+                with client.session("chair", max_iterations=5) as s:
+                    got = s.align(heldout_chair.rgb, box=heldout_chair.box)
+            if spec is None:
+                assert got.reliability is None and got.reliability_criterion_deg is None
+                assert not got.trusted(0.0)
+            else:
+                assert got.reliability == pytest.approx(got.score, abs=1e-9)
+                assert got.reliability_criterion_deg == 20.0
+                photo = tmp_path / "chair.png"
+                Image.fromarray(heldout_chair.rgb).save(photo)
+                x0, y0, x1, y1 = heldout_chair.box
+                capsys.readouterr()
+                assert cli_main(["align", str(photo), "--category", "chair", "--server", other.target,
+                                 "--box", f"{x0},{y0},{x1},{y1}", "--max-iterations", "5"]) == 0  # fmt: skip
+                assert "within 20° of the truth" in capsys.readouterr().out
+
+
+def test_a_malformed_reliability_file_stops_the_server_from_loading_it(tmp_path) -> None:
+    from conftest import running_server, test_settings
+
+    from ispa_server.reliability import FEATURES
+
+    bad = {"features": ["score"], "weights": [1.0], "bias": 0.0}
+    other = {"features": list(FEATURES), "weights": [1.0, 0.0, 0.0], "bias": 0.0,
+             "criterion_deg": 30.0, "networks": {"pose": "0" * 64}}  # fmt: skip
+    for spec, what in ((bad, "features must be"), (other, "was fitted for other networks")):
+        models = _models_with(tmp_path / what.split()[0], spec)
+        with pytest.raises(Exception, match=f"reliability.json:? {what}"):
+            with running_server(test_settings(models_dir=models)):
+                pass

@@ -193,3 +193,19 @@ def test_members_that_cannot_be_combined_are_refused(
     with pytest.raises(X.EnsembleError, match="bins"):
         X.ensemble([members[0], other], tmp_path / "ens")
     assert not (tmp_path / "ens").exists()
+
+
+def test_an_ensemble_written_over_a_model_set_drops_its_stale_reliability(
+    members: tuple[Path, Path], tmp_path: Path
+) -> None:
+    """The folder's reliability.json was fitted for the networks the ensemble replaces: it
+    goes (the server would refuse it), and the new set loads without one."""
+    from ispa_server.reliability import RELIABILITY_FILE, Reliability
+
+    out = _copy(members[0], tmp_path / "out")
+    digests = NetworkSet(out, threads=1).manifest.network_digests
+    Reliability((1.0, 0.0, 0.0), 0.0, 30.0, digests).save(out)
+    assert ModelSet.load(out, threads=1).reliability is not None
+    X.ensemble(list(members), out)
+    assert not (out / RELIABILITY_FILE).exists()
+    assert ModelSet.load(out, threads=1).reliability is None

@@ -221,7 +221,7 @@ class HypothesisResult(_message.Message):
     def __init__(self, index: _Optional[int] = ..., viewpoint: _Optional[_Union[Viewpoint, _Mapping]] = ..., score: _Optional[float] = ...) -> None: ...
 
 class AlignResponse(_message.Message):
-    __slots__ = ("viewpoint", "trajectory", "converged", "iterations", "coarse", "score", "timings", "silhouette_png", "template_id", "hypothesis", "guarded", "hypotheses")
+    __slots__ = ("viewpoint", "trajectory", "converged", "iterations", "coarse", "score", "timings", "silhouette_png", "template_id", "hypothesis", "guarded", "hypotheses", "reliability", "reliability_criterion_deg")
     VIEWPOINT_FIELD_NUMBER: _ClassVar[int]
     TRAJECTORY_FIELD_NUMBER: _ClassVar[int]
     CONVERGED_FIELD_NUMBER: _ClassVar[int]
@@ -234,6 +234,8 @@ class AlignResponse(_message.Message):
     HYPOTHESIS_FIELD_NUMBER: _ClassVar[int]
     GUARDED_FIELD_NUMBER: _ClassVar[int]
     HYPOTHESES_FIELD_NUMBER: _ClassVar[int]
+    RELIABILITY_FIELD_NUMBER: _ClassVar[int]
+    RELIABILITY_CRITERION_DEG_FIELD_NUMBER: _ClassVar[int]
     viewpoint: Viewpoint
     trajectory: _containers.RepeatedCompositeFieldContainer[AlignmentStep]
     converged: bool
@@ -246,7 +248,9 @@ class AlignResponse(_message.Message):
     hypothesis: int
     guarded: bool
     hypotheses: _containers.RepeatedCompositeFieldContainer[HypothesisResult]
-    def __init__(self, viewpoint: _Optional[_Union[Viewpoint, _Mapping]] = ..., trajectory: _Optional[_Iterable[_Union[AlignmentStep, _Mapping]]] = ..., converged: _Optional[bool] = ..., iterations: _Optional[int] = ..., coarse: _Optional[_Union[Viewpoint, _Mapping]] = ..., score: _Optional[float] = ..., timings: _Optional[_Union[Timings, _Mapping]] = ..., silhouette_png: _Optional[bytes] = ..., template_id: _Optional[str] = ..., hypothesis: _Optional[int] = ..., guarded: _Optional[bool] = ..., hypotheses: _Optional[_Iterable[_Union[HypothesisResult, _Mapping]]] = ...) -> None: ...
+    reliability: float
+    reliability_criterion_deg: float
+    def __init__(self, viewpoint: _Optional[_Union[Viewpoint, _Mapping]] = ..., trajectory: _Optional[_Iterable[_Union[AlignmentStep, _Mapping]]] = ..., converged: _Optional[bool] = ..., iterations: _Optional[int] = ..., coarse: _Optional[_Union[Viewpoint, _Mapping]] = ..., score: _Optional[float] = ..., timings: _Optional[_Union[Timings, _Mapping]] = ..., silhouette_png: _Optional[bytes] = ..., template_id: _Optional[str] = ..., hypothesis: _Optional[int] = ..., guarded: _Optional[bool] = ..., hypotheses: _Optional[_Iterable[_Union[HypothesisResult, _Mapping]]] = ..., reliability: _Optional[float] = ..., reliability_criterion_deg: _Optional[float] = ...) -> None: ...
 
 class AlignStreamResponse(_message.Message):
     __slots__ = ("step", "result")
