@@ -39,6 +39,7 @@ import numpy as np
 import trimesh
 
 from ispa_export.synthesis import load_backgrounds, sample_viewpoint, synthesize
+from ispa_lab.reliability import sentence as reliability_sentence
 from ispa_lab.reliability import summary as reliability_summary
 from ispa_server.aligner import Aligner, AlignOptions
 from ispa_server.geometry import (
@@ -617,8 +618,8 @@ class Evaluation:
                 [geodesic_error_deg(o.direct, o.truth) for o in self.outcomes if o.direct]
             )
         rel = [o.reliability for o in self.outcomes]
-        model = self.models.reliability
-        if self.outcomes and model is not None and all(r is not None for r in rel):
+        model = self.models.reliability if self.outcomes and None not in rel else None
+        if model is not None:
             right = np.array(
                 [symmetric_error_deg(o.final, o.truth, sym[o.category]) <= model.criterion_deg
                  for o in self.outcomes]
@@ -689,6 +690,9 @@ def model_card_table(rep: dict[str, Any]) -> str:
             f"{sym} | {inst} | "
             f"{d.get('med_err_deg', float('nan')):.1f}° | {d.get('acc_pi_6', float('nan')):.2f} | {r['mean_iterations']:.2f} |"
         )
+    rel = rep.get("pooled", {}).get("reliability")
+    if rel:
+        rows += ["", reliability_sentence(rel)]
     return "\n".join(rows)
 
 

@@ -239,6 +239,19 @@ def table(rep: dict[str, Any]) -> str:
     return head + "\n".join(lines) + "\n"
 
 
+def sentence(s: dict[str, Any]) -> str:
+    """One :func:`summary` in words (the model card's line under ``make eval``'s table)."""
+    hi = s["at_least_0.8"]
+    return (
+        f"Reliability (`AlignResponse.reliability`) over these {s['count']} answers, "
+        f"{s['accuracy']:.2f} right: AUROC {_f(s['auroc'])} (the pose head's score: "
+        f"{_f(s['auroc_score'])}), Brier {s['brier']:.3f}, calibration error "
+        f"{s['calibration_error']:.3f}; the most reliable half is {s['kept_50_accuracy']:.2f} right "
+        f"(by score {s['kept_50_accuracy_score']:.2f}); reliability ≥ 0.8 on "
+        f"{100 * hi['share']:.0f} % of the answers, {_f(hi['accuracy'])} of them right."
+    )
+
+
 def _f(v: float | None) -> str:
     return "—" if v is None else f"{v:.2f}"
 

@@ -244,6 +244,8 @@ class PoseCore:
             pf = self.aligner.photo_features(photo.rgb, photo.box)
             result = self._run(session.renderer, pf, opts, cancelled, on_step)
             reliability = self.aligner.reliability(pf, result, template.symmetry)
+            if reliability is not None:
+                self.metrics.alignment_reliability.observe(reliability)
             silhouette = None
             if overrides.return_silhouette:
                 silhouette = self.aligner.silhouette(session.renderer, result.viewpoint, pf)

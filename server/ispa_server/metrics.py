@@ -10,6 +10,8 @@ name                                   type       labels / meaning
 ``requests_total``                     counter    grpc_service, grpc_method, grpc_code
 ``request_duration_seconds``           histogram  grpc_service, grpc_method, grpc_code
 ``alignment_iterations``               histogram  iterations of each finished alignment
+``alignment_reliability``              histogram  AlignResponse.reliability of each alignment
+                                                  (a drop: photos unlike what the networks know)
 ``iterations_total``                   counter    refinement iterations run (all hypotheses)
 ``iterations_after_cancel_total``      counter    iterations that finished after the caller left
 ``alignments_cancelled_total``         counter    alignments stopped because the caller left
@@ -38,6 +40,7 @@ LATENCY_BUCKETS = (0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0
 STAGE_BUCKETS = (0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0)
 ITERATION_BUCKETS = (1, 2, 3, 4, 5, 6, 8, 10, 15, 20, 30, 50)
 BATCH_BUCKETS = (1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 64)
+RELIABILITY_BUCKETS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95)
 
 
 class ServerMetrics:
@@ -60,6 +63,13 @@ class ServerMetrics:
             "ispa_alignment_iterations",
             "Refinement iterations of each finished alignment (returned hypothesis).",
             buckets=ITERATION_BUCKETS,
+            registry=registry,
+        )
+        self.alignment_reliability = Histogram(
+            "ispa_alignment_reliability",
+            "Estimated probability that an alignment's answer is right (AlignResponse.reliability;"
+            " only model sets with a reliability model).",
+            buckets=RELIABILITY_BUCKETS,
             registry=registry,
         )
         self.iterations = Counter(

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 from conftest import MODELS, TEMPLATES
 
-from ispa_lab.evaluate import main, read_labelled_photos
+from ispa_lab.evaluate import main, model_card_table, read_labelled_photos
 from ispa_lab.reliability import symmetries
 from ispa_server.geometry import Viewpoint, geodesic_error_deg
 from ispa_server.reliability import Reliability
@@ -114,6 +114,7 @@ def test_photos_report_counts_errors_and_pictures_the_misses(
         np.mean([r["reliability"] for r in records.values()]), abs=1e-3
     )
     assert rel["accuracy"] == pytest.approx(np.mean([e <= 30 for e in errors.values()]), abs=1e-3)
+    assert "Reliability (`AlignResponse.reliability`) over these 3 answers" in model_card_table(rep)
 
 
 def test_start_at_truth_starts_every_photo_at_its_label(photo_dir: Path, tmp_path: Path) -> None:

@@ -418,10 +418,12 @@ def test_align_answers_the_model_sets_reliability(
 
     shipped = Reliability.load(server.app.settings.models_dir)
     assert shipped is not None, "the shipped model set carries reliability.json"
+    observed = server.sample("ispa_alignment_reliability_count")
     with PoseClient(server.target, timeout=60) as client:
         with client.session("chair", max_iterations=5) as s:
             r = s.align(heldout_chair.rgb, box=heldout_chair.box)
     assert r.reliability is not None and 0.0 <= r.reliability <= 1.0
+    assert server.sample("ispa_alignment_reliability_count") == observed + 1
     assert r.reliability_criterion_deg == shipped.criterion_deg
     assert r.trusted(r.reliability) and not r.trusted(r.reliability + 1e-6)
 
