@@ -52,15 +52,6 @@ Probabilities = Sequence[float] | np.ndarray
 """A classifier's probabilities over equal azimuth classes from −180°."""
 
 
-def azimuth_gap_deg(a: float, b: float, symmetry: int) -> float:
-    """|a − b| on the circle of azimuths, modulo 360°/symmetry (0: continuous → 0)."""
-    if symmetry == 0:
-        return 0.0
-    period = 360.0 / max(1, int(symmetry))
-    d = (a - b) % period
-    return float(min(d, period - d))
-
-
 def support(p: Probabilities, azimuth: float, symmetry: int, window_deg: float) -> float:
     """The probability mass of ``p`` — over n equal azimuth classes from −180°, class i
     centred at −180° + (i + ½)·360°/n — whose centre is within ``window_deg`` of

@@ -14,7 +14,6 @@ from ispa_server.geometry import Viewpoint
 from ispa_server.reliability import (
     FEATURES,
     Reliability,
-    azimuth_gap_deg,
     discard_stale,
     signals,
     support,
@@ -23,14 +22,6 @@ from ispa_server.reliability import (
 ROOT = Path(__file__).resolve().parents[2]
 TEMPLATES = ROOT / "templates"
 NETS = {"pose": "ab12", "direct": "cd34"}
-
-
-def test_azimuth_gap_is_taken_modulo_the_templates_symmetry() -> None:
-    assert azimuth_gap_deg(10.0, 190.0, 1) == pytest.approx(180.0)
-    assert azimuth_gap_deg(10.0, 190.0, 2) == pytest.approx(0.0)
-    assert azimuth_gap_deg(-170.0, 170.0, 1) == pytest.approx(20.0)
-    assert azimuth_gap_deg(0.0, 100.0, 2) == pytest.approx(80.0)
-    assert azimuth_gap_deg(0.0, 123.0, 0) == 0.0  # continuous symmetry: every azimuth looks alike
 
 
 def _peak(n: int, azimuth: float) -> np.ndarray:
