@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING
 
 from ispa_server.aligner import Aligner
 from ispa_server.geometry import MuLawBins
-from ispa_server.networks import Manifest, NetworkSet, Runner
+from ispa_server.networks import Manifest, ModelSetError, NetworkSet, Runner
 from ispa_server.reliability import RELIABILITY_FILE, Reliability
 from ispa_server.rendering import TemplateRenderer
 
@@ -42,11 +42,15 @@ class ModelSet:
     def load(cls, root: str | Path, *, threads: int | None = None, verify: bool = True) -> ModelSet:
         """Load ``root`` (``manifest.json`` + ONNX files, and ``reliability.json`` when
         there); see :class:`NetworkSet`.  A malformed ``reliability.json``, or one fitted
-        for other networks, raises ValueError."""
+        for other networks, raises ``ModelSetError`` as a bad network file does."""
         networks = NetworkSet(root, threads=threads, verify=verify)
-        reliability = Reliability.load(root)
-        if reliability is not None:
-            reliability.check(networks.manifest.network_digests, str(Path(root) / RELIABILITY_FILE))
+        try:
+            reliability = Reliability.load(root)
+            if reliability is not None:
+                path = str(Path(root) / RELIABILITY_FILE)
+                reliability.check(networks.manifest.network_digests, path)
+        except ValueError as exc:
+            raise ModelSetError(str(exc)) from exc
         return cls(networks, reliability)
 
     @property

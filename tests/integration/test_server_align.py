@@ -453,6 +453,7 @@ def test_align_answers_the_model_sets_reliability(
 def test_a_malformed_reliability_file_stops_the_server_from_loading_it(tmp_path) -> None:
     from conftest import running_server, test_settings
 
+    from ispa_server.networks import ModelSetError
     from ispa_server.reliability import FEATURES
 
     bad = {"features": ["score"], "weights": [1.0], "bias": 0.0}
@@ -460,6 +461,6 @@ def test_a_malformed_reliability_file_stops_the_server_from_loading_it(tmp_path)
              "criterion_deg": 30.0, "networks": {"pose": "0" * 64}}  # fmt: skip
     for spec, what in ((bad, "features must be"), (other, "was fitted for other networks")):
         models = _models_with(tmp_path / what.split()[0], spec)
-        with pytest.raises(Exception, match=f"reliability.json:? {what}"):
+        with pytest.raises(ModelSetError, match=f"reliability.json:? {what}"):
             with running_server(test_settings(models_dir=models)):
                 pass
