@@ -427,7 +427,7 @@ class Aligner:
         """The direct classifier's absolute viewpoint from I_a's trunk features."""
         if not self.has_direct:
             raise InvalidInput("this model set has no direct classifier")
-        out = self.runner.run("direct", {"features": pf.features})
+        out = self.direct_classifier(pf.features)
         return decode_direct(out["azimuth"], out["elevation"], out["tilt"])
 
     def reliability(self, pf: PhotoFeatures, result: AlignResult, symmetry: int) -> float | None:
@@ -446,7 +446,7 @@ class Aligner:
         CNN_G's (its sectors from −180°) for the photo; the reliability model's inputs."""
         if not self.has_direct:
             raise InvalidInput("this model set has no direct classifier")
-        direct = self.runner.run("direct", {"features": pf.features})["azimuth"][0]
+        direct = self.direct_classifier(pf.features)["azimuth"][0]
         coarse = self.cnn_g(pf.features)["azimuth"][0]
         return softmax(np.asarray(direct, np.float64)), softmax(np.asarray(coarse, np.float64))
 
@@ -461,6 +461,11 @@ class Aligner:
     def cnn_g(self, features: np.ndarray) -> dict[str, np.ndarray]:
         """CNN_G, the coarse viewpoint classifier, on I_a's trunk features (``coarse``)."""
         return self.runner.run("coarse", {"features": features})
+
+    def direct_classifier(self, features: np.ndarray) -> dict[str, np.ndarray]:
+        """The direct classifier (the RenderForCNN-style baseline) on I_a's trunk features
+        (``direct``): azimuth, elevation and tilt logits over 1° classes."""
+        return self.runner.run("direct", {"features": features})
 
     def cnn_d(self, disparity: np.ndarray) -> np.ndarray:
         """CNN_D on the template's (2, 40, 40) disparity map or a batch of them (``disparity``)."""

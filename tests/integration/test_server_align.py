@@ -345,7 +345,8 @@ def test_sixteen_concurrent_clients_on_sixteen_sessions(
         f"{np.median([t for _, t in results]):.2f} s median; {runs:.0f} network runs "
         f"for {rows:.0f} rows (mean batch {rows / max(runs, 1):.2f})"
     )
-    assert rows == 16 * (1 + 1 + 2 * 3)  # F_a, CNN_G, then 3 networks per iteration
+    # F_a, CNN_G, 3 networks per iteration, then CNN_G again for the answer's reliability
+    assert rows == 16 * (1 + 1 + 2 * 3 + 1)
     assert runs < rows  # the batcher merged calls from different sessions
 
 

@@ -373,13 +373,13 @@ def test_the_loop_names_the_papers_networks() -> None:
     src = inspect.getsource(Aligner.step)
     assert "self.siamese(" in src and "self.cnn_d(" in src and "self.cnn_r(" in src
     assert "self.cnn_g(" in inspect.getsource(Aligner.coarse)
-    # Only the named wrappers (and the direct baseline's start) call the runner.
+    # Only the named wrappers (the paper's networks and the direct baseline) call the runner.
     runs = [
         name
         for name, member in inspect.getmembers(Aligner, inspect.isfunction)
         if "self.runner.run(" in inspect.getsource(member)
     ]
-    assert sorted(runs) == ["cnn_d", "cnn_g", "cnn_r", "direct", "siamese"]
+    assert sorted(runs) == ["cnn_d", "cnn_g", "cnn_r", "direct_classifier", "siamese"]
     assert inspect.getsource(Aligner).count("self.runner.run(") == len(runs)
 
 
