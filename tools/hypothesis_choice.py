@@ -35,7 +35,7 @@ import numpy as np
 
 from ispa_lab import evaluate as E
 from ispa_lab.reliability import auroc, fit
-from ispa_server.geometry import DEFAULT_DISTANCE, Viewpoint, symmetric_error_deg
+from ispa_server.geometry import DEFAULT_DISTANCE, Viewpoint, relative_delta, symmetric_error_deg
 from ispa_server.preprocess import Box, mask_box, square_crop_matrix, warp
 from ispa_server.reliability import Reliability, signals
 from ispa_server.templates import TemplateRegistry
@@ -59,9 +59,7 @@ def _candidates(r: dict[str, Any], s: int) -> dict[str, float]:
     logit, dsup, csup = signals(
         v, max(r["scores"]), r["direct_azimuth_p"], r["coarse_azimuth_p"], s
     )
-    period = 360.0 / max(1, s)
-    d = (v.azimuth - r["direct"][0]) % period
-    gap = min(d, period - d)
+    gap = abs(relative_delta(v, Viewpoint(*r["direct"]), s)[0])
     return {"score": logit, "direct_gap": min(gap, 90.0) / 90.0, "direct_support": dsup,
             "coarse_support": csup}  # fmt: skip
 

@@ -62,10 +62,6 @@ class Rows:
     answers: np.ndarray  # (n,) "k" or "k1"
 
 
-def _vp(a: list[float]) -> Viewpoint:
-    return Viewpoint(*a)
-
-
 def symmetries(templates: Path) -> dict[str, int]:
     """Each category's template symmetry about +z, as ``ispa-eval --templates`` had it
     (records keep the category, not the template)."""
@@ -90,12 +86,12 @@ def read_rows(paths: list[Path], criterion_deg: float, sym: dict[str, int]) -> R
                     "(made with --method ispa, or by an ispa-eval older than reliability.json)"
                 )
             s = sym[r["category"]]
-            truth = _vp(r["truth"])
+            truth = Viewpoint(*r["truth"])
             direct_p, coarse_p = r["direct_azimuth_p"], r["coarse_azimuth_p"]
             scores = r["scores"]
             answers = {
-                "k": (_vp(r["final"]), max(scores)),
-                "k1": (_vp(r["final_k1"]), scores[0]),
+                "k": (Viewpoint(*r["final"]), max(scores)),
+                "k1": (Viewpoint(*r["final_k1"]), scores[0]),
             }
             for name, (v, sc) in answers.items():
                 x.append(signals(v, sc, direct_p, coarse_p, s))
