@@ -785,6 +785,11 @@ def main(argv: list[str] | None = None, evaluation: Callable[..., Evaluation] = 
         "iteration and the two are averaged (AlignOptions.mirror_average)",
     )  # fmt: skip
     ap.add_argument(
+        "--mirror-coarse", action="store_true",
+        help="CNN_G's probabilities averaged with the mirrored photo's, turned back "
+        "(AlignOptions.mirror_coarse)",
+    )  # fmt: skip
+    ap.add_argument(
         "--guard", type=float, default=AlignOptions.guard_deg, metavar="DEG",
         help="the consensus guard: answer the direct estimate where it and CNN_G agree "
         "within DEG and the loop ends farther from it (AlignOptions.guard_deg; 0: off)",
@@ -854,6 +859,7 @@ def main(argv: list[str] | None = None, evaluation: Callable[..., Evaluation] = 
         max_jump_deg=a.max_jump,
         mirror=a.mirror,
         mirror_average=a.mirror_average,
+        mirror_coarse=a.mirror_coarse,
         guard_deg=a.guard,
     )
     try:
@@ -902,6 +908,7 @@ def main(argv: list[str] | None = None, evaluation: Callable[..., Evaluation] = 
         "max_jump_deg": a.max_jump,
         "mirror": a.mirror,
         "mirror_average": a.mirror_average,
+        "mirror_coarse": a.mirror_coarse,
         "guard_deg": a.guard,
         "photo_fov_deg": a.photo_fov,
         "start_at_truth": a.start_at_truth,

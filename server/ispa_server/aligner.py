@@ -150,6 +150,11 @@ class AlignOptions:
         about their left-right plane, so no second render) and the two Δ distributions
         are averaged, the mirrored one turned back (Δθ, Δψ negated): a left/right
         self-ensemble of CNN_R in one batch of two.
+    mirror_coarse : bool
+        CNN_G also classifies the mirrored photo, and its azimuth and elevation
+        probabilities are averaged with the photo's, the mirrored azimuths turned back
+        (θ → −θ): a left/right self-ensemble of the starts (one more trunk run);
+        ignored with ``start``.
     """
 
     tau: tuple[float, float, float] = (1.0, 1.0, 1.0)
@@ -163,6 +168,7 @@ class AlignOptions:
     guard_deg: float = 0.0
     max_jump_deg: float = 180.0
     mirror_average: bool = False
+    mirror_coarse: bool = False
 
     def validate(self) -> None:
         """Raise :class:`InvalidInput` on out-of-range options."""
@@ -414,11 +420,22 @@ class Aligner:
             crop=x,
         )
 
-    def coarse(self, pf: PhotoFeatures, k: int = 1) -> list[tuple[Viewpoint, float]]:
-        """CNN_G's top-k starting viewpoints with their probabilities."""
+    def coarse(
+        self, pf: PhotoFeatures, k: int = 1, mirrored: PhotoFeatures | None = None
+    ) -> list[tuple[Viewpoint, float]]:
+        """CNN_G's top-k starting viewpoints with their probabilities.
+
+        With ``mirrored`` (the mirrored photo's features, :meth:`mirrored_features`) the
+        probabilities are the mean of the photo's and the mirrored photo's, whose
+        azimuth sectors are turned back (sector i of the mirror is sector n − 1 − i: the
+        sectors are symmetric about 0°) (:attr:`AlignOptions.mirror_coarse`)."""
         out = self.cnn_g(pf.features)
         p_az = softmax(out["azimuth"][0])
         p_el = softmax(out["elevation"][0])
+        if mirrored is not None:
+            m = self.cnn_g(mirrored.features)
+            p_az = (p_az + softmax(m["azimuth"][0])[::-1]) / 2
+            p_el = (p_el + softmax(m["elevation"][0])) / 2
         el = float(p_el @ COARSE_BINS.elevation_centers)
         order = np.argsort(-p_az)[:k]
         return [(Viewpoint(COARSE_BINS.azimuth_center(i), el, 0.0), float(p_az[i])) for i in order]
@@ -623,7 +640,7 @@ class Aligner:
         t_start: float | None = None,
     ) -> AlignResult:
         """:meth:`align` on precomputed photo features."""
-        if (opts.mirror or opts.mirror_average) and pf.crop is None:
+        if (opts.mirror or opts.mirror_average or opts.mirror_coarse) and pf.crop is None:
             raise ValueError("mirror needs photo features that keep their crop")
         t_start = t_start if t_start is not None else time.perf_counter()
         result = self._refine(renderer, pf, opts, on_step, cancelled, t_start)
@@ -714,20 +731,27 @@ class Aligner:
     ) -> AlignResult:
         """Steps 2–5 of the module docstring: every hypothesis refined, the best kept."""
         clock = _Clock(features=pf.ms)
+        mirrored = None
+        if opts.mirror_average or (opts.mirror_coarse and opts.start is None):
+            mirrored = self.mirrored_features(pf)
+            clock.features += mirrored.ms
         if opts.start is not None:
             starts = [opts.start.wrapped()]
         else:
             t0 = time.perf_counter()
-            starts = [v for v, _ in self.coarse(pf, opts.hypotheses)]
+            starts = [
+                v
+                for v, _ in self.coarse(
+                    pf, opts.hypotheses, mirrored if opts.mirror_coarse else None
+                )
+            ]
             if opts.direct_start and self.has_direct:
                 starts.append(self.direct(pf))
             clock.coarse = (time.perf_counter() - t0) * 1000
         if opts.flip:
             starts += [replace(v, azimuth=v.azimuth + 180.0).wrapped() for v in starts]
-        mirrored = None
-        if opts.mirror_average:
-            mirrored = self.mirrored_features(pf)
-            clock.features += mirrored.ms
+        if not opts.mirror_average:
+            mirrored = None  # CNN_R compares the photo alone
         refined = [
             self._hypothesis(renderer, pf, opts, h, start, on_step, cancelled, clock, mirrored)
             for h, start in enumerate(starts)

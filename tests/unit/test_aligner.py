@@ -831,3 +831,56 @@ def test_mirror_average_runs_cnn_r_on_the_mirrored_pair_in_one_batch(
         r, SIDED, box=Box(0, 0, 100, 90), options=replace(opts, mirror_average=False)
     )  # type: ignore[arg-type]
     assert plain.trajectory[0].delta[0] == pytest.approx(20.0, abs=1.5)
+
+
+@dataclass
+class SidedCoarseRunner(OracleRunner):
+    """The oracle whose CNN_G tells the photo from its mirror: the trunk features are −1
+    where the image is darker on its left (the photo), +1 where darker on its right (its
+    mirror), 0 for the renders (symmetric discs); CNN_G puts logits ``photo`` or
+    ``mirror`` on sectors by them."""
+
+    photo: dict[int, float] = field(default_factory=dict)
+    mirror: dict[int, float] = field(default_factory=dict)
+
+    def run(self, name: str, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        out = OracleRunner.run(self, name, feeds)
+        if name == "correspondence":
+            img = feeds["image"][0, 0]
+            side = float(np.sign(np.round(img[:, 80:].mean() - img[:, :80].mean(), 1)))
+            out["features"] = np.full((1, 112, 10, 10), -side, np.float32)
+        if name == "coarse":
+            side = float(feeds["features"][0, 0, 0, 0])
+            assert side != 0, "CNN_G sees photos only"
+            az = np.zeros((1, COARSE_AZIMUTH_BINS), np.float32)
+            for i, h in (self.photo if side < 0 else self.mirror).items():
+                az[0, i] = h
+            out["azimuth"] = az
+        return out
+
+
+def test_mirror_coarse_averages_cnn_gs_sectors_with_the_mirrored_photos_turned_back() -> None:
+    # The photo's CNN_G prefers sector 2 (−123.75°) a little over sector 9 (+33.75°); on
+    # the mirrored photo it is sure of sector 6 (−33.75°), which is sector 9 turned back.
+    r = FakeRenderer()
+    runner = SidedCoarseRunner(r, TRUTH, photo={2: 3.0, 9: 2.5}, mirror={6: 6.0, 13: 1.0})
+    aligner = Aligner(runner)  # type: ignore[arg-type]
+    pf = aligner.photo_features(SIDED)
+    plain = aligner.coarse(pf, 2)
+    assert [v.azimuth for v, _ in plain] == pytest.approx([-123.75, 33.75])
+    both = aligner.coarse(pf, 2, aligner.mirrored_features(pf))
+    assert [v.azimuth for v, _ in both] == pytest.approx([33.75, -123.75])
+    photo_p = np.exp(np.array([3.0 if i == 2 else 2.5 if i == 9 else 0.0 for i in range(16)]))
+    mirror_p = np.exp(np.array([6.0 if i == 6 else 1.0 if i == 13 else 0.0 for i in range(16)]))
+    want = (photo_p / photo_p.sum() + (mirror_p / mirror_p.sum())[::-1]) / 2
+    assert [q for _, q in both] == pytest.approx([want[9], want[2]])
+    # Through align: the start is the averaged top sector; without the option the photo's.
+    opts = AlignOptions(max_iterations=1, mirror_coarse=True)
+    res = aligner.align(r, SIDED, options=opts)  # type: ignore[arg-type]
+    assert res.coarse.azimuth == pytest.approx(33.75)
+    off = aligner.align(r, SIDED, options=replace(opts, mirror_coarse=False))  # type: ignore[arg-type]
+    assert off.coarse.azimuth == pytest.approx(-123.75)
+    # A given start skips CNN_G, and the mirrored photo with it.
+    runner.calls.clear()
+    aligner.align(r, SIDED, options=replace(opts, start=Viewpoint(10, 15, 0)))  # type: ignore[arg-type]
+    assert "coarse" not in runner.calls and runner.calls.count("correspondence") == 2
