@@ -770,6 +770,10 @@ def main(argv: list[str] | None = None, evaluation: Callable[..., Evaluation] = 
         help="also refine each start turned by 180° (AlignOptions.flip)",
     )
     ap.add_argument(
+        "--reflect", action="store_true",
+        help="also refine each start reflected front-to-back, θ → 180° − θ (AlignOptions.reflect)",
+    )  # fmt: skip
+    ap.add_argument(
         "--direct-start",
         action="store_true",
         help="also refine from the direct classifier's estimate (AlignOptions.direct_start)",
@@ -854,6 +858,7 @@ def main(argv: list[str] | None = None, evaluation: Callable[..., Evaluation] = 
         max_iterations=a.max_iterations,
         hypotheses=a.hypotheses,
         flip=a.flip,
+        reflect=a.reflect,
         direct_start=a.direct_start,
         max_azimuth_step=a.max_azimuth_step,
         max_jump_deg=a.max_jump,
@@ -903,6 +908,7 @@ def main(argv: list[str] | None = None, evaluation: Callable[..., Evaluation] = 
         "tau_deg": a.tau,
         "hypotheses": a.hypotheses,
         "flip": a.flip,
+        "reflect": a.reflect,
         "direct_start": a.direct_start,
         "max_azimuth_step": a.max_azimuth_step,
         "max_jump_deg": a.max_jump,

@@ -128,6 +128,11 @@ class AlignOptions:
         Also refine every starting viewpoint turned by 180° in azimuth (numbered after
         the others) and keep the best scored: front/back confusions of CNN_G are the
         commonest gross error (twice the work).
+    reflect : bool
+        Also refine every starting viewpoint reflected about the object's left-right
+        axis, θ → 180° − θ (numbered after the others, and after their ``flip`` turns):
+        the view from the same side with front and back swapped, the commonest wrong
+        end on shapes the networks never saw (twice the work).
     direct_start : bool
         Also refine from the direct classifier's estimate (1° classes of azimuth,
         elevation and tilt; numbered after CNN_G's hypotheses), where the model set has
@@ -163,6 +168,7 @@ class AlignOptions:
     hypotheses: int = 1
     mirror: bool = False
     flip: bool = False
+    reflect: bool = False
     direct_start: bool = False
     max_azimuth_step: float = 180.0
     guard_deg: float = 0.0
@@ -750,6 +756,8 @@ class Aligner:
             clock.coarse = (time.perf_counter() - t0) * 1000
         if opts.flip:
             starts += [replace(v, azimuth=v.azimuth + 180.0).wrapped() for v in starts]
+        if opts.reflect:
+            starts += [replace(v, azimuth=180.0 - v.azimuth).wrapped() for v in starts]
         if not opts.mirror_average:
             mirrored = None  # CNN_R compares the photo alone
         refined = [

@@ -884,3 +884,47 @@ def test_mirror_coarse_averages_cnn_gs_sectors_with_the_mirrored_photos_turned_b
     runner.calls.clear()
     aligner.align(r, SIDED, options=replace(opts, start=Viewpoint(10, 15, 0)))  # type: ignore[arg-type]
     assert "coarse" not in runner.calls and runner.calls.count("correspondence") == 2
+
+
+@dataclass
+class ReflectionConfusedRunner(OracleRunner):
+    """A pose head fooled by the front-to-back reflection θ → 180° − θ (it answers
+    "aligned" at the reflected view, as on unseen side views) and a scorer that is not."""
+
+    def run(self, name: str, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        out = super().run(name, feeds)
+        if name != "pose":
+            return out
+        at = self.renderer.rendered[-1]
+        reflected = float(wrap_angle(180.0 - self.truth.azimuth))
+        if abs(float(wrap_angle(reflected - at.azimuth))) < 20:  # near the reflected view
+            d = float(wrap_angle(reflected - at.azimuth))
+            out["d_azimuth"] = logits(AZIMUTH_BINS.n, int(AZIMUTH_BINS.encode(d)))
+        gap = float(wrap_angle(self.truth.azimuth - at.azimuth))
+        out["aligned"] = np.array([[8.0 if abs(gap) < 15 else -8.0]], np.float32)
+        return out
+
+
+def test_reflect_refines_the_front_to_back_reflection_of_every_start() -> None:
+    r = FakeRenderer()
+    truth = Viewpoint(70.0, 12.0, 4.0)  # a side view; its reflection is 110°
+    # CNN_G's guess is class 12 (101.25°), near the reflection: the loop walks to 110°.
+    runner = ReflectionConfusedRunner(r, truth, coarse_order=(12,))
+    aligner = Aligner(runner)  # type: ignore[arg-type]
+    plain = aligner.align(r, PHOTO, options=AlignOptions(max_iterations=6))  # type: ignore[arg-type]
+    assert abs(plain.viewpoint.azimuth - 110.0) < 1.0
+    res = aligner.align(r, PHOTO, options=AlignOptions(max_iterations=6, reflect=True))  # type: ignore[arg-type]
+    assert len(res.alternatives) == 2 and res.hypothesis == 1
+    assert res.coarse.azimuth == pytest.approx(180.0 - 101.25)
+    assert az_gap(res.viewpoint, truth) < 1.0
+    # With flip too: the starts, their turns, then the reflections of both.
+    steps: list[AlignStep] = []
+    both = aligner.align(
+        r,
+        PHOTO,
+        options=AlignOptions(max_iterations=2, flip=True, reflect=True),
+        on_step=steps.append,
+    )  # type: ignore[arg-type]
+    assert len(both.alternatives) == 4
+    first = {s.hypothesis: s.rendered.azimuth for s in reversed(steps)}
+    assert [first[h] for h in range(4)] == pytest.approx([101.25, -78.75, 78.75, -101.25])
