@@ -143,6 +143,16 @@ class TrainConfig:
     scorer_only: bool = False
     """Train the scorer alone; every other head stays as it starts (with ``init_from``: as
     the model set has it), its batch norms and dropout in evaluation mode."""
+    coarse_only: bool = False
+    """Train CNN_G alone, likewise (only its loss is computed: a step costs a fraction of
+    the full one)."""
+    classifier_shift: int = 0
+    """Per batch, the trunk features that CNN_G and the direct classifier see are rolled
+    by a random whole number of cells in −N…N along x and along y (0: off, the shipped
+    recipe): a regularizer against learning each training instance's layout."""
+    classifier_dropout: float = 0.0
+    """Channel dropout (``dropout2d``) on CNN_G's and the direct classifier's input, on top
+    of ``feature_dropout`` (0: off, the shipped recipe)."""
     tune_trunk: bool = False
     """Fine-tune the trunk's last block (the cache must hold the activations below it)."""
     input_size: int = INPUT_SIZE
@@ -188,22 +198,28 @@ class Heads(nn.Module):
             # Depthwise convolutions run ~1.6× faster channels-last on this CPU (measured).
             self.trunk_top.to(memory_format=torch.channels_last)  # type: ignore[call-overload]  # accepted at run time, absent from the stubs
 
-    def freeze_all_but_scorer(self) -> None:
-        """Only the scorer (``pose.aligned``) trains; the rest keeps its weights and stays
-        in evaluation mode (batch-norm statistics, dropout) whatever :meth:`train` says."""
-        self.scorer_only = True
+    def freeze_all_but(self, module: nn.Module) -> None:
+        """Only ``module`` (one of the heads' parts) trains; the rest keeps its weights and
+        stays in evaluation mode (batch-norm statistics, dropout) whatever :meth:`train`
+        says."""
+        object.__setattr__(self, "_only", module)  # not a submodule: no second state-dict entry
         for p in self.parameters():
             p.requires_grad_(False)
-        for p in self.pose.aligned.parameters():
+        for p in module.parameters():
             p.requires_grad_(True)
         self.train(self.training)
+
+    def freeze_all_but_scorer(self) -> None:
+        """Only the scorer (``pose.aligned``) trains (:meth:`freeze_all_but`)."""
+        self.freeze_all_but(self.pose.aligned)
 
     def train(self, mode: bool = True) -> Heads:
         """As :meth:`nn.Module.train`, but the tuned block's batch norms stay frozen."""
         super().train(mode)
-        if getattr(self, "scorer_only", False):
+        only = self.__dict__.get("_only")
+        if only is not None:
             super().train(False)
-            self.pose.aligned.train(mode)
+            only.train(mode)
             self.training = mode
         if self.trunk_top is not None:
             for m in self.trunk_top.modules():
@@ -579,13 +595,23 @@ def forward(
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """All losses for a batch; returns (total, parts)."""
     fa, fb = heads.features(b["fa"], b["fb"])
-    if heads.training and cfg.feature_dropout > 0 and not cfg.scorer_only:
+    frozen = cfg.scorer_only or cfg.coarse_only
+    if heads.training and cfg.feature_dropout > 0 and not frozen:
         drop = nn.functional.dropout2d
         fa, fb = drop(fa, cfg.feature_dropout), drop(fb, cfg.feature_dropout)
+    fg = classifier_input(fa, cfg) if heads.training else fa
+    ce = N.soft_cross_entropy
+    c_az, c_el = heads.coarse(fg)
+    coarse = ce(c_az, lab["c_az"]) + 0.5 * ce(c_el, lab["c_el"])
+    if cfg.coarse_only and heads.training:  # the rest is frozen: its losses would not move it
+        zero = torch.zeros(())
+        return coarse, {
+            "pose": zero, "contrastive": zero, "coarse": coarse, "direct": zero,
+            "scorer": zero, "c_az": c_az,
+        }  # fmt: skip
     da, db = heads.descriptor(fa), heads.descriptor(fb)
     dfeat = heads.disparity(b["disp_b"])
     az, el, tilt, aux, aligned = heads.pose(da, db, b["alpha_b"], dfeat)
-    ce = N.soft_cross_entropy
     w = b.get("pose_w")
     # The local recipe (``pose_max_delta``) leaves the hard negatives out of CNN_R's Δ
     # losses; its absolute-azimuth output and the scorer learn from every pair.
@@ -597,9 +623,7 @@ def forward(
     con = N.contrastive_loss(
         da[:k], db[:k], b["nocs_a"][:k], b["nocs_b"][:k], b["mask_a"][:k], b["mask_b"][:k]
     )
-    c_az, c_el = heads.coarse(fa)
-    coarse = ce(c_az, lab["c_az"]) + 0.5 * ce(c_el, lab["c_el"])
-    x_az, x_el, x_tilt = heads.direct(fa)
+    x_az, x_el, x_tilt = heads.direct(fg)
     direct = ce(x_az, lab["x_az"]) + 0.5 * ce(x_el, lab["x_el"]) + 0.5 * ce(x_tilt, lab["x_tilt"])
     total = pose + cfg.contrastive_weight * con + coarse + direct + cfg.aligned_weight * scorer
     outs = {"az": az, "el": el, "tilt": tilt, "c_az": c_az, "x_az": x_az, "aligned": aligned}
@@ -607,6 +631,19 @@ def forward(
         "pose": pose, "contrastive": con, "coarse": coarse, "direct": direct, "scorer": scorer,
         **outs,
     }  # fmt: skip
+
+
+def classifier_input(fa: torch.Tensor, cfg: TrainConfig) -> torch.Tensor:
+    """The photo features CNN_G and the direct classifier train on: rolled by a random
+    number of cells within ±``classifier_shift`` along each axis (one draw per batch, from
+    torch's generator, so a resumed run draws on), then ``classifier_dropout``."""
+    if cfg.classifier_shift > 0:
+        n = cfg.classifier_shift
+        dy, dx = (int(v) for v in torch.randint(-n, n + 1, (2,)))
+        fa = torch.roll(fa, (dy, dx), (2, 3))
+    if cfg.classifier_dropout > 0:
+        fa = nn.functional.dropout2d(fa, cfg.classifier_dropout)
+    return fa
 
 
 def scorer_group_logits(heads: Heads, g: dict[str, torch.Tensor]) -> torch.Tensor:
@@ -757,8 +794,12 @@ def train(cfg: TrainConfig) -> Path:
         log.info("heads start from the model set in %s", cfg.init_from)
     else:
         heads = Heads(cfg.tune_trunk, cfg.input_size, cfg.trunk, cfg.scorer_branch)
+    if cfg.scorer_only and cfg.coarse_only:
+        raise ValueError("train the scorer alone or CNN_G alone, not both")
     if cfg.scorer_only:
         heads.freeze_all_but_scorer()
+    if cfg.coarse_only:
+        heads.freeze_all_but(heads.coarse)
     top = set(heads.trunk_top.parameters()) if heads.trunk_top is not None else set()
     trainable = [p for p in heads.parameters() if p.requires_grad and p not in top]
     groups = [{"params": trainable, "lr_scale": 1.0}]
@@ -917,6 +958,19 @@ def main(argv: list[str] | None = None) -> None:
         help="train the scorer alone (with --init-from: a shipped set's scorer retrained)",
     )  # fmt: skip
     ap.add_argument(
+        "--coarse-only", action="store_true",
+        help="train CNN_G alone (with --init-from: a shipped set's CNN_G retrained)",
+    )  # fmt: skip
+    ap.add_argument(
+        "--classifier-shift", type=int, default=d.classifier_shift, metavar="N",
+        help="roll CNN_G's and the direct classifier's input features by up to N cells per "
+        "batch (0: off)",
+    )  # fmt: skip
+    ap.add_argument(
+        "--classifier-dropout", type=float, default=d.classifier_dropout, metavar="P",
+        help="channel dropout on CNN_G's and the direct classifier's input (0: off)",
+    )  # fmt: skip
+    ap.add_argument(
         "--source-weight", action="append", default=None, metavar="PREFIX=W",
         help="draw training photos of instances named PREFIX… W times as often (repeatable; "
         "default: the shipped set's, "
@@ -956,6 +1010,9 @@ def main(argv: list[str] | None = None) -> None:
         scorer_mined=a.scorer_mined,
         init_from=a.init_from,
         scorer_only=a.scorer_only,
+        coarse_only=a.coarse_only,
+        classifier_shift=a.classifier_shift,
+        classifier_dropout=a.classifier_dropout,
         source_weights=weights,
     )
     train(cfg)

@@ -1285,3 +1285,71 @@ def test_a_set_with_a_scorer_branch_loads_only_with_its_branch(cache: Path, tmp_
     heads = heads_from_model_set(tmp_path / "models", scorer_branch=True)  # the branch loads too
     want = torch.load(ckpt, map_location="cpu", weights_only=False)["heads"]
     assert torch.equal(heads.state_dict()["pose.aligned.6.weight"], want["pose.aligned.6.weight"])
+
+
+def test_a_model_sets_cnn_g_retrained_alone_leaves_every_other_output(
+    cache: Path, model_set: Path, tmp_path: Path
+) -> None:
+    """--init-from --coarse-only --classifier-shift --classifier-dropout: only CNN_G
+    changes; the exported pose, direct, CNN_D and descriptor outputs are the model set's."""
+    import onnxruntime as ort
+
+    from ispa_export import onnx_export as E
+
+    cfg = config(
+        cache, tmp_path / "run", steps=3, val_every=3, init_from=str(model_set),
+        coarse_only=True, classifier_shift=1, classifier_dropout=0.3, lr=1e-2, warmup=1,
+    )  # fmt: skip
+    ckpt = T.train(cfg)
+    E.export(ckpt, tmp_path / "models")
+    state = torch.load(ckpt, map_location="cpu", weights_only=False)
+    assert state["config"]["coarse_only"] and state["config"]["classifier_shift"] == 1
+    assert not any(k.startswith("only.") or k.startswith("_only") for k in state["heads"])
+    rng = np.random.default_rng(3)
+    for name in ("pose", "coarse", "direct", "disparity", "correspondence"):
+        a = ort.InferenceSession(str(model_set / f"{name}.onnx"))
+        b = ort.InferenceSession(str(tmp_path / "models" / f"{name}.onnx"))
+        feeds = {
+            i.name: np.abs(rng.standard_normal([2, *i.shape[1:]])).astype(np.float32)
+            for i in a.get_inputs()
+        }
+        outs = [o.name for o in a.get_outputs()]
+        for o, x, y in zip(outs, a.run(None, feeds), b.run(outs, feeds), strict=True):
+            if name == "coarse":
+                assert not np.allclose(x, y, atol=1e-3), o  # a new CNN_G
+            else:
+                np.testing.assert_allclose(x, y, atol=1e-4, err_msg=f"{name}.{o}")
+
+
+def test_classifier_input_rolls_whole_cells_and_is_the_identity_when_off() -> None:
+    fa = torch.arange(2 * 3 * 4 * 4, dtype=torch.float32).reshape(2, 3, 4, 4)
+    assert T.classifier_input(fa, T.TrainConfig()) is fa  # the shipped recipe: untouched
+    torch.manual_seed(0)
+    seen = set()
+    for _ in range(40):
+        out = T.classifier_input(fa, T.TrainConfig(classifier_shift=1))
+        shifts = [
+            (dy, dx)
+            for dy in (-1, 0, 1)
+            for dx in (-1, 0, 1)
+            if torch.equal(out, torch.roll(fa, (dy, dx), (2, 3)))
+        ]
+        assert len(shifts) == 1  # one roll of the whole batch, by whole cells within ±1
+        seen.add(shifts[0])
+    assert len(seen) == 9  # every roll within ±1 is drawn
+    dropped = T.classifier_input(torch.ones(64, 16, 2, 2), T.TrainConfig(classifier_dropout=0.5))
+    per_channel = dropped.amax((2, 3))
+    assert set(per_channel.unique().tolist()) == {0.0, 2.0}  # whole channels, rescaled
+
+
+def test_cli_cnn_g_retraining_flags(monkeypatch: pytest.MonkeyPatch) -> None:
+    seen: list[T.TrainConfig] = []
+    monkeypatch.setattr(T, "train", seen.append)
+    T.main(["--init-from", "models", "--coarse-only", "--classifier-shift", "1",
+            "--classifier-dropout", "0.3"])  # fmt: skip
+    c = seen[0]
+    assert (c.coarse_only, c.classifier_shift, c.classifier_dropout) == (True, 1, 0.3)
+    T.main([])
+    assert (seen[1].coarse_only, seen[1].classifier_shift, seen[1].classifier_dropout) == (
+        False, 0, 0.0,
+    )  # fmt: skip
