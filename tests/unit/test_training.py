@@ -9,6 +9,7 @@ and which category a sampled pair came from.
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -1225,12 +1226,34 @@ def test_loading_a_model_set_checks_what_it_loaded(
         I.heads_from_model_set(model_set)
 
 
+def assert_only_these_outputs_changed(
+    before: Path, after: Path, networks: tuple[str, ...], changed: Callable[[str, str], bool]
+) -> None:
+    """Run both model sets' ``networks`` on the same random inputs: the outputs for which
+    ``changed(network, output)`` differ (beyond 1e-3), every other output is equal (1e-4)."""
+    import onnxruntime as ort
+
+    rng = np.random.default_rng(2)
+    for name in networks:
+        a = ort.InferenceSession(str(before / f"{name}.onnx"))
+        b = ort.InferenceSession(str(after / f"{name}.onnx"))
+        feeds = {
+            i.name: np.abs(rng.standard_normal([2, *i.shape[1:]])).astype(np.float32)
+            for i in a.get_inputs()
+        }
+        outs = [o.name for o in a.get_outputs()]
+        for o, x, y in zip(outs, a.run(None, feeds), b.run(outs, feeds), strict=True):
+            if changed(name, o):
+                assert not np.allclose(x, y, atol=1e-3), f"{name}.{o} did not change"
+            else:
+                np.testing.assert_allclose(x, y, atol=1e-4, err_msg=f"{name}.{o}")
+
+
 def test_a_model_sets_scorer_retrained_alone_leaves_every_other_output(
     cache: Path, model_set: Path, tmp_path: Path
 ) -> None:
     """--init-from --scorer-only --scorer-branch --scorer-groups --scorer-mined: only the
     scorer changes; the exported Δ, CNN_G and CNN_D outputs are the model set's."""
-    import onnxruntime as ort
 
     from ispa_export import onnx_export as E
 
@@ -1243,20 +1266,10 @@ def test_a_model_sets_scorer_retrained_alone_leaves_every_other_output(
     state = torch.load(ckpt, map_location="cpu", weights_only=False)
     assert state["config"]["init_from"] == str(model_set) and state["config"]["scorer_only"]
     assert 0 <= state["config"]["history"][-1]["val_choice_k8"] <= 1
-    rng = np.random.default_rng(2)
-    for name in ("pose", "coarse", "disparity", "correspondence"):
-        a = ort.InferenceSession(str(model_set / f"{name}.onnx"))
-        b = ort.InferenceSession(str(tmp_path / "models" / f"{name}.onnx"))
-        feeds = {
-            i.name: np.abs(rng.standard_normal([2, *i.shape[1:]])).astype(np.float32)
-            for i in a.get_inputs()
-        }
-        outs = [o.name for o in a.get_outputs()]
-        for o, x, y in zip(outs, a.run(None, feeds), b.run(outs, feeds), strict=True):
-            if o == "aligned":
-                assert not np.allclose(x, y, atol=1e-3)  # a new scorer
-            else:
-                np.testing.assert_allclose(x, y, atol=1e-4, err_msg=f"{name}.{o}")
+    assert_only_these_outputs_changed(
+        model_set, tmp_path / "models", ("pose", "coarse", "disparity", "correspondence"),
+        changed=lambda name, output: output == "aligned",  # a new scorer
+    )  # fmt: skip
 
 
 def test_cli_scorer_retraining_flags(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -1292,7 +1305,6 @@ def test_a_model_sets_cnn_g_retrained_alone_leaves_every_other_output(
 ) -> None:
     """--init-from --coarse-only --classifier-shift --classifier-dropout: only CNN_G
     changes; the exported pose, direct, CNN_D and descriptor outputs are the model set's."""
-    import onnxruntime as ort
 
     from ispa_export import onnx_export as E
 
@@ -1305,20 +1317,10 @@ def test_a_model_sets_cnn_g_retrained_alone_leaves_every_other_output(
     state = torch.load(ckpt, map_location="cpu", weights_only=False)
     assert state["config"]["coarse_only"] and state["config"]["classifier_shift"] == 1
     assert not any(k.startswith("only.") or k.startswith("_only") for k in state["heads"])
-    rng = np.random.default_rng(3)
-    for name in ("pose", "coarse", "direct", "disparity", "correspondence"):
-        a = ort.InferenceSession(str(model_set / f"{name}.onnx"))
-        b = ort.InferenceSession(str(tmp_path / "models" / f"{name}.onnx"))
-        feeds = {
-            i.name: np.abs(rng.standard_normal([2, *i.shape[1:]])).astype(np.float32)
-            for i in a.get_inputs()
-        }
-        outs = [o.name for o in a.get_outputs()]
-        for o, x, y in zip(outs, a.run(None, feeds), b.run(outs, feeds), strict=True):
-            if name == "coarse":
-                assert not np.allclose(x, y, atol=1e-3), o  # a new CNN_G
-            else:
-                np.testing.assert_allclose(x, y, atol=1e-4, err_msg=f"{name}.{o}")
+    assert_only_these_outputs_changed(
+        model_set, tmp_path / "models", ("pose", "coarse", "direct", "disparity", "correspondence"),
+        changed=lambda name, output: name == "coarse",  # a new CNN_G
+    )  # fmt: skip
 
 
 def test_classifier_input_rolls_whole_cells_and_is_the_identity_when_off() -> None:
