@@ -131,8 +131,8 @@ class AlignOptions:
     reflect : bool
         Also refine every starting viewpoint reflected about the object's left-right
         axis, θ → 180° − θ (numbered after the others, and after their ``flip`` turns):
-        the view from the same side with front and back swapped, the commonest wrong
-        end on shapes the networks never saw (twice the work).
+        the view from the same side with front and back swapped, the chairs' commonest
+        wrong end on shapes the networks never saw (twice the work).
     direct_start : bool
         Also refine from the direct classifier's estimate (1° classes of azimuth,
         elevation and tilt; numbered after CNN_G's hypotheses), where the model set has
