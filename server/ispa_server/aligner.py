@@ -737,20 +737,17 @@ class Aligner:
     ) -> AlignResult:
         """Steps 2–5 of the module docstring: every hypothesis refined, the best kept."""
         clock = _Clock(features=pf.ms)
-        mirrored = None
-        if opts.mirror_average or (opts.mirror_coarse and opts.start is None):
+        coarse_mirror = opts.mirror_coarse and opts.start is None
+        mirrored = None  # the mirrored photo's features, computed once for CNN_G and CNN_R
+        if opts.mirror_average or coarse_mirror:
             mirrored = self.mirrored_features(pf)
             clock.features += mirrored.ms
         if opts.start is not None:
             starts = [opts.start.wrapped()]
         else:
             t0 = time.perf_counter()
-            starts = [
-                v
-                for v, _ in self.coarse(
-                    pf, opts.hypotheses, mirrored if opts.mirror_coarse else None
-                )
-            ]
+            ranked = self.coarse(pf, opts.hypotheses, mirrored if coarse_mirror else None)
+            starts = [v for v, _ in ranked]
             if opts.direct_start and self.has_direct:
                 starts.append(self.direct(pf))
             clock.coarse = (time.perf_counter() - t0) * 1000
@@ -758,10 +755,9 @@ class Aligner:
             starts += [replace(v, azimuth=v.azimuth + 180.0).wrapped() for v in starts]
         if opts.reflect:
             starts += [replace(v, azimuth=180.0 - v.azimuth).wrapped() for v in starts]
-        if not opts.mirror_average:
-            mirrored = None  # CNN_R compares the photo alone
+        pair_mirror = mirrored if opts.mirror_average else None
         refined = [
-            self._hypothesis(renderer, pf, opts, h, start, on_step, cancelled, clock, mirrored)
+            self._hypothesis(renderer, pf, opts, h, start, on_step, cancelled, clock, pair_mirror)
             for h, start in enumerate(starts)
         ]
         best = max(refined, key=lambda x: x.score)  # the first of equals, as ranked by CNN_G
