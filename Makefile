@@ -183,11 +183,14 @@ cache: sweethome3d ## Render and featurize the training data (two processes, one
 # models/, e.g. a second member for `make ensemble`:
 #   make train TRAIN_SEED=1 TRAIN_RUN=runs/train-seed1 MODELS_OUT=build/models-seed1
 #   make ensemble MEMBERS="models build/models-seed1"
+# TRAIN_ARGS: further ispa-train flags for a candidate of the model card, e.g.
+#   make train TRAIN_ARGS="--classifier-shift 1 --classifier-dropout 0.3" TRAIN_RUN=runs/train-r MODELS_OUT=build/models-r
 TRAIN_SEED ?= 0
 TRAIN_RUN ?= runs/train
 MODELS_OUT ?= models
+TRAIN_ARGS ?=
 train: cache cache-generated ## Train the shipped recipe on both caches (resumes from TRAIN_RUN/checkpoint.pt), then export to MODELS_OUT
-	$(VENV)/bin/ispa-train --seed $(TRAIN_SEED) --out $(TRAIN_RUN)
+	$(VENV)/bin/ispa-train --seed $(TRAIN_SEED) --out $(TRAIN_RUN) $(TRAIN_ARGS)
 	$(MAKE) export TRAIN_RUN=$(TRAIN_RUN) MODELS_OUT=$(MODELS_OUT)
 
 # The recipe shipped before session 12: Sweet Home 3D's cache alone (the model card's ablations).
