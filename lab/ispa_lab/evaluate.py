@@ -41,7 +41,7 @@ import trimesh
 from ispa_export.synthesis import load_backgrounds, sample_viewpoint, synthesize
 from ispa_lab.reliability import sentence as reliability_sentence
 from ispa_lab.reliability import summary as reliability_summary
-from ispa_server.aligner import Aligner, AlignOptions
+from ispa_server.aligner import Aligner, AlignOptions, AlignStep
 from ispa_server.geometry import (
     YFOV_DEG,
     Viewpoint,
@@ -174,6 +174,12 @@ class Outcome:
     the reliability model's inputs with ``direct_azimuth_p`` (``python -m ispa_lab.reliability``)."""
     direct_azimuth_p: list[float] = field(default_factory=list)
     """The direct classifier's azimuth probabilities (360 1° classes from −180°)."""
+    all_steps: list[AlignStep] = field(default_factory=list)
+    """Every step of every hypothesis, in the order computed (``--all-steps``)."""
+    starts: list[Viewpoint] = field(default_factory=list)
+    """Every hypothesis' starting viewpoint, in hypothesis order (``--all-steps``)."""
+    features_ms: float = 0.0
+    """Time of the photo's features and CNN_G (the per-request part of the loop's cost)."""
 
     def instance_error_deg(self, symmetry: int = 1) -> float:
         """Final error modulo the template's ``symmetry`` and the instance's own."""
@@ -217,6 +223,29 @@ class Outcome:
             if self.box is None
             else [round(float(x), 1) for x in (self.box.x0, self.box.y0, self.box.x1, self.box.y1)],
             "photo_size": None if self.photo_size is None else list(self.photo_size),
+            **(
+                {
+                    "starts": [vp(v) for v in self.starts],
+                    "features_ms": round(self.features_ms, 3),
+                    "steps": [
+                        {
+                            "hypothesis": st.hypothesis,
+                            "index": st.index,
+                            "updated": vp(st.updated),
+                            "confidence": round(float(st.confidence), 6),
+                            "ms": round(
+                                st.timings.render_ms
+                                + st.timings.features_ms
+                                + st.timings.inference_ms,
+                                3,
+                            ),
+                        }
+                        for st in self.all_steps
+                    ],
+                }
+                if self.all_steps
+                else {}
+            ),
         }
 
 
@@ -338,6 +367,10 @@ class Evaluation:
     """Per-category model sets (``--category-models C=DIR``): photos of C are aligned by
     that set instead of ``models`` (per-category networks, the paper's iSPA-Net, against
     one shared set, its iSPA-Net_S)."""
+    all_steps: bool = False
+    """Keep every step of every hypothesis in the outcomes (``--all-steps``): what
+    ``ispa_lab.loop_sweep`` needs to replay the loop at fewer iterations, a larger τ or
+    fewer hypotheses."""
     outcomes: list[Outcome] = field(default_factory=list)
 
     def __post_init__(self) -> None:
@@ -386,7 +419,8 @@ class Evaluation:
         opts = self.options
         if self.start_at_truth:
             opts = replace(opts, start=Viewpoint(truth.azimuth, truth.elevation, truth.tilt))
-        res = aligner.align_features(tr, pf, opts)
+        kept: list[AlignStep] = []
+        res = aligner.align_features(tr, pf, opts, on_step=kept.append if self.all_steps else None)
         ms = (time.perf_counter() - t0) * 1000
         steps = res.trajectory
         # The k = 1 answer is hypothesis 0; its first step is not kept when
@@ -410,7 +444,17 @@ class Evaluation:
             box=box,
             photo_size=(int(rgb.shape[1]), int(rgb.shape[0])),
             models=str(self.models_for(category).networks.root),
+            all_steps=kept,
+            features_ms=res.timings.features_ms
+            - sum(st.timings.features_ms for st in kept)
+            + res.timings.coarse_ms,
         )
+        if self.all_steps:
+            out.starts = (
+                [opts.start.wrapped()]
+                if opts.start is not None
+                else [v for v, _ in aligner.coarse(pf, opts.hypotheses)]
+            )
         if self.direct:
             out.direct = aligner.direct(pf)
             direct_p, coarse_p = aligner.azimuth_probabilities(pf)
@@ -725,6 +769,7 @@ def make_evaluation(
         template_multisample=a.template_multisample,
         photo_fov_deg=a.photo_fov,
         start_at_truth=a.start_at_truth,
+        all_steps=a.all_steps,
         **({"category_models": category_models} if category_models else {}),
     )
 
@@ -829,6 +874,10 @@ def main(argv: list[str] | None = None, evaluation: Callable[..., Evaluation] = 
         "--records", type=Path,
         help="also write every photo's outcome (truth, estimates per iteration, "
         "hypotheses, scores) as JSON lines",
+    )  # fmt: skip
+    ap.add_argument(
+        "--all-steps", action="store_true",
+        help="with --records, also write every step of every hypothesis (for ispa_lab.loop_sweep)",
     )  # fmt: skip
     ap.add_argument("--plot", type=Path)
     ap.add_argument("--model-card", type=Path)

@@ -343,3 +343,39 @@ def test_category_models_align_their_category_with_their_own_set(
     with pytest.raises(SystemExit):
         main([*common, "--category-models", f"stool={MODELS}"])
     assert "no template of category 'stool'" in capsys.readouterr().err
+
+
+def test_loop_sweep_replays_a_larger_run_to_the_answers_of_smaller_runs(
+    photo_dir: Path, tmp_path: Path
+) -> None:
+    """``ispa_lab.loop_sweep`` replays one ``--all-steps`` run (4 iterations, τ 1°, k 2)
+    to the answers that real runs at fewer iterations, a larger τ and fewer hypotheses give."""
+    from ispa_lab.loop_sweep import Point, read_records, replay
+
+    def run(n: int, tau: float, k: int, *extra: str) -> dict[str, dict]:
+        rec = tmp_path / f"n{n}t{tau:g}k{k}.jsonl"
+        main(["--photos", str(photo_dir), "--models", str(MODELS), "--templates", str(TEMPLATES),
+              "--records", str(rec), "--max-iterations", str(n), "--tau", str(tau),
+              "--hypotheses", str(k), "--threads", "1", *extra])  # fmt: skip
+        return (
+            {r["mesh"]: r for r in read_records(rec)}
+            if extra
+            else {r["mesh"]: r for r in map(json.loads, rec.read_text().splitlines())}
+        )
+
+    big = run(4, 1.0, 2, "--all-steps")
+    assert all(len(r["starts"]) == 2 and r["steps"] for r in big.values())
+    for n, tau, k in ((1, 1.0, 1), (2, 5.0, 2), (4, 3.0, 1)):
+        real = run(n, tau, k)
+        for name, r in big.items():
+            got = replay(r, Point(n, tau, k), run_tau=1.0).viewpoint
+            assert geodesic_error_deg(got, Viewpoint(*real[name]["final"])) < 0.01, (
+                name,
+                n,
+                tau,
+                k,
+            )
+    with pytest.raises(ValueError, match="below the run"):
+        replay(next(iter(big.values())), Point(2, 0.5, 1), run_tau=1.0)
+    with pytest.raises(ValueError, match="not --all-steps|--all-steps"):
+        read_records(tmp_path / "n1t1k1.jsonl")
