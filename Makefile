@@ -13,20 +13,20 @@ needs = @test -e $(1) || { echo "make $@: $(1) is missing: run 'make $(2)' first
         cache train export ensemble generated-scorer train-scorer reliability eval eval-plain eval-apps bench bench-render test-container clean
 
 help: ## List the targets
-	@grep -hE '^[a-zA-Z_-]+:.*## ' $(MAKEFILE_LIST) | awk 'BEGIN {FS = ":.*## "} {printf "  \033[36m%-16s\033[0m %s\n", $$1, $$2}'
+	@grep -hE '^[a-zA-Z0-9_-]+:.*## ' $(MAKEFILE_LIST) | awk 'BEGIN {FS = ":.*## "} {printf "  \033[36m%-20s\033[0m %s\n", $$1, $$2}'
 
 apt: ## Install the Debian packages (EGL/OSMesa, background photos); needs root
 	@if [ "$$(id -u)" = 0 ]; then apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $(APT_PACKAGES); \
 	else sudo apt-get update -qq && sudo DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $(APT_PACKAGES); fi
 
-$(VENV)/.installed: pyproject.toml
+$(VENV)/.installed: pyproject.toml client/pyproject.toml
 	python3 -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q torch==2.13.0
-	$(PY) -m pip install -q -e '.[dev]'
+	$(PY) -m pip install -q -e ./client -e '.[dev]'
 	touch $@
 
-venv: $(VENV)/.installed ## Create the virtual environment with every extra (dev = server + train + lab + tools)
+venv: $(VENV)/.installed ## Create the virtual environment: the client (client/) and every extra of the rest (dev = pose + server + train + lab + tools)
 
 setup: apt venv ## apt packages + virtual environment
 
@@ -39,7 +39,7 @@ lint: venv ## ruff (lint + format check) and the import contracts (pyproject.tom
 	$(VENV)/bin/lint-imports
 
 typecheck: venv ## mypy on the packages
-	$(VENV)/bin/mypy client/ispa_client server/ispa_server export/ispa_export lab/ispa_lab
+	$(VENV)/bin/mypy client/ispa_client pose/ispa_pose server/ispa_server train/ispa_train lab/ispa_lab
 
 proto: venv ## Regenerate the gRPC stubs from proto/
 	$(PY) -m grpc_tools.protoc -Iproto --python_out=client --pyi_out=client --grpc_python_out=client $(PROTO)
@@ -63,7 +63,7 @@ data/sweethome3d/index.json: | venv
 	$(VENV)/bin/ispa-import sweethome3d --out data/sweethome3d --cache data/cache
 
 # Debian's sweethome3d-furniture-nonfree (users' contributions, Free Art License 1.3): 27 training
-# and 24 held-out shapes by the committed export/ispa_export/sweethome3d_nonfree_split.json.
+# and 24 held-out shapes by the committed train/ispa_train/sweethome3d_nonfree_split.json.
 # ispa-import fetches it with a private apt configuration when the machine's sources lack non-free.
 sweethome3d-nonfree: data/sweethome3d-nonfree/index.json ## Import Sweet Home 3D's non-free catalogs into data/sweethome3d-nonfree (train + held-out; ~1 min, 39 MB)
 
@@ -156,14 +156,14 @@ train-scorer: venv ## Retrain the shipped set's scorer alone (make cache generat
 data: sweethome3d sweethome3d-nonfree generated ## All training and evaluation meshes: the two Sweet Home 3D imports + generated furniture
 
 templates: sweethome3d ## Rebuild the committed template store from the import
-	$(PY) -m ispa_export.make_templates --index data/sweethome3d/index.json --out templates
+	$(PY) -m ispa_train.make_templates --index data/sweethome3d/index.json --out templates
 
 # Training-only photo folders (extra backgrounds, surface textures painted over objects); never
 # shipped. Off by default: with them the session-5 candidate fell from 0.57 to 0.29 Acc pi/6 on
 # real photos (model card). Opt in with e.g. TRAIN_BACKGROUNDS=../shared/backgrounds-indoor.
 TRAIN_BACKGROUNDS ?=
 TRAIN_TEXTURES ?=
-# The shipped set's photos and meshes by default (python -m ispa_export.dataset --help); e.g.
+# The shipped set's photos and meshes by default (python -m ispa_train.dataset --help); e.g.
 # RECIPE=varied, or TRAIN_INDEXES="data/sweethome3d/index.json data/generated/index.json"
 # (make generated first) for the candidates of the model card.
 RECIPE ?= shipped
@@ -172,8 +172,8 @@ CACHE_ARGS := --recipe $(RECIPE) $(addprefix --index ,$(TRAIN_INDEXES)) \
               $(addprefix --backgrounds ,$(TRAIN_BACKGROUNDS)) $(addprefix --textures ,$(TRAIN_TEXTURES))
 
 cache: sweethome3d ## Render and featurize the training data (two processes, one per core)
-	$(PY) -m ispa_export.dataset --category chair --category bed $(CACHE_ARGS) & \
-	$(PY) -m ispa_export.dataset --category sofa --category diningtable $(CACHE_ARGS) & wait
+	$(PY) -m ispa_train.dataset --category chair --category bed $(CACHE_ARGS) & \
+	$(PY) -m ispa_train.dataset --category sofa --category diningtable $(CACHE_ARGS) & wait
 
 # The shipped networks (since session 12; candidate K2 of the model card): the shipped photo recipe on
 # Sweet Home 3D's training split (`make cache`) pooled with the same recipe on the generated furniture
@@ -206,8 +206,8 @@ GENERATED_PHOTOS ?=
 GENERATED_ARGS := --index $(GENERATED_INDEX) --cache $(GENERATED_CACHE) $(if $(GENERATED_PHOTOS),--photos $(GENERATED_PHOTOS))
 cache-generated: venv ## Render and featurize the shipped recipe on GENERATED_INDEX into GENERATED_CACHE (make generated first)
 	$(call needs,$(GENERATED_INDEX),generated)
-	$(PY) -m ispa_export.dataset --category chair --category bed $(GENERATED_ARGS) & \
-	$(PY) -m ispa_export.dataset --category sofa --category diningtable $(GENERATED_ARGS) & wait
+	$(PY) -m ispa_train.dataset --category chair --category bed $(GENERATED_ARGS) & \
+	$(PY) -m ispa_train.dataset --category sofa --category diningtable $(GENERATED_ARGS) & wait
 
 export: venv ## Export the trained networks (TRAIN_RUN, default runs/train) to MODELS_OUT (default models/; ONNX + manifest, parity-checked)
 	$(call needs,$(TRAIN_RUN)/checkpoint.pt,train)
@@ -236,7 +236,7 @@ eval-plain: sweethome3d $(PLAIN_BACKGROUNDS)/.made ## make eval's protocol over 
 	$(VENV)/bin/ispa-eval --index data/sweethome3d/index.json --split test --backgrounds $(PLAIN_BACKGROUNDS) \
 	  --count 50 --seed 7 --guard $(EVAL_GUARD) --max-jump $(EVAL_MAX_JUMP) --json build/eval-plain.json --records build/eval-plain.jsonl
 
-# The reliability model (AlignResponse.reliability, ispa_server.reliability) of RELIABILITY_MODELS:
+# The reliability model (AlignResponse.reliability, ispa_pose.reliability) of RELIABILITY_MODELS:
 # fitted on photos of shapes those networks never trained on and that no evaluation above
 # measures (the non-free catalogs' training split over nature and plain backgrounds; the scorer's
 # Infinigen seeds 1000+), with the server's loop. Refit after every new model set: the server

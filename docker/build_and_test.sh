@@ -36,7 +36,7 @@ elif [[ -x $REPO/.venv/bin/python ]]; then PY=$REPO/.venv/bin/python
 else PY=python3; fi
 export PYTHONPATH=$REPO/client:$REPO/server${PYTHONPATH:+:$PYTHONPATH}
 export PYOPENGL_PLATFORM=${PYOPENGL_PLATFORM:-egl}
-"$PY" -c 'import ispa_client, ispa_server.rendering' 2>/dev/null \
+"$PY" -c 'import ispa_client, ispa_pose.rendering' 2>/dev/null \
     || { echo "build_and_test: $PY cannot import ispa_client and ispa_server (make venv, or set PYTHON=)" >&2; exit 1; }
 
 TIMES=()
@@ -242,9 +242,9 @@ import time
 import urllib.request
 
 from ispa_client import PoseClient, ServingStatus
-from ispa_server.geometry import Viewpoint
-from ispa_server.rendering import TemplateRenderer
-from ispa_server.templates import TemplateRegistry
+from ispa_pose.geometry import Viewpoint
+from ispa_pose.rendering import TemplateRenderer
+from ispa_pose.templates import TemplateRegistry
 
 port, mport, pid = sys.argv[1], sys.argv[2], int(sys.argv[3])
 

@@ -33,7 +33,7 @@ services:
     security_opt:
       - no-new-privileges:true
     cap_drop: [ALL]
-    # Measured (docker/measure_resources.py): ~320 MiB serving, +~12 MiB per session,
+    # Measured (tools/measure_resources.py): ~320 MiB serving, +~12 MiB per session,
     # +~150 MiB per render worker process.
     mem_limit: 1536m
     restart: unless-stopped

@@ -1,8 +1,8 @@
 """Paired in-process latency of Align with one boolean AlignOptions field off and on.
 
 Photos are template renders at random views (40: ten per category); each photo is aligned
-with both settings, in alternating order, at the server's defaults otherwise (k = 1,
-τ = 1°, ``max_jump_deg`` 45). Prints the medians and their ratio; ``--json`` keeps every
+with both settings, in alternating order, at the model set's served loop settings
+otherwise. Prints the medians and their ratio; ``--json`` keeps every
 timing. Used for ``mirror_average`` (docs/experiments/sessions.md, session 13):
 ``ispa-bench`` times the server's default options only::
 
@@ -22,11 +22,10 @@ import numpy as np
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
-from ispa_server.aligner import AlignOptions  # noqa: E402
-from ispa_server.geometry import Viewpoint  # noqa: E402
-from ispa_server.model_set import ModelSet  # noqa: E402
-from ispa_server.settings import ServerSettings  # noqa: E402
-from ispa_server.templates import TemplateRegistry  # noqa: E402
+from ispa_pose.aligner import AlignOptions  # noqa: E402
+from ispa_pose.geometry import Viewpoint  # noqa: E402
+from ispa_pose.model_set import ModelSet  # noqa: E402
+from ispa_pose.templates import TemplateRegistry  # noqa: E402
 
 
 def main() -> None:
@@ -42,10 +41,9 @@ def main() -> None:
     a = ap.parse_args()
     models = ModelSet.load(a.models, threads=1)
     aligner = models.aligner()
-    jump = ServerSettings.model_fields["default_max_jump_deg"].default
     variants = {
-        "off": AlignOptions(max_jump_deg=jump),
-        "on": AlignOptions(max_jump_deg=jump, **{a.option: True}),
+        "off": AlignOptions.from_loop(models.loop),
+        "on": AlignOptions.from_loop(models.loop, **{a.option: True}),
     }
     ms: dict[str, list[float]] = {"off": [], "on": []}
     iters: dict[str, list[int]] = {"off": [], "on": []}

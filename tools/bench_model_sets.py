@@ -1,9 +1,8 @@
 """Paired in-process latency of Align with two model sets, the same photos and options.
 
 As ``tools/bench_align_option.py`` (40 template renders at random views, ten per
-category; server defaults otherwise: τ = 1°, ``max_jump_deg`` 45), but each photo is
-aligned by both model sets in alternating order, at k = 1 (the server's default) and at
-``--hypotheses`` (``make eval``'s 2). Prints the medians and their paired ratio (B ÷ A);
+category; A's served loop settings otherwise), but each photo is aligned by both model
+sets in alternating order, at k = 1 and at ``--hypotheses``. Prints the medians and their paired ratio (B ÷ A);
 ``--json`` keeps every timing. Used for the retrained scorer (docs/experiments/sessions.md,
 session 18)::
 
@@ -22,11 +21,10 @@ import numpy as np
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
-from ispa_server.aligner import AlignOptions  # noqa: E402
-from ispa_server.geometry import Viewpoint  # noqa: E402
-from ispa_server.model_set import ModelSet  # noqa: E402
-from ispa_server.settings import ServerSettings  # noqa: E402
-from ispa_server.templates import TemplateRegistry  # noqa: E402
+from ispa_pose.aligner import AlignOptions  # noqa: E402
+from ispa_pose.geometry import Viewpoint  # noqa: E402
+from ispa_pose.model_set import ModelSet  # noqa: E402
+from ispa_pose.templates import TemplateRegistry  # noqa: E402
 
 
 def main() -> None:
@@ -42,8 +40,10 @@ def main() -> None:
     a = ap.parse_args()
     sets = {"A": ModelSet.load(a.a, threads=1), "B": ModelSet.load(a.b, threads=1)}
     aligners = {k: m.aligner() for k, m in sets.items()}
-    jump = ServerSettings.model_fields["default_max_jump_deg"].default
-    options = {k: AlignOptions(max_jump_deg=jump, hypotheses=k) for k in (1, a.hypotheses)}
+    options = {
+        k: AlignOptions.from_loop(sets["A"].loop.with_overrides(hypotheses=k))
+        for k in (1, a.hypotheses)
+    }
     ms: dict[str, list[float]] = {f"{s}k{k}": [] for s in sets for k in options}
     rng = np.random.default_rng(0)
     registry = TemplateRegistry.load(a.templates)

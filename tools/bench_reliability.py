@@ -1,7 +1,7 @@
 """What ``AlignResponse.reliability`` costs an Align: in-process, paired, per photo.
 
 Photos are template renders at random views (40: ten per category), aligned at the
-server's defaults (k = 1, τ = 1°, ``max_jump_deg`` 45); each alignment is timed, then the
+model set's served loop settings; each alignment is timed, then the
 reliability of its answer (the direct classifier's and CNN_G's azimuth probabilities and
 the logistic model, ``Aligner.reliability``). Prints the medians and the median paired
 ratio (Align + reliability) / Align::
@@ -21,11 +21,10 @@ import numpy as np
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
-from ispa_server.aligner import AlignOptions  # noqa: E402
-from ispa_server.geometry import Viewpoint  # noqa: E402
-from ispa_server.model_set import ModelSet  # noqa: E402
-from ispa_server.settings import ServerSettings  # noqa: E402
-from ispa_server.templates import TemplateRegistry  # noqa: E402
+from ispa_pose.aligner import AlignOptions  # noqa: E402
+from ispa_pose.geometry import Viewpoint  # noqa: E402
+from ispa_pose.model_set import ModelSet  # noqa: E402
+from ispa_pose.templates import TemplateRegistry  # noqa: E402
 
 
 def main() -> None:
@@ -41,7 +40,7 @@ def main() -> None:
     if models.reliability is None:
         ap.error(f"{a.models} has no reliability.json (make reliability)")
     aligner = models.aligner()
-    opts = AlignOptions(max_jump_deg=ServerSettings.model_fields["default_max_jump_deg"].default)
+    opts = AlignOptions.from_loop(models.loop)
     align_ms: list[float] = []
     reliability_ms: list[float] = []
     rng = np.random.default_rng(0)

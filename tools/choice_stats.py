@@ -15,8 +15,8 @@ import json
 
 import numpy as np
 
-from ispa_export.make_templates import SYMMETRY
-from ispa_server.geometry import Viewpoint, symmetric_error_deg, wrap_angle
+from ispa_pose.geometry import Viewpoint, symmetric_error_deg, wrap_angle
+from ispa_train.make_templates import SYMMETRY
 
 
 def main() -> None:

@@ -33,12 +33,12 @@ from pathlib import Path
 import numpy as np
 
 from ispa_lab.heldout import CATEGORIES, heldout_photos
-from ispa_server.aligner import Aligner, AlignOptions, AlignResult
-from ispa_server.geometry import Viewpoint, geodesic_error_deg, symmetric_error_deg, wrap_angle
-from ispa_server.model_set import ModelSet
-from ispa_server.preprocess import Box, template_render_side
-from ispa_server.rendering import TemplateRenderer
-from ispa_server.templates import TemplateRegistry
+from ispa_pose.aligner import Aligner, AlignOptions, AlignResult
+from ispa_pose.geometry import Viewpoint, geodesic_error_deg, symmetric_error_deg, wrap_angle
+from ispa_pose.model_set import ModelSet
+from ispa_pose.preprocess import Box, template_render_side
+from ispa_pose.rendering import TemplateRenderer
+from ispa_pose.templates import TemplateRegistry
 
 
 def circular_mean(a: float, b: float) -> float:

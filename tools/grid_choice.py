@@ -1,7 +1,7 @@
 """Where a model set's loop ends on cached training photos, replayed on the template grid.
 
-Loads the set's ONNX networks into the torch heads (``ispa_export.onnx_import``), replays the
-server's loop from CNN_G's top 8 starts on the cache's grid (``ispa_export.mining``) for 96
+Loads the set's ONNX networks into the torch heads (``ispa_train.onnx_import``), replays the
+server's loop from CNN_G's top 8 starts on the cache's grid (``ispa_train.mining``) for 96
 photos per category and split, and prints the share of photos whose scorer's pick among the
 top k ends within 30° (modulo the template's symmetry) against the best of the k (an oracle),
 for k = 1, 2, 4, 8, and the distinct wrong ends per photo (the negatives ``ispa-train
@@ -17,9 +17,9 @@ import argparse
 import numpy as np
 import torch
 
-from ispa_export import train as T
-from ispa_export.mining import distinct_views, refine_on_grid, wrong_views
-from ispa_export.onnx_import import heads_from_model_set
+from ispa_train import train as T
+from ispa_train.mining import distinct_views, refine_on_grid, wrong_views
+from ispa_train.onnx_import import heads_from_model_set
 
 
 def main() -> None:

@@ -35,10 +35,10 @@ import numpy as np
 
 from ispa_lab import evaluate as E
 from ispa_lab.reliability import auroc, fit
-from ispa_server.geometry import DEFAULT_DISTANCE, Viewpoint, relative_delta, symmetric_error_deg
-from ispa_server.preprocess import Box, mask_box, square_crop_matrix, warp
-from ispa_server.reliability import Reliability, signals
-from ispa_server.templates import TemplateRegistry
+from ispa_pose.geometry import DEFAULT_DISTANCE, Viewpoint, relative_delta, symmetric_error_deg
+from ispa_pose.preprocess import Box, mask_box, square_crop_matrix, warp
+from ispa_pose.reliability import Reliability, signals
+from ispa_pose.templates import TemplateRegistry
 
 SIDE = 160
 TRUNCATE_PX = 10.0

@@ -17,9 +17,9 @@ from pathlib import Path
 import trimesh
 from PIL import Image, ImageDraw
 
-from ispa_server.geometry import Viewpoint
-from ispa_server.meshes import to_scene
-from ispa_server.rendering import TemplateRenderer
+from ispa_pose.geometry import Viewpoint
+from ispa_pose.meshes import to_scene
+from ispa_pose.rendering import TemplateRenderer
 
 TILE = 160
 

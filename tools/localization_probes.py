@@ -38,24 +38,24 @@ import numpy as np
 import trimesh
 
 from ispa_client.localization import fuse_estimates
-from ispa_export.synthesis import load_backgrounds, sample_viewpoint
 from ispa_lab.evaluate import randomize_untextured
 from ispa_lab.heldout import CATEGORIES, heldout_photos, split_meshes
 from ispa_lab.localization import FRAME_SIZE, CameraSimulator
-from ispa_server.aligner import (
+from ispa_pose.aligner import (
     AlignOptions,
 )
-from ispa_server.geometry import (
+from ispa_pose.geometry import (
     Viewpoint,
     relative_delta,
     symmetric_error_deg,
     wrap_angle,
 )
-from ispa_server.meshes import to_scene
-from ispa_server.model_set import ModelSet
-from ispa_server.preprocess import Box, prepare_render, template_render_side
-from ispa_server.rendering import TemplateRenderer
-from ispa_server.templates import Template, TemplateRegistry
+from ispa_pose.meshes import to_scene
+from ispa_pose.model_set import ModelSet
+from ispa_pose.preprocess import Box, prepare_render, template_render_side
+from ispa_pose.rendering import TemplateRenderer
+from ispa_pose.templates import Template, TemplateRegistry
+from ispa_train.synthesis import load_backgrounds, sample_viewpoint
 
 
 class Probe:

@@ -23,8 +23,8 @@ import json
 from collections import Counter
 from collections.abc import Iterable
 
-from ispa_export.make_templates import SYMMETRY
-from ispa_server.geometry import Viewpoint, symmetric_error_deg, wrap_angle
+from ispa_pose.geometry import Viewpoint, symmetric_error_deg, wrap_angle
+from ispa_train.make_templates import SYMMETRY
 
 MISS_DEG = 30.0
 KINDS = ("turn", "mirror", "reflection", "other 60–120°", "other")

@@ -29,9 +29,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 import ispa_lab.evaluate as evaluate
-from ispa_server.geometry import Viewpoint
-from ispa_server.preprocess import Box, prepare_render
-from ispa_server.rendering import TemplateRenderer
+from ispa_pose.geometry import Viewpoint
+from ispa_pose.preprocess import Box, prepare_render
+from ispa_pose.rendering import TemplateRenderer
 
 SCORERS = ("cnn_r", "correlation", "trunk")
 TURNS = {"diningtable": (0.0, 90.0)}

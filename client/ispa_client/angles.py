@@ -2,7 +2,7 @@
 
 The client may not import ``ispa_server`` (its install is grpc + numpy), so the few
 viewpoint functions the camera-side localization uses (:mod:`ispa_client.localization`)
-live here, in the server's convention (``ispa_server.geometry``, the PASCAL3D+ frame):
+live here, in the server's convention (``ispa_pose.geometry``, the PASCAL3D+ frame):
 world-to-camera ``R = Rz(ψ)·Rx(φ − 90°)·Rz(−θ)``.  ``tests/unit/test_client_surface.py``
 checks that every function here agrees with its server twin.
 """

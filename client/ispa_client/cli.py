@@ -37,7 +37,14 @@ import numpy as np
 from ispa_client.client import DEFAULT_TARGET, PoseClient
 from ispa_client.errors import IspaError
 from ispa_client.images import load_rgb
-from ispa_client.localization import CONTROLLERS, DEFAULT_STEPS, DEFAULT_SURVEY, DEFAULT_TAU
+from ispa_client.localization import (
+    CONTROLLERS,
+    DEFAULT_STEPS,
+    DEFAULT_SURVEY,
+    DEFAULT_TAU,
+    SURVEY_RULE,
+    valid_survey,
+)
 from ispa_client.types import AlignmentResult, AlignmentStep, ServingStatus, Viewpoint
 
 
@@ -371,7 +378,10 @@ def _localize(client: PoseClient, args: argparse.Namespace) -> int:
     return 0
 
 
-_SIMULATE_NEEDS = "--simulate runs the renderer: install the lab extra (pip install 'ispa[lab]')"
+_SIMULATE_NEEDS = (
+    "--simulate runs the renderer: install the lab next to the client "
+    "(from the repository: pip install -e '.[lab]')"
+)
 SIMULATORS = "ispa.simulators"
 """Entry-point group of the simulated camera (``localize``); the lab registers it, so the
 client never imports the lab (or the server) itself."""
@@ -659,8 +669,8 @@ def _whole_number(ok: Callable[[int], bool], expected: str) -> Callable[[str], i
 
 
 _at_least_one = _whole_number(lambda n: n >= 1, "at least 1")
-survey_frames = _whole_number(lambda n: n == 0 or n >= 2, "0 (no survey) or at least 2 frames")
-"""``--survey``'s type (also ``ispa_lab.applications_eval``'s): 0 or at least 2."""
+survey_frames = _whole_number(valid_survey, SURVEY_RULE)
+"""``--survey``'s type: 0 or at least 2."""
 
 
 def _tau(text: str) -> tuple[float, ...]:

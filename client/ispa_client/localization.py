@@ -54,7 +54,7 @@ BoxTuple = tuple[float, float, float, float]
 
 ELEVATION_LIMITS = (-10.0, 65.0)
 """The simulated camera stays within these elevations, degrees: the templates are only
-rendered there (``ispa_server.aligner.RENDER_ELEVATION_RANGE``), so the service
+rendered there (``ispa_pose.aligner.RENDER_ELEVATION_RANGE``), so the service
 cannot tell elevations outside, and without a limit an underestimated high elevation
 sends the camera ever higher."""
 DEFAULT_TAU = 5.0
@@ -62,6 +62,15 @@ DEFAULT_TAU = 5.0
 DEFAULT_STEPS = 8
 """Most moves per episode (after the survey)."""
 DEFAULT_SURVEY = 12
+SURVEY_RULE = "0 (no survey) or at least 2 frames"
+"""What a survey's frame count must be (:func:`valid_survey`)."""
+
+
+def valid_survey(frames: int) -> bool:
+    """Whether ``frames`` is a survey size: 0 (none) or at least 2 (a circle needs two)."""
+    return frames == 0 or frames >= 2
+
+
 """Frames the simulated camera takes around the object, 30° apart, before heading for the
 reference (:func:`run_episode`; chosen by measurement, docs/applications.md)."""
 INLIER_DEG = 25.0

@@ -1,7 +1,7 @@
 # The ispa replicas: Deployment, headless Service (for the session-aware balancer in
 # nginx.yaml), HorizontalPodAutoscaler, PodDisruptionBudget.
 #
-# Sizing, measured with docker/measure_resources.py on the host venv (same code and
+# Sizing, measured with tools/measure_resources.py on the host venv (same code and
 # pins as the image; 2 shared x86-64 cores busy with other work, so read the CPU figures
 # as upper bounds and rerun it on your nodes):
 #   RSS when SERVING (models loaded, one renderer warmed)     ~310 MiB

@@ -1,6 +1,6 @@
 """Measurements of the two applications of section 5 (onnxruntime only, in-process).
 
-Both run the server's own :class:`~ispa_server.aligner.Aligner` with the server's
+Both run the server's own :class:`~ispa_pose.aligner.Aligner` with the server's
 default session options (the template rendered at the default ``image_size``) on
 held-out meshes (the dataset index's test split) over background photos not used in
 training; no gRPC is involved, so the figures are the service's without transport::
@@ -16,11 +16,11 @@ vs the reference's true viewpoint, both in the canonical frame), the share withi
 the median number of steps, and the same error modulo the template's symmetry.
 
 ``parts``: per category, ``--images`` photos of test instances whose true labels come
-from their own faces (:func:`ispa_server.parts.label_faces`); labels are transferred
+from their own faces (:func:`ispa_pose.parts.label_faces`); labels are transferred
 after the method's own alignment and compared with the truth as IoU per part
 (intersections and unions summed over the images), side by side with pasting the
 aligned render's labels.  ``--tune`` instead scores a grid of
-:class:`~ispa_server.part_transfer.TransferSettings` on *train*-split meshes (never the
+:class:`~ispa_pose.part_transfer.TransferSettings` on *train*-split meshes (never the
 reported ones), aligning each photo once.
 """
 
@@ -40,16 +40,15 @@ import numpy as np
 import trimesh
 
 from ispa_client import Viewpoint as ClientViewpoint
-from ispa_client.cli import survey_frames
 from ispa_client.localization import (
     CONTROLLERS,
     DEFAULT_STEPS,
     DEFAULT_SURVEY,
     DEFAULT_TAU,
+    SURVEY_RULE,
     run_episode,
+    valid_survey,
 )
-from ispa_export.importer import read_index
-from ispa_export.synthesis import load_backgrounds, sample_viewpoint, synthesize
 from ispa_lab.evaluate import (
     PHOTO_DISTANCE,
     PHOTO_SIZE,
@@ -64,18 +63,32 @@ from ispa_lab.localization import (
     to_client,
     to_server,
 )
-from ispa_server.aligner import Aligner, AlignOptions
-from ispa_server.geometry import Viewpoint, geodesic_error_deg
-from ispa_server.meshes import merged_mesh, to_scene
-from ispa_server.model_set import ModelSet
-from ispa_server.part_transfer import DEFAULT_SETTINGS, TransferSettings, transfer_parts
-from ispa_server.parts import CATEGORIES, label_faces
-from ispa_server.rendering import TemplateRenderer
-from ispa_server.sessions import default_options
-from ispa_server.settings import ServerSettings
-from ispa_server.templates import TemplateRegistry
+from ispa_pose.aligner import Aligner, AlignOptions
+from ispa_pose.geometry import Viewpoint, geodesic_error_deg
+from ispa_pose.limits import DEFAULT_INFERENCE_THREADS
+from ispa_pose.meshes import merged_mesh, to_scene
+from ispa_pose.model_set import ModelSet
+from ispa_pose.part_transfer import DEFAULT_SETTINGS, TransferSettings, transfer_parts
+from ispa_pose.parts import CATEGORIES, label_faces
+from ispa_pose.preprocess import template_render_side
+from ispa_pose.rendering import TemplateRenderer
+from ispa_pose.templates import TemplateRegistry
+from ispa_train.importer import read_index
+from ispa_train.synthesis import load_backgrounds, sample_viewpoint, synthesize
 
 log = logging.getLogger("ispa_lab.applications_eval")
+
+
+def survey_frames(text: str) -> int:
+    """``--survey``'s type, as the CLI's: 0 or at least 2 frames."""
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError("expected a whole number") from None
+    if not valid_survey(n):
+        raise argparse.ArgumentTypeError(f"expected {SURVEY_RULE}")
+    return n
+
 
 SUCCESS_DEG = 15.0
 
@@ -109,26 +122,22 @@ class Setup:
 def load_setup(a: argparse.Namespace) -> Setup:
     """Networks, templates, options and backgrounds from the command line."""
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
-    settings = ServerSettings(models_dir=a.models, templates_dir=a.templates, metrics_port=None)
-    # The server's threads unless told otherwise (one per network; onnxruntime's default
-    # of one per core also made more estimates vary from run to run).
-    threads = a.threads if a.threads is not None else settings.inference_threads
+    # One onnxruntime thread per network unless told otherwise, as the server (onnxruntime's
+    # default of one per core also made more estimates vary from run to run).
+    threads = a.threads if a.threads is not None else DEFAULT_INFERENCE_THREADS
     models = ModelSet.load(a.models, threads=threads or None)
-    defaults = default_options(settings, models.manifest.input_size)
-    options = AlignOptions(
-        tau=defaults.tau,
-        max_iterations=a.max_iterations or defaults.max_iterations,
-        hypotheses=a.hypotheses or defaults.coarse_hypotheses,
-        guard_deg=defaults.consensus_guard_deg if a.guard is None else a.guard,
-        max_jump_deg=defaults.max_jump_deg if a.max_jump is None else a.max_jump,
-        flip=defaults.flip_hypotheses,
-        mirror_average=defaults.mirror_average,
+    loop = models.loop.with_overrides(
+        max_iterations=a.max_iterations or None,
+        hypotheses=a.hypotheses or None,
+        guard_deg=a.guard,
+        max_jump_deg=a.max_jump,
     )
+    options = AlignOptions.from_loop(loop)
     return Setup(
         models=models,
         registry=TemplateRegistry.load(a.templates),
         options=options,
-        image_size=defaults.image_size,
+        image_size=template_render_side(models.manifest.input_size),
         backgrounds=load_backgrounds(a.backgrounds),
         index=a.index,
         trained=bool(models.manifest.raw.get("training", {}).get("trained", False)),
@@ -498,15 +507,19 @@ def build_parser() -> argparse.ArgumentParser:
         help="onnxruntime threads per network (default: the server's ISPA_INFERENCE_THREADS, "
         "1; 0 = one per core)",
     )  # fmt: skip
-    common.add_argument("--max-iterations", type=int, default=None, help="default: server's")
-    common.add_argument("--hypotheses", type=int, default=None, help="default: server's")
+    common.add_argument(
+        "--max-iterations", type=int, default=None, help="default: the model set's, as served"
+    )
+    common.add_argument(
+        "--hypotheses", type=int, default=None, help="default: the model set's, as served"
+    )
     common.add_argument(
         "--guard", type=float, default=None, metavar="DEG",
-        help="the consensus guard (AlignOptions.guard_deg; 0 = off); default: server's",
+        help="the consensus guard (AlignOptions.guard_deg; 0 = off); default: the model set's, as served",
     )  # fmt: skip
     common.add_argument(
         "--max-jump", type=float, default=None, metavar="DEG",
-        help="AlignOptions.max_jump_deg (180 = off); default: server's",
+        help="AlignOptions.max_jump_deg (180 = off); default: the model set's, as served",
     )  # fmt: skip
     common.add_argument("--json", type=Path)
     ap = argparse.ArgumentParser(prog="python -m ispa_lab.applications_eval")

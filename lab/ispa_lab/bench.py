@@ -43,6 +43,7 @@ Example::
 from __future__ import annotations
 
 import argparse
+import io
 import json
 import logging
 import os
@@ -55,6 +56,7 @@ from typing import Any
 
 import numpy as np
 
+from ispa_client._transport import SESSION_HEADER
 from ispa_lab.heldout import HeldOutPhoto, heldout_photos
 from ispa_lab.loadgen import (
     ServerProcess,
@@ -66,26 +68,24 @@ from ispa_lab.loadgen import (
     tree_cpu_seconds,
 )
 from ispa_lab.reference_loop import ReferenceLoop
-from ispa_server.aligner import AlignOptions
-from ispa_server.calls import SESSION_HEADER
-from ispa_server.geometry import geodesic_error_deg, med_err
-from ispa_server.images import decode_encoded
-from ispa_server.limits import DEFAULT_IMAGE_SIZE, DEFAULT_MAX_IMAGE_PIXELS
-from ispa_server.model_set import ModelSet
-from ispa_server.networks import Runner
-from ispa_server.preprocess import (
+from ispa_pose.aligner import AlignOptions
+from ispa_pose.geometry import geodesic_error_deg, med_err
+from ispa_pose.limits import DEFAULT_IMAGE_SIZE, DEFAULT_INFERENCE_THREADS
+from ispa_pose.loop_settings import LoopSettings
+from ispa_pose.model_set import ModelSet
+from ispa_pose.networks import Runner
+from ispa_pose.preprocess import (
     Box,
     cell_mask,
     disparity_map,
     mask_box,
     normalize,
     square_crop_matrix,
+    template_render_side,
     warp,
 )
-from ispa_server.rendering import TemplateRenderer
-from ispa_server.sessions import default_options
-from ispa_server.settings import ServerSettings
-from ispa_server.templates import TemplateRegistry
+from ispa_pose.rendering import TemplateRenderer
+from ispa_pose.templates import TemplateRegistry
 
 log = logging.getLogger("ispa_lab.bench")
 
@@ -96,7 +96,6 @@ ITERATION_COUNTS = (1, 3, 5, 10)
 CLIENT_COUNTS = (1, 2, 4, 8, 16)
 DEFAULT_SIZE = DEFAULT_IMAGE_SIZE
 SMALL_SIZE = 96
-MAX_PIXELS = DEFAULT_MAX_IMAGE_PIXELS
 
 
 @dataclass(frozen=True)
@@ -182,21 +181,47 @@ def _median(xs: Sequence[float]) -> float:
     return float(np.median(np.asarray(xs, dtype=np.float64))) if len(xs) else float("nan")
 
 
-SERVER_THREADS: int = ServerSettings.model_fields["inference_threads"].default
+SERVER_THREADS: int = DEFAULT_INFERENCE_THREADS
 """onnxruntime threads of the in-process loops: the server's default, so both sides of a
 comparison run the networks alike."""
 
 
-def served_max_jump() -> float:
-    """``max_jump_deg`` of the server subprocesses, which inherit this environment (so an
-    ``ISPA_DEFAULT_MAX_JUMP_DEG`` applies to both sides): the in-process loops run as they do."""
-    return ServerSettings(metrics_port=None).default_max_jump_deg
+def served_loop(models: ModelSet) -> LoopSettings:
+    """The loop settings a session gets from a server with these models and no
+    ``ISPA_DEFAULT_*`` override; the benchmark's sessions ask for them explicitly
+    (:func:`session_options`), so both sides run alike whatever the environment."""
+    return models.loop
 
 
 def served_image_size(models: ModelSet) -> int:
     """Template render size the server gives sessions that choose none, for these models
-    (192 for the shipped 160² networks; ``ISPA_DEFAULT_IMAGE_SIZE`` applies to both sides)."""
-    return default_options(ServerSettings(metrics_port=None), models.manifest.input_size).image_size
+    (192 for the shipped 160² networks)."""
+    return template_render_side(models.manifest.input_size)
+
+
+def session_options(loop: LoopSettings, size: int) -> Any:
+    """``pose_pb2.SessionOptions`` asking for ``loop`` at ``size``² renders."""
+    from ispa.pose.v1 import pose_pb2
+
+    t = loop.tau_deg
+    return pose_pb2.SessionOptions(
+        image_size=size,
+        tau=pose_pb2.Tolerance(azimuth=t[0], elevation=t[1], tilt=t[2]),
+        max_iterations=loop.max_iterations,
+        coarse_hypotheses=loop.hypotheses,
+        flip_hypotheses=loop.flip,
+        consensus_guard_deg=loop.guard_deg,
+        max_jump_deg=loop.max_jump_deg,
+        mirror_average=loop.mirror_average,
+    )
+
+
+def decode_png(data: bytes) -> np.ndarray:
+    """The photo's RGB pixels, as the server decodes a PNG."""
+    from PIL import Image
+
+    with Image.open(io.BytesIO(data)) as im:
+        return np.asarray(im.convert("RGB"))
 
 
 def _server_args(cfg: BenchConfig, *extra: str) -> list[str]:
@@ -241,7 +266,7 @@ def bench_latency(cfg: BenchConfig, photos: list[HeldOutPhoto]) -> dict[str, Any
     aligner = models.aligner(timed)
     size = served_image_size(models)
     renderer = models.template_renderer(template, size)
-    max_jump = served_max_jump()
+    loop = served_loop(models)
     chairs = [p for p in photos if p.category == cfg.category] or photos
 
     inproc_cpu: list[float] = []
@@ -251,13 +276,13 @@ def bench_latency(cfg: BenchConfig, photos: list[HeldOutPhoto]) -> dict[str, Any
         time.sleep(SETTLE_S)
         c0 = cpu_seconds()
         t0 = time.perf_counter()
-        rgb = decode_encoded(photo.png, MAX_PIXELS)
+        rgb = decode_png(photo.png)
         t1 = time.perf_counter()
         res = aligner.align(
             renderer,
             rgb,
             photo.box,
-            AlignOptions(tau=(0.0, 0.0, 0.0), max_iterations=n, max_jump_deg=max_jump),
+            AlignOptions.from_loop(loop.with_overrides(tau_deg=0.0, max_iterations=n)),
         )
         t2 = time.perf_counter()
         inproc_cpu.append(cpu_seconds() - c0)
@@ -274,7 +299,7 @@ def bench_latency(cfg: BenchConfig, photos: list[HeldOutPhoto]) -> dict[str, Any
                 sid = stub.CreateSession(
                     pose_pb2.CreateSessionRequest(
                         category=cfg.category,
-                        options=pose_pb2.SessionOptions(image_size=size),
+                        options=session_options(loop, size),
                     ),
                     timeout=120,
                 ).session_id
@@ -454,7 +479,7 @@ def bench_reference(cfg: BenchConfig, photos: list[HeldOutPhoto]) -> dict[str, A
     models = ModelSet.load(cfg.models, threads=SERVER_THREADS)
     aligner = models.aligner()
     reference = ReferenceLoop(aligner)
-    max_jump = served_max_jump()
+    loop = served_loop(models)
     size = served_image_size(models)
     rng = np.random.default_rng(cfg.seed)
     renderers: dict[str, TemplateRenderer] = {}
@@ -467,12 +492,12 @@ def bench_reference(cfg: BenchConfig, photos: list[HeldOutPhoto]) -> dict[str, A
                 )
             r = renderers[p.category]
             if i == 0:  # warm both paths once
-                aligner.align(r, p.rgb, p.box, AlignOptions(max_jump_deg=max_jump))
+                aligner.align(r, p.rgb, p.box, AlignOptions.from_loop(loop))
                 reference.align(r, p.rgb, p.box, np.random.default_rng(0))
 
             def ours(p: HeldOutPhoto = p, r: TemplateRenderer = r) -> None:
                 t0 = time.perf_counter()
-                res = aligner.align(r, p.rgb, p.box, AlignOptions(max_jump_deg=max_jump))
+                res = aligner.align(r, p.rgb, p.box, AlignOptions.from_loop(loop))
                 ours_ms.append((time.perf_counter() - t0) * 1000)
                 ours_err.append(geodesic_error_deg(res.viewpoint, p.truth))
                 iters.append(res.iterations)
@@ -594,7 +619,7 @@ def bench_soak(cfg: BenchConfig, photos: list[HeldOutPhoto]) -> dict[str, Any]:
 
 def run(cfg: BenchConfig, sections: Sequence[str]) -> dict[str, Any]:
     """Run the chosen sections and return the report (flat headline keys + details)."""
-    from ispa_server.rendering import select_platform
+    from ispa_pose.rendering import select_platform
 
     manifest = json.loads((cfg.models / "manifest.json").read_text())
     report: dict[str, Any] = {

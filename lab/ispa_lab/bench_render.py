@@ -12,7 +12,7 @@ The one-off cost of choosing the OpenGL platform (a probe subprocess) and import
 pyrender is reported once, apart from the per-renderer numbers.
 
 ``--multisample 4 0`` repeats every row per MSAA sample count (templates are served
-single-sampled, :data:`~ispa_server.rendering.TEMPLATE_MULTISAMPLE`; pyrender's own
+single-sampled, :data:`~ispa_pose.rendering.TEMPLATE_MULTISAMPLE`; pyrender's own
 default is 4×).
 
 ``--parallel N`` measures instead whether renderers draw in parallel: frames per
@@ -41,9 +41,9 @@ from typing import Any
 
 import numpy as np
 
-from ispa_server.geometry import Viewpoint
-from ispa_server.rendering import TEMPLATE_MULTISAMPLE, TemplateRenderer, select_platform
-from ispa_server.templates import Template, TemplateRegistry, UnknownTemplate
+from ispa_pose.geometry import Viewpoint
+from ispa_pose.rendering import TEMPLATE_MULTISAMPLE, TemplateRenderer, select_platform
+from ispa_pose.templates import Template, TemplateRegistry, UnknownTemplate
 
 DEFAULT_SIZES = (128, 224)
 DEFAULT_FRAMES = 60

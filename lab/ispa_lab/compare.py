@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from ispa_lab.evaluate import GROSS_DEG
-from ispa_server.geometry import acc_at, med_err
+from ispa_pose.geometry import acc_at, med_err
 
 Statistic = Callable[[np.ndarray], float]
 STATISTICS: dict[str, Statistic] = {  # as ispa-eval's report counts them

@@ -2,7 +2,7 @@
 
 Renders meshes never seen in training at PASCAL3D+-like viewpoints, lit and textured at
 random, composited over background photos not used in training, cropped to the object
-box with jitter, and runs exactly the server's :class:`~ispa_server.aligner.Aligner`.
+box with jitter, and runs exactly the server's :class:`~ispa_pose.aligner.Aligner`.
 Reports per category the coarse classifier alone, the first iteration and the final
 estimate (MedErr, Acc_π/6, Acc_π/8, Acc_π/12), mean iterations, the share of gross
 errors (> 90°) with one and with k hypotheses, the symmetry-aware figures, and the
@@ -38,11 +38,10 @@ from typing import Any
 import numpy as np
 import trimesh
 
-from ispa_export.synthesis import load_backgrounds, sample_viewpoint, synthesize
 from ispa_lab.reliability import sentence as reliability_sentence
 from ispa_lab.reliability import summary as reliability_summary
-from ispa_server.aligner import Aligner, AlignOptions, AlignStep
-from ispa_server.geometry import (
+from ispa_pose.aligner import Aligner, AlignOptions, AlignStep
+from ispa_pose.geometry import (
     YFOV_DEG,
     Viewpoint,
     acc_at,
@@ -51,13 +50,13 @@ from ispa_server.geometry import (
     med_err,
     symmetric_error_deg,
 )
-from ispa_server.limits import DEFAULT_IMAGE_SIZE
-from ispa_server.meshes import load_canonical, to_scene
-from ispa_server.model_set import ModelSet
-from ispa_server.preprocess import Box, template_render_side
-from ispa_server.rendering import TemplateRenderer
-from ispa_server.settings import ServerSettings
-from ispa_server.templates import TemplateRegistry
+from ispa_pose.limits import DEFAULT_IMAGE_SIZE
+from ispa_pose.meshes import load_canonical, to_scene
+from ispa_pose.model_set import ModelSet
+from ispa_pose.preprocess import Box, template_render_side
+from ispa_pose.rendering import TemplateRenderer
+from ispa_pose.templates import TemplateRegistry
+from ispa_train.synthesis import load_backgrounds, sample_viewpoint, synthesize
 
 log = logging.getLogger(__name__)
 
@@ -65,7 +64,7 @@ PHOTO_SIZE = 256
 PHOTO_DISTANCE = 3.0
 TEMPLATE_SIZE = DEFAULT_IMAGE_SIZE
 """Template render side for the shipped networks' 160² input (the server's default); an
-evaluation renders at :func:`~ispa_server.preprocess.template_render_side` of its models'
+evaluation renders at :func:`~ispa_pose.preprocess.template_render_side` of its models'
 input (:attr:`Evaluation.template_size`), which is this for 160²."""
 GROSS_DEG = 90.0
 
@@ -168,7 +167,7 @@ class Outcome:
     """Folder of the model set that aligned the photo (``--models`` or the category's
     ``--category-models``)."""
     reliability: float | None = None
-    """The model set's reliability of ``final`` (``ispa_server.reliability``; None: none)."""
+    """The model set's reliability of ``final`` (``ispa_pose.reliability``; None: none)."""
     coarse_azimuth_p: list[float] = field(default_factory=list)
     """CNN_G's azimuth probabilities (its sectors from −180°; with the direct baseline),
     the reliability model's inputs with ``direct_azimuth_p`` (``python -m ispa_lab.reliability``)."""
@@ -806,14 +805,17 @@ def main(argv: list[str] | None = None, evaluation: Callable[..., Evaluation] = 
         "(repeatable: per-category networks)",
     )
     ap.add_argument("--templates", type=Path, default=Path("templates"))
-    ap.add_argument("--max-iterations", type=int, default=10)
-    ap.add_argument("--tau", type=float, default=1.0)
-    ap.add_argument("--hypotheses", type=int, default=2)
+    # The loop's settings: the model set's (ModelSet.loop, what the server serves) unless given.
+    served = "default: the model set's, as served"
+    ap.add_argument("--max-iterations", type=int, help=served)
     ap.add_argument(
-        "--flip",
-        action="store_true",
-        help="also refine each start turned by 180° (AlignOptions.flip)",
+        "--tau", type=float, metavar="DEG", help=f"stop tolerance on every axis ({served})"
     )
+    ap.add_argument("--hypotheses", type=int, help=f"CNN_G's top-k starts ({served})")
+    ap.add_argument(
+        "--flip", action=argparse.BooleanOptionalAction,
+        help=f"also refine each start turned by 180° (AlignOptions.flip; {served})",
+    )  # fmt: skip
     ap.add_argument(
         "--reflect", action="store_true",
         help="also refine each start reflected front-to-back, θ → 180° − θ (AlignOptions.reflect)",
@@ -829,9 +831,9 @@ def main(argv: list[str] | None = None, evaluation: Callable[..., Evaluation] = 
         "(AlignOptions.mirror; twice the work)",
     )  # fmt: skip
     ap.add_argument(
-        "--mirror-average", action="store_true",
+        "--mirror-average", action=argparse.BooleanOptionalAction,
         help="CNN_R also compares the mirrored photo with the mirrored render in every "
-        "iteration and the two are averaged (AlignOptions.mirror_average)",
+        f"iteration and the two are averaged (AlignOptions.mirror_average; {served})",
     )  # fmt: skip
     ap.add_argument(
         "--mirror-coarse", action="store_true",
@@ -839,9 +841,9 @@ def main(argv: list[str] | None = None, evaluation: Callable[..., Evaluation] = 
         "(AlignOptions.mirror_coarse)",
     )  # fmt: skip
     ap.add_argument(
-        "--guard", type=float, default=AlignOptions.guard_deg, metavar="DEG",
+        "--guard", type=float, metavar="DEG",
         help="the consensus guard: answer the direct estimate where it and CNN_G agree "
-        "within DEG and the loop ends farther from it (AlignOptions.guard_deg; 0: off)",
+        f"within DEG and the loop ends farther from it (AlignOptions.guard_deg; 0: off; {served})",
     )  # fmt: skip
     ap.add_argument(
         "--max-azimuth-step", type=float, default=AlignOptions.max_azimuth_step,
@@ -849,9 +851,8 @@ def main(argv: list[str] | None = None, evaluation: Callable[..., Evaluation] = 
     )  # fmt: skip
     ap.add_argument(
         "--max-jump", type=float, metavar="DEG",
-        default=ServerSettings.model_fields["default_max_jump_deg"].default,
         help="end a hypothesis before a later iteration that turns the azimuth by more than "
-        "this (AlignOptions.max_jump_deg; 180: off; default: the server's, %(default)s)",
+        f"this (AlignOptions.max_jump_deg; 180: off; {served})",
     )  # fmt: skip
     ap.add_argument(
         "--photo-fov", type=float, default=YFOV_DEG,
@@ -902,19 +903,28 @@ def main(argv: list[str] | None = None, evaluation: Callable[..., Evaluation] = 
         category_models[cat] = ModelSet.load(folder, threads=a.threads)
     if a.template_multisample is None:  # render templates as the networks saw them
         a.template_multisample = models.template_multisample
-    opts = AlignOptions(
-        tau=(a.tau,) * 3,
-        max_iterations=a.max_iterations,
-        hypotheses=a.hypotheses,
-        flip=a.flip,
+    try:
+        loop = models.loop.with_overrides(
+            max_iterations=a.max_iterations,
+            tau_deg=a.tau,
+            hypotheses=a.hypotheses,
+            flip=a.flip,
+            guard_deg=a.guard,
+            max_jump_deg=a.max_jump,
+            mirror_average=a.mirror_average,
+        )
+    except ValueError as exc:
+        ap.error(str(exc))
+    a.max_iterations, a.tau, a.hypotheses = loop.max_iterations, loop.tau_deg[0], loop.hypotheses
+    a.flip, a.guard, a.max_jump = loop.flip, loop.guard_deg, loop.max_jump_deg
+    a.mirror_average = loop.mirror_average
+    opts = AlignOptions.from_loop(
+        loop,
         reflect=a.reflect,
         direct_start=a.direct_start,
         max_azimuth_step=a.max_azimuth_step,
-        max_jump_deg=a.max_jump,
         mirror=a.mirror,
-        mirror_average=a.mirror_average,
         mirror_coarse=a.mirror_coarse,
-        guard_deg=a.guard,
     )
     try:
         ev = make_evaluation(evaluation, a, models, category_models, opts)
@@ -925,7 +935,7 @@ def main(argv: list[str] | None = None, evaluation: Callable[..., Evaluation] = 
     if a.photos is not None:
         ev.run_photos(photos, a.misses)
     elif a.index is not None:
-        from ispa_export.importer import read_index  # the one reader of index.json
+        from ispa_train.importer import read_index  # the one reader of index.json
 
         for e in read_index(a.index):
             if e.split == a.split and (not a.category or e.category in a.category):

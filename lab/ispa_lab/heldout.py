@@ -23,14 +23,14 @@ import numpy as np
 import trimesh
 from PIL import Image
 
-from ispa_export.importer import read_index
-from ispa_export.synthesis import load_backgrounds, sample_viewpoint, synthesize
 from ispa_lab.evaluate import PHOTO_DISTANCE, PHOTO_SIZE, randomize_untextured
-from ispa_server.geometry import Viewpoint
-from ispa_server.meshes import to_scene
-from ispa_server.parts import CATEGORIES
-from ispa_server.preprocess import Box
-from ispa_server.rendering import TemplateRenderer
+from ispa_pose.geometry import Viewpoint
+from ispa_pose.meshes import to_scene
+from ispa_pose.parts import CATEGORIES
+from ispa_pose.preprocess import Box
+from ispa_pose.rendering import TemplateRenderer
+from ispa_train.importer import read_index
+from ispa_train.synthesis import load_backgrounds, sample_viewpoint, synthesize
 
 
 @dataclass(frozen=True)

@@ -18,6 +18,7 @@ Example
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
 import signal
@@ -36,7 +37,7 @@ import grpc
 import numpy as np
 
 from ispa.pose.v1 import pose_pb2, pose_pb2_grpc
-from ispa_server.calls import SESSION_HEADER
+from ispa_client._transport import SESSION_HEADER
 
 CHANNEL_OPTIONS = (
     ("grpc.max_receive_message_length", 64 << 20),
@@ -124,14 +125,15 @@ def server_command(port: int, *args: str) -> list[str]:
 
 
 def _pythonpath() -> str:
-    """PYTHONPATH that lets a child import ispa_server and the ispa stubs as we do."""
-    import ispa
-    import ispa_server
-
-    roots = [
-        str(Path(ispa_server.__file__).resolve().parents[1]),
-        str(Path(next(iter(ispa.__path__))).resolve().parent),
-    ]
+    """PYTHONPATH that lets a child import the server, the pose library and the ispa stubs
+    from where this process finds them (found, not imported: the lab never imports the
+    server)."""
+    roots = []
+    for name in ("ispa_server", "ispa_pose", "ispa"):
+        spec = importlib.util.find_spec(name)
+        if spec is None or not spec.submodule_search_locations:
+            raise RuntimeError(f"{name} is not installed: pip install -e . (make venv)")
+        roots.append(str(Path(next(iter(spec.submodule_search_locations))).resolve().parent))
     old = os.environ.get("PYTHONPATH")
     return os.pathsep.join(dict.fromkeys([*roots, *([old] if old else [])]))
 

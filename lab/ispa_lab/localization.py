@@ -5,7 +5,7 @@ are the camera's side and live in the client SDK (:mod:`ispa_client.localization
 This module simulates what a real camera and a real server would do:
 
 * :class:`CameraSimulator` plays the camera: it renders a mesh from the camera's current
-  viewpoint as a synthetic photo (:func:`~ispa_export.synthesis.synthesize`, with one
+  viewpoint as a synthetic photo (:func:`~ispa_train.synthesis.synthesize`, with one
   seed per episode, so the light, colours and background stay put while the camera
   moves, as they would in a room);
 * :class:`CoreLocalizer` answers with the server's aligner in-process (what the
@@ -38,12 +38,12 @@ from ispa_client.localization import (
     ServiceLocalizer,
     run_episode,
 )
-from ispa_export.synthesis import synthesize
 from ispa_lab.evaluate import PHOTO_DISTANCE, PHOTO_SIZE
-from ispa_server.aligner import Aligner, AlignOptions
-from ispa_server.geometry import Viewpoint, relative_delta
-from ispa_server.preprocess import Box
-from ispa_server.rendering import TemplateRenderer
+from ispa_pose.aligner import Aligner, AlignOptions
+from ispa_pose.geometry import Viewpoint, relative_delta
+from ispa_pose.preprocess import Box
+from ispa_pose.rendering import TemplateRenderer
+from ispa_train.synthesis import synthesize
 
 if TYPE_CHECKING:
     from ispa_client import Session as ClientSession
@@ -254,8 +254,8 @@ def simulate_with_service(
     """
     from PIL import Image
 
-    from ispa_export.synthesis import load_backgrounds, sample_viewpoint
-    from ispa_server.meshes import load_canonical
+    from ispa_pose.meshes import load_canonical
+    from ispa_train.synthesis import load_backgrounds, sample_viewpoint
 
     rng = np.random.default_rng(seed)
     start = start or to_client(sample_viewpoint(rng))

@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from ispa_server.geometry import Viewpoint, symmetric_error_deg, wrap_angle
+from ispa_pose.geometry import Viewpoint, symmetric_error_deg, wrap_angle
 
 log = logging.getLogger("ispa.loop_sweep")
 
@@ -177,15 +177,16 @@ def choose(
 ) -> str:
     """The most accurate point within the latency budget.
 
-    Accuracy is the mean over ``sets`` of Acc π/6, then (ties) the lower mean MedErr;
-    latency is the largest of the sets' p50 in-process Align times.
+    Accuracy is the mean over ``sets`` of Acc π/6, then (ties) the lower mean MedErr, then
+    the faster; latency is the largest of the sets' p50 in-process Align times.
     """
 
-    def key(label: str) -> tuple[float, float]:
+    def key(label: str) -> tuple[float, float, float]:
         rows = [table[s][label]["pooled"] for s in sets]
         return (
             -float(np.mean([r["acc_pi_6"] for r in rows])),
             float(np.mean([r["med_err_deg"] for r in rows])),
+            max(r["align_ms_p50"] for r in rows),
         )
 
     within = [
@@ -278,7 +279,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--plot", type=Path)
     a = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
-    from ispa_server.templates import TemplateRegistry
+    from ispa_pose.templates import TemplateRegistry
 
     reg = TemplateRegistry.load(a.templates)
     symmetries = {c: reg.for_category(c).symmetry for c in reg.categories}

@@ -1,6 +1,6 @@
 """A refinement loop shaped like the authors' released iSPA-Net pipeline (a baseline).
 
-``ispa-bench`` compares our :class:`~ispa_server.aligner.Aligner` with this loop on the
+``ispa-bench`` compares our :class:`~ispa_pose.aligner.Aligner` with this loop on the
 same photos, networks and renderer, so the comparison isolates four choices of ours.
 Where the released pipeline and ours differ, this loop does what theirs does:
 
@@ -16,7 +16,7 @@ disparity input of CNN_D    I_b' rendered at +(10°, 10°) and     exact, from I
 
 Everything else — the networks, the crops, the pose-head decoding and the update rule —
 is the same as ours. The flow is resampled to the layout and scale of
-:func:`~ispa_server.preprocess.disparity_map`: (2, 40, 40), displacement in crop pixels
+:func:`~ispa_pose.preprocess.disparity_map`: (2, 40, 40), displacement in crop pixels
 divided by the crop size, zero off the object of I_b.
 """
 
@@ -28,9 +28,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from ispa_server.aligner import Aligner, Timings
-from ispa_server.geometry import Viewpoint
-from ispa_server.preprocess import (
+from ispa_pose.aligner import Aligner, Timings
+from ispa_pose.geometry import Viewpoint
+from ispa_pose.preprocess import (
     DISPARITY_SHIFT,
     DISPARITY_SIZE,
     INPUT_SIZE,
@@ -44,7 +44,7 @@ from ispa_server.preprocess import (
     square_crop_matrix,
     warp,
 )
-from ispa_server.rendering import TemplateRenderer
+from ispa_pose.rendering import TemplateRenderer
 
 REFERENCE_ITERATIONS = 10
 """The released pipeline's fixed iteration count."""
@@ -77,7 +77,7 @@ def flow_disparity(
     -------
     (2, out_size, out_size) float32
         (dx, dy) in crop pixels divided by the crop size, like
-        :func:`~ispa_server.preprocess.disparity_map`.
+        :func:`~ispa_pose.preprocess.disparity_map`.
     """
     g1 = cv2.cvtColor(rgb_b, cv2.COLOR_RGB2GRAY)
     g2 = cv2.cvtColor(rgb_b2, cv2.COLOR_RGB2GRAY)

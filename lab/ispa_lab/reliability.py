@@ -1,4 +1,4 @@
-"""Fit and measure the reliability model (``ispa_server.reliability``) from ``ispa-eval`` records.
+"""Fit and measure the reliability model (``ispa_pose.reliability``) from ``ispa-eval`` records.
 
 ::
 
@@ -40,10 +40,10 @@ import numpy as np
 from scipy.optimize import minimize
 from scipy.stats import rankdata
 
-from ispa_server.geometry import Viewpoint, symmetric_error_deg
-from ispa_server.networks import Manifest
-from ispa_server.reliability import FEATURES, RELIABILITY_FILE, Reliability, signals
-from ispa_server.templates import TemplateRegistry
+from ispa_pose.geometry import Viewpoint, symmetric_error_deg
+from ispa_pose.networks import Manifest
+from ispa_pose.reliability import FEATURES, RELIABILITY_FILE, Reliability, signals
+from ispa_pose.templates import TemplateRegistry
 
 DEFAULT_CRITERION_DEG = 30.0
 COVERAGES = (0.8, 0.5)

@@ -1,4 +1,5 @@
-"""ispa serving side: geometry, templates, rendering, the refinement loop and the gRPC server.
+"""ispa's gRPC service: sessions, batching, metrics, settings and the servicer around
+:mod:`ispa_pose`'s loop.
 
 Importing this package has no side effects and never imports torch.
 """

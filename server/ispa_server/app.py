@@ -31,16 +31,17 @@ from grpc_reflection.v1alpha import reflection
 from prometheus_client import CollectorRegistry, start_http_server
 
 from ispa.pose.v1 import pose_pb2, pose_pb2_grpc
+from ispa_pose.model_set import ModelSet
+from ispa_pose.networks import Runner
+from ispa_pose.rendering import WatchedRenderer
+from ispa_pose.templates import TemplateRegistry
 from ispa_server.batching import BatchingRunner
 from ispa_server.calls import CallContextInterceptor
 from ispa_server.core import PoseCore
 from ispa_server.heap import trim_heap
 from ispa_server.images import configure_pillow
 from ispa_server.metrics import InstrumentedRunner, ServerMetrics
-from ispa_server.model_set import ModelSet
-from ispa_server.networks import Runner
 from ispa_server.render_pool import RenderPool
-from ispa_server.rendering import WatchedRenderer
 from ispa_server.servicer import PoseServicer
 from ispa_server.sessions import (
     Closeable,
@@ -50,7 +51,6 @@ from ispa_server.sessions import (
     default_options,
 )
 from ispa_server.settings import ServerSettings
-from ispa_server.templates import TemplateRegistry
 
 SERVICE_NAME = pose_pb2.DESCRIPTOR.services_by_name["PoseService"].full_name
 HEALTH_NAMES = ("", SERVICE_NAME)
@@ -156,7 +156,7 @@ class IspaServer:
             )
             runner = self._batcher
         aligner = models.aligner(runner)
-        defaults = default_options(s, models.manifest.input_size)
+        defaults = default_options(s, models.loop, models.manifest.input_size)
         # Templates are rendered exactly as the networks saw them in training.
         msaa = models.template_multisample
         build: Callable[[SessionSpec], Closeable]

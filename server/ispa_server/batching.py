@@ -34,7 +34,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ispa_server.networks import Runner
+from ispa_pose.networks import Runner
 
 Outputs = dict[str, np.ndarray]
 
@@ -60,7 +60,7 @@ def _signature(feeds: dict[str, np.ndarray]) -> tuple:
 
 
 class BatchingRunner:
-    """A :class:`~ispa_server.networks.Runner` that batches concurrent calls per network.
+    """A :class:`~ispa_pose.networks.Runner` that batches concurrent calls per network.
 
     Parameters
     ----------

@@ -19,15 +19,15 @@ from dataclasses import asdict
 import numpy as np
 
 from ispa.pose.v1 import pose_pb2
-from ispa_server.aligner import AlignStep, Timings
+from ispa_pose.aligner import AlignStep, Timings
+from ispa_pose.geometry import DEFAULT_DISTANCE, Viewpoint
+from ispa_pose.limits import MAX_ITERATIONS_RANGE
+from ispa_pose.preprocess import Box
+from ispa_pose.templates import Template
 from ispa_server.core import Alignment, AlignOverrides, PartTransfer, Photo, RelativeResult, Tau
 from ispa_server.errors import InvalidImage, InvalidRequest
-from ispa_server.geometry import DEFAULT_DISTANCE, Viewpoint
 from ispa_server.images import decode_encoded, encode_png_u8, from_raw
-from ispa_server.limits import MAX_ITERATIONS_RANGE
-from ispa_server.preprocess import Box
 from ispa_server.sessions import SessionOptions, option_problems
-from ispa_server.templates import Template
 
 # --- inbound ---------------------------------------------------------------------------
 

@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from ispa_server.aligner import (
+from ispa_pose.aligner import (
     Aligner,
     AlignmentCancelled,
     AlignOptions,
@@ -27,12 +27,13 @@ from ispa_server.aligner import (
     AlignStep,
     Timings,
 )
+from ispa_pose.geometry import Viewpoint, relative_delta
+from ispa_pose.part_transfer import transfer_parts
+from ispa_pose.preprocess import Box
+from ispa_pose.rendering import RenderFailed
+from ispa_pose.templates import Template, TemplateRegistry, UnknownTemplate
 from ispa_server.errors import InvalidRequest, UnknownSession
-from ispa_server.geometry import Viewpoint, relative_delta
 from ispa_server.metrics import ServerMetrics
-from ispa_server.part_transfer import transfer_parts
-from ispa_server.preprocess import Box
-from ispa_server.rendering import RenderFailed
 from ispa_server.sessions import (
     Session,
     SessionOptions,
@@ -41,7 +42,6 @@ from ispa_server.sessions import (
     decode_session_id,
     encode_session_id,
 )
-from ispa_server.templates import Template, TemplateRegistry, UnknownTemplate
 
 SHARED_NONCE = "category-default-00000"
 """Nonce of the per-category sessions EstimateRelativeViewpoint uses without a session."""
@@ -334,15 +334,11 @@ class PoseCore:
     def _options(
         self, session: SessionOptions, tau: Tau | None, max_iterations: int | None
     ) -> AlignOptions:
-        opts = AlignOptions(
-            tau=tau if tau is not None else session.tau,
-            max_iterations=max_iterations if max_iterations is not None else session.max_iterations,
-            hypotheses=session.coarse_hypotheses,
-            flip=session.flip_hypotheses,
-            guard_deg=session.consensus_guard_deg,
-            max_jump_deg=session.max_jump_deg,
-            mirror_average=session.mirror_average,
-        )
+        opts = AlignOptions.from_loop(session.loop)
+        if tau is not None:
+            opts = replace(opts, tau=tau)
+        if max_iterations is not None:
+            opts = replace(opts, max_iterations=max_iterations)
         opts.validate()
         return opts
 

@@ -26,9 +26,9 @@ from dataclasses import dataclass
 
 import grpc
 
-from ispa_server.aligner import AlignmentCancelled, InvalidInput
-from ispa_server.rendering import RenderTimedOut
-from ispa_server.templates import UnknownTemplate
+from ispa_pose.aligner import AlignmentCancelled, InvalidInput
+from ispa_pose.rendering import RenderTimedOut
+from ispa_pose.templates import UnknownTemplate
 
 
 class ServerError(Exception):

@@ -34,7 +34,7 @@ import grpc
 import numpy as np
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 
-from ispa_server.networks import Runner
+from ispa_pose.networks import Runner
 
 LATENCY_BUCKETS = (0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0)
 STAGE_BUCKETS = (0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0)
@@ -126,7 +126,7 @@ class ServerMetrics:
 
 
 class InstrumentedRunner:
-    """A :class:`~ispa_server.networks.Runner` that times every run and records its batch size."""
+    """A :class:`~ispa_pose.networks.Runner` that times every run and records its batch size."""
 
     def __init__(self, inner: Runner, metrics: ServerMetrics) -> None:
         self.inner = inner

@@ -42,8 +42,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ispa_server.geometry import Viewpoint
-from ispa_server.rendering import RenderFailed, RenderResult, RenderTimedOut
+from ispa_pose.geometry import Viewpoint
+from ispa_pose.rendering import RenderFailed, RenderResult, RenderTimedOut
 
 log = logging.getLogger(__name__)
 
@@ -57,9 +57,9 @@ def _serve(conn: Connection, templates_dir: str, multisample: int | None = None)
     """The worker process: build, render and close renderers on request until EOF."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    from ispa_pose.rendering import TemplateRenderer, select_platform
+    from ispa_pose.templates import TemplateRegistry
     from ispa_server.heap import trim_heap
-    from ispa_server.rendering import TemplateRenderer, select_platform
-    from ispa_server.templates import TemplateRegistry
 
     select_platform()  # PYOPENGL_PLATFORM was chosen by the parent and inherited
     registry = TemplateRegistry.load(Path(templates_dir))
@@ -218,7 +218,7 @@ class RemoteRenderer:
     """A session's renderer living in a :class:`RenderPool` worker.
 
     Has what the aligner and the session store use of a
-    :class:`~ispa_server.rendering.TemplateRenderer`: ``render``, ``close``, ``closed``,
+    :class:`~ispa_pose.rendering.TemplateRenderer`: ``render``, ``close``, ``closed``,
     ``size`` and ``warmup_seconds``.
     """
 

@@ -30,8 +30,8 @@ from typing import Any, TypeVar
 import grpc
 
 from ispa.pose.v1 import pose_pb2, pose_pb2_grpc
+from ispa_pose.aligner import AlignmentCancelled, AlignStep
 from ispa_server import converters as conv
-from ispa_server.aligner import AlignmentCancelled, AlignStep
 from ispa_server.calls import SESSION_HEADER, metadata_value, request_id_var
 from ispa_server.core import AlignOverrides, Photo, PoseCore
 from ispa_server.errors import InvalidRequest, NotReady, status_for

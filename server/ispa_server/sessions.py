@@ -37,9 +37,10 @@ from contextlib import AbstractContextManager, contextmanager
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
+from ispa_pose.limits import IMAGE_SIZE_RANGE, MAX_HYPOTHESES, MAX_ITERATIONS_RANGE, MAX_TAU_DEG
+from ispa_pose.loop_settings import LoopSettings
+from ispa_pose.preprocess import INPUT_SIZE, template_render_side
 from ispa_server.errors import InvalidSessionId, SessionLimitReached
-from ispa_server.limits import IMAGE_SIZE_RANGE, MAX_HYPOTHESES, MAX_ITERATIONS_RANGE, MAX_TAU_DEG
-from ispa_server.preprocess import INPUT_SIZE, template_render_side
 from ispa_server.settings import ServerSettings
 
 ID_VERSION = "v1"
@@ -66,14 +67,14 @@ class SessionOptions:
     flip_hypotheses : bool
         Also refine each hypothesis turned by 180° in azimuth.
     consensus_guard_deg : float
-        The consensus guard (:attr:`~ispa_server.aligner.AlignOptions.guard_deg`), degrees;
+        The consensus guard (:attr:`~ispa_pose.aligner.AlignOptions.guard_deg`), degrees;
         0 is off.
     max_jump_deg : float
         The largest azimuth turn of a step after a hypothesis' first
-        (:attr:`~ispa_server.aligner.AlignOptions.max_jump_deg`), degrees; 180 is off.
+        (:attr:`~ispa_pose.aligner.AlignOptions.max_jump_deg`), degrees; 180 is off.
     mirror_average : bool
         CNN_R's left/right self-ensemble in every step
-        (:attr:`~ispa_server.aligner.AlignOptions.mirror_average`).
+        (:attr:`~ispa_pose.aligner.AlignOptions.mirror_average`).
     """
 
     image_size: int
@@ -84,6 +85,34 @@ class SessionOptions:
     consensus_guard_deg: float = 0.0
     max_jump_deg: float = 180.0
     mirror_average: bool = False
+
+    @classmethod
+    def from_loop(cls, loop: LoopSettings, image_size: int) -> SessionOptions:
+        """A session rendering at ``image_size`` that runs the loop with ``loop``."""
+        return cls(
+            image_size=image_size,
+            tau=loop.tau_deg,
+            max_iterations=loop.max_iterations,
+            coarse_hypotheses=loop.hypotheses,
+            flip_hypotheses=loop.flip,
+            consensus_guard_deg=loop.guard_deg,
+            max_jump_deg=loop.max_jump_deg,
+            mirror_average=loop.mirror_average,
+        )
+
+    @property
+    def loop(self) -> LoopSettings:
+        """The loop settings this session runs with (raises ``InvalidLoopSettings`` when
+        out of range: check :func:`option_problems` first)."""
+        return LoopSettings(
+            max_iterations=self.max_iterations,
+            tau_deg=self.tau,
+            hypotheses=self.coarse_hypotheses,
+            flip=self.flip_hypotheses,
+            guard_deg=self.consensus_guard_deg,
+            max_jump_deg=self.max_jump_deg,
+            mirror_average=self.mirror_average,
+        )
 
 
 def option_problems(o: SessionOptions) -> list[str]:
@@ -110,23 +139,16 @@ def option_problems(o: SessionOptions) -> list[str]:
     return out
 
 
-def default_options(settings: ServerSettings, input_size: int = INPUT_SIZE) -> SessionOptions:
-    """Session options for sessions that choose none (the server's ``ISPA_DEFAULT_*``), for
-    networks with a ``input_size``² input (the manifest's)."""
-    tau = float(settings.default_tau_deg)
+def default_options(
+    settings: ServerSettings, loop: LoopSettings, input_size: int = INPUT_SIZE
+) -> SessionOptions:
+    """Session options for sessions that choose none: the model set's ``loop`` settings
+    with the server's ``ISPA_DEFAULT_*`` overrides, for networks with a ``input_size``²
+    input (the manifest's)."""
     image_size = settings.default_image_size
     if image_size is None:  # as trained: DEFAULT_IMAGE_SIZE for the shipped 160² networks
         image_size = template_render_side(input_size)
-    return SessionOptions(
-        image_size=image_size,
-        tau=(tau, tau, tau),
-        max_iterations=settings.default_max_iterations,
-        coarse_hypotheses=settings.default_coarse_hypotheses,
-        flip_hypotheses=settings.default_flip_hypotheses,
-        consensus_guard_deg=float(settings.default_consensus_guard_deg),
-        max_jump_deg=float(settings.default_max_jump_deg),
-        mirror_average=settings.default_mirror_average,
-    )
+    return SessionOptions.from_loop(settings.loop(loop), image_size)
 
 
 @dataclass(frozen=True)

@@ -20,11 +20,15 @@ from typing import Literal
 from pydantic import Field, SecretStr, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from ispa_server.limits import (
+from ispa_pose.limits import (
+    DEFAULT_INFERENCE_THREADS,
     DEFAULT_MAX_IMAGE_PIXELS,
     IMAGE_SIZE_RANGE,
+    MAX_HYPOTHESES,
     MAX_ITERATIONS_RANGE,
+    MAX_TAU_DEG,
 )
+from ispa_pose.loop_settings import LoopSettings
 
 
 class ServerSettings(BaseSettings):
@@ -49,7 +53,7 @@ class ServerSettings(BaseSettings):
     """Template store (``registry.json`` plus one folder per template)."""
     verify_models: bool = True
     """Check every ONNX file's sha256 against the manifest at start-up."""
-    inference_threads: int = Field(default=1, ge=0)
+    inference_threads: int = Field(default=DEFAULT_INFERENCE_THREADS, ge=0)
     """onnxruntime intra-op threads per network; 0: onnxruntime's default (one per core).
     One thread measured best: the same single-client latency at half the CPU per Align,
     because onnxruntime's threads spin between the small per-iteration runs."""
@@ -118,28 +122,44 @@ class ServerSettings(BaseSettings):
         default=None, ge=IMAGE_SIZE_RANGE[0], le=IMAGE_SIZE_RANGE[1]
     )
     """Template render size of sessions that do not choose one, pixels; unset: the size the
-    networks were trained against (:data:`~ispa_server.limits.DEFAULT_IMAGE_SIZE` = 192 for
+    networks were trained against (:data:`~ispa_pose.limits.DEFAULT_IMAGE_SIZE` = 192 for
     the shipped 160² networks, 1.2× the input side for others)."""
-    default_max_iterations: int = Field(
-        default=5, ge=MAX_ITERATIONS_RANGE[0], le=MAX_ITERATIONS_RANGE[1]
+    # The loop's defaults are the model set's (ispa_pose.loop_settings.LoopSettings, its
+    # manifest's measured point); each variable below, when set, overrides one field.
+    default_max_iterations: int | None = Field(
+        default=None, ge=MAX_ITERATIONS_RANGE[0], le=MAX_ITERATIONS_RANGE[1]
     )
-    """Refinement iterations of sessions that do not choose a number."""
-    default_tau_deg: float = Field(default=1.0, ge=0)
-    """Convergence tolerance on every axis for sessions that do not choose one, degrees."""
-    default_coarse_hypotheses: int = Field(default=1, ge=1, le=16)
-    """Coarse hypotheses refined by sessions that do not choose a number."""
-    default_flip_hypotheses: bool = False
-    """Whether sessions that do not choose also refine each hypothesis turned by 180°."""
-    default_consensus_guard_deg: float = Field(default=0.0, ge=0, le=180)
-    """The consensus guard of sessions that do not choose one, degrees (0: off)."""
-    default_max_jump_deg: float = Field(default=45.0, gt=0, le=180)
+    """Refinement iterations of sessions that do not choose a number (unset: the model set's)."""
+    default_tau_deg: float | None = Field(default=None, ge=0, le=MAX_TAU_DEG)
+    """Convergence tolerance on every axis for sessions that do not choose one, degrees
+    (unset: the model set's)."""
+    default_coarse_hypotheses: int | None = Field(default=None, ge=1, le=MAX_HYPOTHESES)
+    """Coarse hypotheses refined by sessions that do not choose a number (unset: the model set's)."""
+    default_flip_hypotheses: bool | None = None
+    """Whether sessions that do not choose also refine each hypothesis turned by 180°
+    (unset: the model set's)."""
+    default_consensus_guard_deg: float | None = Field(default=None, ge=0, le=180)
+    """The consensus guard of sessions that do not choose one, degrees (0: off; unset: the
+    model set's)."""
+    default_max_jump_deg: float | None = Field(default=None, gt=0, le=180)
     """The largest azimuth turn of a refinement step after a hypothesis' first, for
-    sessions that do not choose one, degrees (``AlignOptions.max_jump_deg``; 180: off).
-    45 suits the shipped networks (docs/experiments/sessions.md, session 12)."""
-    default_mirror_average: bool = False
+    sessions that do not choose one, degrees (180: off; unset: the model set's)."""
+    default_mirror_average: bool | None = None
     """Whether sessions that do not choose run CNN_R's left/right self-ensemble in every
-    step (``AlignOptions.mirror_average``; ~1.4× the latency;
-    docs/experiments/sessions.md, session 13)."""
+    step (~1.4× the latency; unset: the model set's)."""
+
+    def loop(self, model_set: LoopSettings) -> LoopSettings:
+        """The loop settings of sessions that choose none: ``model_set``'s (the model
+        set's :attr:`~ispa_pose.model_set.ModelSet.loop`) with these overrides."""
+        return model_set.with_overrides(
+            max_iterations=self.default_max_iterations,
+            tau_deg=self.default_tau_deg,
+            hypotheses=self.default_coarse_hypotheses,
+            flip=self.default_flip_hypotheses,
+            guard_deg=self.default_consensus_guard_deg,
+            max_jump_deg=self.default_max_jump_deg,
+            mirror_average=self.default_mirror_average,
+        )
 
     @model_validator(mode="after")
     def _tls_pair(self) -> ServerSettings:

@@ -175,7 +175,7 @@ class HeldOutPhoto:
 def _heldout_index() -> tuple[Path, list[dict[str, Any]]]:
     root = REPO / "data" / "sweethome3d"
     if not (root / "index.json").is_file():
-        from ispa_export.importer import import_sweethome3d
+        from ispa_train.importer import import_sweethome3d
 
         import_sweethome3d(root, REPO / "data" / "cache")
     doc = json.loads((root / "index.json").read_text())
@@ -185,7 +185,7 @@ def _heldout_index() -> tuple[Path, list[dict[str, Any]]]:
 def _backgrounds() -> list[np.ndarray]:
     import skimage
 
-    from ispa_export.synthesis import load_backgrounds
+    from ispa_train.synthesis import load_backgrounds
 
     return load_backgrounds([Path(skimage.__file__).parent / "data"])
 
@@ -196,10 +196,10 @@ def render_heldout(
     """Render a test-split mesh of ``category`` at a viewpoint, composited over a photo."""
     import trimesh
 
-    from ispa_export.synthesis import synthesize
-    from ispa_server.geometry import Viewpoint
-    from ispa_server.meshes import to_scene
-    from ispa_server.rendering import TemplateRenderer
+    from ispa_pose.geometry import Viewpoint
+    from ispa_pose.meshes import to_scene
+    from ispa_pose.rendering import TemplateRenderer
+    from ispa_train.synthesis import synthesize
 
     root, entries = _heldout_index()
     entry = [e for e in entries if e["category"] == category][index]

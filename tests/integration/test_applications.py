@@ -26,16 +26,16 @@ from ispa_client import PoseClient, Viewpoint
 from ispa_client.angles import geodesic_error_deg, relative_delta
 from ispa_client.cli import main as cli_main
 from ispa_client.localization import ServiceLocalizer, move_camera, run_episode
-from ispa_export.synthesis import synthesize
 from ispa_lab.applications_eval import build_parser, load_setup
 from ispa_lab.localization import CameraSimulator
-from ispa_server.geometry import Viewpoint as ServerViewpoint
-from ispa_server.meshes import merged_mesh, to_scene
-from ispa_server.parts import label_faces
-from ispa_server.preprocess import BOX_MARGIN
-from ispa_server.rendering import TemplateRenderer
+from ispa_pose.geometry import Viewpoint as ServerViewpoint
+from ispa_pose.meshes import merged_mesh, to_scene
+from ispa_pose.parts import label_faces
+from ispa_pose.preprocess import BOX_MARGIN
+from ispa_pose.rendering import TemplateRenderer
 from ispa_server.sessions import default_options
 from ispa_server.settings import ServerSettings
+from ispa_train.synthesis import synthesize
 
 SKIMAGE_DATA = Path(skimage.__file__).parent / "data"
 """Background photos of the tests (the same as conftest's)."""

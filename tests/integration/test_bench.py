@@ -18,11 +18,11 @@ from conftest import MODELS, TEMPLATES, HeldOutPhoto, _heldout_index
 
 from ispa_lab import bench
 from ispa_lab.reference_loop import ReferenceLoop, flow_disparity
-from ispa_server.geometry import Viewpoint
-from ispa_server.model_set import ModelSet
-from ispa_server.preprocess import DISPARITY_SHIFT, DISPARITY_SIZE, prepare_render
-from ispa_server.rendering import TemplateRenderer
-from ispa_server.templates import TemplateRegistry
+from ispa_pose.geometry import Viewpoint
+from ispa_pose.model_set import ModelSet
+from ispa_pose.preprocess import DISPARITY_SHIFT, DISPARITY_SIZE, prepare_render
+from ispa_pose.rendering import TemplateRenderer
+from ispa_pose.templates import TemplateRegistry
 
 
 @pytest.fixture(scope="module")

@@ -1,4 +1,4 @@
-"""Training photos through ``ispa_export.dataset.build_photos`` with real rendering and
+"""Training photos through ``ispa_train.dataset.build_photos`` with real rendering and
 the real (ImageNet) trunk, on the committed chair template as the one training instance."""
 
 from __future__ import annotations
@@ -14,10 +14,10 @@ from scipy.spatial import cKDTree
 
 pytest.importorskip("torch")
 
-from ispa_export import dataset as D  # noqa: E402
-from ispa_server.meshes import merged_mesh  # noqa: E402
-from ispa_server.rendering import RendererUnavailable, TemplateRenderer  # noqa: E402
-from ispa_server.templates import TemplateRegistry  # noqa: E402
+from ispa_pose.meshes import merged_mesh  # noqa: E402
+from ispa_pose.rendering import RendererUnavailable, TemplateRenderer  # noqa: E402
+from ispa_pose.templates import TemplateRegistry  # noqa: E402
+from ispa_train import dataset as D  # noqa: E402
 
 
 @pytest.fixture(scope="module")

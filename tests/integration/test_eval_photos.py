@@ -20,10 +20,10 @@ from conftest import MODELS, TEMPLATES
 
 from ispa_lab.evaluate import main, model_card_table, read_labelled_photos
 from ispa_lab.reliability import symmetries
-from ispa_server.geometry import Viewpoint, geodesic_error_deg
-from ispa_server.reliability import Reliability
-from ispa_server.rendering import RendererUnavailable, TemplateRenderer
-from ispa_server.templates import TemplateRegistry
+from ispa_pose.geometry import Viewpoint, geodesic_error_deg
+from ispa_pose.reliability import Reliability
+from ispa_pose.rendering import RendererUnavailable, TemplateRenderer
+from ispa_pose.templates import TemplateRegistry
 
 ROOT = Path(__file__).resolve().parents[2]
 

@@ -42,8 +42,8 @@ from conftest import (
 
 from ispa.pose.v1 import pose_pb2, pose_pb2_grpc
 from ispa_lab.loadgen import ServerProcess, free_port, open_channel
+from ispa_pose.rendering import TemplateRenderer, WatchedRenderer
 from ispa_server.calls import SESSION_HEADER, request_id_var
-from ispa_server.rendering import TemplateRenderer, WatchedRenderer
 from ispa_server.sessions import SessionSpec, SessionStore
 
 C: TypeAlias = grpc.StatusCode

@@ -18,7 +18,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from ispa_export.importer import (
+from ispa_pose.meshes import merged_mesh, to_scene
+from ispa_train.importer import (
     LIBRARIES,
     IndexEntry,
     import_folder,
@@ -27,7 +28,6 @@ from ispa_export.importer import (
     parse_catalog,
     read_index,
 )
-from ispa_server.meshes import merged_mesh, to_scene
 
 REPO = Path(__file__).resolve().parents[2]
 MIN_COUNTS = {

@@ -20,10 +20,10 @@ import pytest
 from conftest import REPO, RunningServer, running_server, test_settings
 
 from ispa_client import IspaError, PoseClient, RetryPolicy, Session
-from ispa_server.geometry import Viewpoint
+from ispa_pose.geometry import Viewpoint
+from ispa_pose.rendering import TemplateRenderer
+from ispa_pose.templates import TemplateRegistry
 from ispa_server.render_pool import RemoteRenderer, RenderPool
-from ispa_server.rendering import TemplateRenderer
-from ispa_server.templates import TemplateRegistry
 
 IMAGE = np.random.default_rng(3).integers(0, 256, (120, 160, 3), dtype=np.uint8)
 
@@ -153,8 +153,8 @@ def _alive(pid: int) -> bool:
 def test_closed_pool_fails_renders_without_respawning() -> None:
     from conftest import TEMPLATES
 
-    from ispa_server.geometry import Viewpoint
-    from ispa_server.rendering import RenderFailed
+    from ispa_pose.geometry import Viewpoint
+    from ispa_pose.rendering import RenderFailed
 
     pool = RenderPool(TEMPLATES, 1, timeout_s=30)
     r = pool.renderer("chair-chair", 96)

@@ -20,17 +20,17 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from ispa_lab import bench_render
-from ispa_server.geometry import Viewpoint, backproject, camera_pose, distance_for_fov, project
-from ispa_server.meshes import merged_mesh
-from ispa_server.parts import CATEGORIES
-from ispa_server.rendering import (
+from ispa_pose.geometry import Viewpoint, backproject, camera_pose, distance_for_fov, project
+from ispa_pose.meshes import merged_mesh
+from ispa_pose.parts import CATEGORIES
+from ispa_pose.rendering import (
     PHOTO_MULTISAMPLE,
     TEMPLATE_BACKGROUND,
     TEMPLATE_MULTISAMPLE,
     RenderResult,
     TemplateRenderer,
 )
-from ispa_server.templates import Template, TemplateRegistry
+from ispa_pose.templates import Template, TemplateRegistry
 
 REPO = Path(__file__).resolve().parents[2]
 SIZE = 128
@@ -457,7 +457,7 @@ def test_a_probe_that_runs_out_of_time_says_so_and_not_that_a_library_is_missing
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     """A busy machine's slow probe gets a hint to wait longer; a broken platform gets the packages."""
-    from ispa_server import rendering
+    from ispa_pose import rendering
 
     monkeypatch.setattr(rendering, "_PLATFORM", None)  # probe again, restored afterwards
     monkeypatch.setenv("PYOPENGL_PLATFORM", "egl")
@@ -482,7 +482,7 @@ def test_a_probe_that_runs_out_of_time_says_so_and_not_that_a_library_is_missing
 def test_a_probe_timeout_that_is_not_a_positive_number_is_refused(
     raw: str, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    from ispa_server import rendering
+    from ispa_pose import rendering
 
     monkeypatch.setenv(rendering.PROBE_TIMEOUT_ENV, raw)
     with pytest.raises(ValueError, match=rendering.PROBE_TIMEOUT_ENV):

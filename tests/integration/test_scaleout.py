@@ -278,9 +278,9 @@ def stop_or_resend(replica: Replica) -> bool:
 
 def photo() -> np.ndarray:
     """A small rendered photo: the chair template at 30°/10°/0° on grey, (128, 128, 3) uint8."""
-    from ispa_server.geometry import Viewpoint
-    from ispa_server.rendering import TemplateRenderer
-    from ispa_server.templates import TemplateRegistry
+    from ispa_pose.geometry import Viewpoint
+    from ispa_pose.rendering import TemplateRenderer
+    from ispa_pose.templates import TemplateRegistry
 
     template = TemplateRegistry.load(TEMPLATES).for_category("chair")
     with TemplateRenderer(template, 128, background=(128, 128, 128)) as r:

@@ -36,9 +36,9 @@ from hypothesis import strategies as st
 from ispa.pose.v1 import pose_pb2, pose_pb2_grpc
 from ispa_client import PoseClient, Unauthenticated
 from ispa_lab.loadgen import open_channel, rss_mb
+from ispa_pose.templates import TemplateRegistry
 from ispa_server.calls import SESSION_HEADER
 from ispa_server.sessions import SessionOptions, SessionSpec, encode_session_id
-from ispa_server.templates import TemplateRegistry
 
 C: TypeAlias = grpc.StatusCode
 TOKEN = "s3cret-token-9f2c"

@@ -17,12 +17,12 @@ from PIL import Image
 from ispa.pose.v1 import pose_pb2, pose_pb2_grpc
 from ispa_client import PoseClient, Viewpoint
 from ispa_client.errors import InvalidArgument
-from ispa_server.aligner import RENDER_ELEVATION_RANGE
+from ispa_pose.aligner import RENDER_ELEVATION_RANGE
+from ispa_pose.geometry import Viewpoint as ServerViewpoint
+from ispa_pose.geometry import symmetric_error_deg, wrap_angle
+from ispa_pose.templates import TemplateRegistry
 from ispa_server.calls import SESSION_HEADER
-from ispa_server.geometry import Viewpoint as ServerViewpoint
-from ispa_server.geometry import symmetric_error_deg, wrap_angle
 from ispa_server.settings import ServerSettings
-from ispa_server.templates import TemplateRegistry
 
 
 def create(stub: pose_pb2_grpc.PoseServiceStub, category: str = "chair", **options) -> str:
@@ -161,9 +161,9 @@ def test_mirror_average_session_option_reaches_the_loop(
     AlignOptions.mirror_average on the same photo, and differs from a plain session's."""
     from conftest import MODELS, TEMPLATES
 
-    from ispa_server.aligner import AlignOptions
-    from ispa_server.model_set import ModelSet
-    from ispa_server.preprocess import Box
+    from ispa_pose.aligner import AlignOptions
+    from ispa_pose.model_set import ModelSet
+    from ispa_pose.preprocess import Box
 
     with PoseClient(server.target, timeout=60) as client:
         with client.session("chair") as plain:
@@ -367,7 +367,7 @@ def test_an_ensemble_model_set_is_served_unchanged(
     pytest.importorskip("onnx")
     from conftest import MODELS, running_server, test_settings
 
-    from ispa_export.ensemble import ensemble
+    from ispa_train.ensemble import ensemble
 
     manifest = ensemble([MODELS, MODELS], tmp_path / "ensemble")
     assert len(manifest["ensemble"]["members"]) == 2
@@ -393,7 +393,7 @@ def _models_with(tmp_path, reliability: dict[str, Any] | None):
     reliability.json (None: without one)."""
     from conftest import MODELS
 
-    from ispa_server.reliability import RELIABILITY_FILE
+    from ispa_pose.reliability import RELIABILITY_FILE
 
     out = tmp_path / "models"
     out.mkdir(parents=True)
@@ -415,7 +415,7 @@ def test_align_answers_the_model_sets_reliability(
     from conftest import running_server, test_settings
 
     from ispa_client.cli import main as cli_main
-    from ispa_server.reliability import FEATURES, Reliability
+    from ispa_pose.reliability import FEATURES, Reliability
 
     shipped = Reliability.load(server.app.settings.models_dir)
     assert shipped is not None, "the shipped model set carries reliability.json"
@@ -454,8 +454,8 @@ def test_align_answers_the_model_sets_reliability(
 def test_a_malformed_reliability_file_stops_the_server_from_loading_it(tmp_path) -> None:
     from conftest import running_server, test_settings
 
-    from ispa_server.networks import ModelSetError
-    from ispa_server.reliability import FEATURES
+    from ispa_pose.networks import ModelSetError
+    from ispa_pose.reliability import FEATURES
 
     bad = {"features": ["score"], "weights": [1.0], "bias": 0.0}
     other = {"features": list(FEATURES), "weights": [1.0, 0.0, 0.0], "bias": 0.0,

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import pytest
 
-from ispa_server.aligner import (
+from ispa_pose.aligner import (
     COARSE_AZIMUTH_BINS,
     RENDER_ELEVATION_RANGE,
     Aligner,
@@ -23,7 +23,7 @@ from ispa_server.aligner import (
     AlignStep,
     InvalidInput,
 )
-from ispa_server.geometry import (
+from ispa_pose.geometry import (
     AZIMUTH_BINS,
     DEFAULT_DISTANCE,
     ELEVATION_BINS,
@@ -31,8 +31,8 @@ from ispa_server.geometry import (
     Viewpoint,
     wrap_angle,
 )
-from ispa_server.preprocess import Box, mask_box
-from ispa_server.rendering import RenderResult
+from ispa_pose.preprocess import Box, mask_box
+from ispa_pose.rendering import RenderResult
 
 RENDER = 64
 
@@ -220,8 +220,8 @@ def test_max_jump_ends_a_hypothesis_before_a_later_swing() -> None:
     assert res.iterations == len(res.trajectory) == len(streamed) == 2
     assert len(r.rendered) == 3  # the swing was computed, then dropped
     assert not res.converged and az_gap(res.viewpoint, TRUTH) < 1.0
-    # Off (the default): every swing is taken.
-    res, streamed, _ = align()
+    # Off (180°): every swing is taken.
+    res, streamed, _ = align(max_jump_deg=180.0)
     assert res.iterations == len(streamed) == 5 and az_gap(res.viewpoint, TRUTH) > 80.0
 
 
@@ -648,7 +648,7 @@ def test_without_a_scorer_output_the_delta_mass_decides() -> None:
 
 
 def test_tilt_sign_of_old_model_sets_is_corrected() -> None:
-    from ispa_server.networks import TILT_CONVENTION, Manifest
+    from ispa_pose.networks import TILT_CONVENTION, Manifest
 
     assert Manifest({}).tilt_sign == -1.0  # exported before the switch to PASCAL3D+'s sign
     assert Manifest({"viewpoint_convention": {"tilt": TILT_CONVENTION}}).tilt_sign == 1.0
@@ -700,7 +700,7 @@ class DirectAt:
 
 def coarse_bin(azimuth: float) -> int:
     """Index of CNN_G's azimuth bin whose centre is nearest ``azimuth``."""
-    from ispa_server.geometry import COARSE_BINS
+    from ispa_pose.geometry import COARSE_BINS
 
     gaps = [abs(float(wrap_angle(COARSE_BINS.azimuth_center(i) - azimuth))) for i in range(16)]
     return int(np.argmin(gaps))
@@ -736,7 +736,7 @@ def test_guard_answers_the_direct_estimate_where_cnn_g_agrees_and_the_loop_walks
 
 
 def test_decode_direct_takes_the_centre_of_the_most_likely_classes() -> None:
-    from ispa_server.aligner import decode_direct
+    from ispa_pose.aligner import decode_direct
 
     az = np.full((1, 360), -20.0, np.float32)
     az[0, [0, 359]] = 5.0  # equal mass at -179.5 and 179.5: the mode straddles ±180

@@ -606,7 +606,7 @@ def test_cli_simulation_is_the_labs_plugin(monkeypatch, capsys, tmp_path) -> Non
             "--category", "chair", "--server", "127.0.0.1:1"]  # fmt: skip
     assert cli.main(argv) == 1
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "pip install 'ispa[lab]'" in err[0]
+    assert len(err) == 1 and "pip install -e '.[lab]'" in err[0]
 
 
 def test_cli_align_passes_hypotheses_and_flip_as_session_options(

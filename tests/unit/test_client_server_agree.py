@@ -10,9 +10,9 @@ from ispa_client import _transport
 from ispa_client import angles as client
 from ispa_client import localization as loc
 from ispa_client.types import Viewpoint as ClientViewpoint
+from ispa_pose import geometry as server
+from ispa_pose.aligner import RENDER_ELEVATION_RANGE
 from ispa_server import calls
-from ispa_server import geometry as server
-from ispa_server.aligner import RENDER_ELEVATION_RANGE
 
 
 def test_session_header() -> None:

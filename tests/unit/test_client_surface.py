@@ -37,7 +37,7 @@ def test_import_needs_no_heavy_dependencies() -> None:
     code = (
         "import sys; import ispa_client, ispa_client.cli, ispa_client.overlay, "
         "ispa_client.localization; "
-        "heavy = ('onnxruntime', 'pyrender', 'torch', 'cv2', 'ispa_server', 'ispa_export', "
+        "heavy = ('onnxruntime', 'pyrender', 'torch', 'cv2', 'ispa_server', 'ispa_train', "
         "'ispa_lab'); "
         "assert not any(m in sys.modules for m in heavy), [m for m in heavy if m in sys.modules]"
     )
@@ -48,8 +48,8 @@ def test_import_needs_no_heavy_dependencies() -> None:
 @pytest.mark.parametrize(
     ("module", "absent"),
     [
-        ("ispa_server.app", ("ispa_client", "ispa_export", "ispa_lab", "matplotlib", "torch")),
-        ("ispa_export.synthesis", ("torch", "ispa_lab", "matplotlib")),
+        ("ispa_server.app", ("ispa_client", "ispa_train", "ispa_lab", "matplotlib", "torch")),
+        ("ispa_train.synthesis", ("torch", "ispa_lab", "matplotlib")),
         (  # the lab extra is the server's plus matplotlib: no torch
             "ispa_lab.evaluate, ispa_lab.bench, ispa_lab.bench_render, ispa_lab.loadgen, "
             "ispa_lab.applications_eval, ispa_lab.localization, ispa_lab.reference_loop",

@@ -18,11 +18,11 @@ pytest.importorskip("torch")
 import onnx  # noqa: E402
 import torch  # noqa: E402
 
-from ispa_export import ensemble as X  # noqa: E402
-from ispa_export import onnx_export as E  # noqa: E402
-from ispa_server.aligner import softmax  # noqa: E402
-from ispa_server.model_set import ModelSet  # noqa: E402
-from ispa_server.networks import NetworkSet  # noqa: E402
+from ispa_pose.aligner import softmax  # noqa: E402
+from ispa_pose.model_set import ModelSet  # noqa: E402
+from ispa_pose.networks import NetworkSet  # noqa: E402
+from ispa_train import ensemble as X  # noqa: E402
+from ispa_train import onnx_export as E  # noqa: E402
 
 pytestmark = [
     pytest.mark.filterwarnings("ignore:Constant folding:UserWarning"),
@@ -200,7 +200,7 @@ def test_an_ensemble_written_over_a_model_set_drops_its_stale_reliability(
 ) -> None:
     """The folder's reliability.json was fitted for the networks the ensemble replaces: it
     goes (the server would refuse it), and the new set loads without one."""
-    from ispa_server.reliability import RELIABILITY_FILE, Reliability
+    from ispa_pose.reliability import RELIABILITY_FILE, Reliability
 
     out = _copy(members[0], tmp_path / "out")
     digests = NetworkSet(out, threads=1).manifest.network_digests

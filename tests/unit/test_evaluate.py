@@ -23,9 +23,9 @@ from ispa_lab.evaluate import (
     model_card_table,
     write_model_card,
 )
-from ispa_server.aligner import AlignOptions
-from ispa_server.geometry import Viewpoint
-from ispa_server.preprocess import Box
+from ispa_pose.aligner import AlignOptions
+from ispa_pose.geometry import Viewpoint
+from ispa_pose.preprocess import Box
 
 
 def test_metrics_on_known_errors() -> None:

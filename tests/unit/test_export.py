@@ -19,10 +19,10 @@ import torch  # noqa: E402
 pytest.importorskip("onnxruntime")
 import onnxruntime as ort  # noqa: E402
 
-from ispa_export import onnx_export as E  # noqa: E402
-from ispa_server.geometry import AZIMUTH_BINS  # noqa: E402
-from ispa_server.networks import NETWORK_NAMES, Manifest, ModelSetError, NetworkSet, sha256  # noqa: E402
-from ispa_server.rendering import TEMPLATE_MULTISAMPLE  # noqa: E402
+from ispa_pose.geometry import AZIMUTH_BINS  # noqa: E402
+from ispa_pose.networks import NETWORK_NAMES, Manifest, ModelSetError, NetworkSet, sha256  # noqa: E402
+from ispa_pose.rendering import TEMPLATE_MULTISAMPLE  # noqa: E402
+from ispa_train import onnx_export as E  # noqa: E402
 
 ALL = ("correspondence", "coarse", "disparity", "pose", "direct")
 # The legacy (TorchScript) exporter that onnx_export uses warns on every export.
@@ -138,7 +138,7 @@ def test_network_set_refuses_a_missing_manifest_or_network(copy: Path) -> None:
 
 
 def test_export_of_a_checkpoint_carries_its_weights_and_metadata(tmp_path: Path) -> None:
-    from ispa_export.train import Heads
+    from ispa_train.train import Heads
 
     torch.manual_seed(3)
     heads = Heads().eval()
@@ -173,8 +173,8 @@ def test_export_of_a_checkpoint_carries_its_weights_and_metadata(tmp_path: Path)
 
 
 def test_export_of_a_tuned_trunk_serves_the_tuned_block(tmp_path: Path) -> None:
-    from ispa_export import networks as N
-    from ispa_export.train import Heads
+    from ispa_train import networks as N
+    from ispa_train.train import Heads
 
     torch.manual_seed(4)
     heads = Heads(tune_trunk=True)
@@ -197,7 +197,7 @@ def test_export_of_a_tuned_trunk_serves_the_tuned_block(tmp_path: Path) -> None:
 
 
 def test_checkpoint_records_how_its_templates_were_rendered(tmp_path: Path) -> None:
-    from ispa_export.train import Heads
+    from ispa_train.train import Heads
 
     ckpt = tmp_path / "checkpoint.pt"
     torch.save(

@@ -9,7 +9,7 @@ import pytest
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
-from ispa_server.geometry import (
+from ispa_pose.geometry import (
     AZIMUTH_BINS,
     ELEVATION_BINS,
     TILT_BINS,
@@ -464,7 +464,7 @@ def test_continuous_symmetry_forgives_any_azimuth(az: float, el: float, delta: f
 
 
 def test_coarse_bins_classes_and_centres_agree() -> None:
-    from ispa_server.geometry import COARSE_BINS
+    from ispa_pose.geometry import COARSE_BINS
 
     b = COARSE_BINS
     np.testing.assert_allclose(b.elevation_centers, [-5, 5, 15, 25, 35, 45, 60])
@@ -525,7 +525,7 @@ def test_positive_tilt_turns_the_image_counter_clockwise() -> None:
 
 
 def test_distance_for_fov_keeps_the_apparent_size() -> None:
-    from ispa_server.geometry import YFOV_DEG, distance_for_fov
+    from ispa_pose.geometry import YFOV_DEG, distance_for_fov
 
     assert distance_for_fov(3.0, YFOV_DEG) == 3.0
     d = distance_for_fov(3.0, 55.0)

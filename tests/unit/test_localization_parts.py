@@ -29,7 +29,7 @@ from ispa_lab.applications_eval import (
     strategy_label,
     tuning_candidates,
 )
-from ispa_server.part_transfer import (
+from ispa_pose.part_transfer import (
     DEFAULT_SETTINGS,
     TransferSettings,
     grabcut_silhouette,
@@ -37,7 +37,7 @@ from ispa_server.part_transfer import (
     region_median,
     region_vote,
 )
-from ispa_server.preprocess import INPUT_SIZE
+from ispa_pose.preprocess import INPUT_SIZE
 
 
 class FakeCamera:
@@ -313,7 +313,7 @@ def test_grabcut_silhouette_is_deterministic_and_stays_in_the_box() -> None:
 
 
 def test_instance_error_forgives_either_instances_turns() -> None:
-    from ispa_server.geometry import Viewpoint as V
+    from ispa_pose.geometry import Viewpoint as V
 
     ref = V(30.0, 15.0, 0.0)
     assert instance_error_deg(V(210.0, 15.0, 0.0), ref, (1, 1)) == pytest.approx(180.0)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from ispa_server.meshes import (
+from ispa_pose.meshes import (
     axis_vector,
     frame_rotation,
     load_canonical,

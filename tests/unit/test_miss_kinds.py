@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from ispa_server.geometry import Viewpoint
+from ispa_pose.geometry import Viewpoint
 
 _PATH = Path(__file__).resolve().parents[2] / "tools" / "miss_kinds.py"
 _spec = importlib.util.spec_from_file_location("miss_kinds", _PATH)

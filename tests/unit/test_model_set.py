@@ -8,10 +8,10 @@ from types import SimpleNamespace
 
 import pytest
 
-from ispa_server.geometry import AZIMUTH_BINS, ELEVATION_BINS, TILT_BINS, MuLawBins
-from ispa_server.model_set import ModelSet
-from ispa_server.networks import Manifest
-from ispa_server.templates import TemplateRegistry
+from ispa_pose.geometry import AZIMUTH_BINS, ELEVATION_BINS, TILT_BINS, MuLawBins
+from ispa_pose.model_set import ModelSet
+from ispa_pose.networks import Manifest
+from ispa_pose.templates import TemplateRegistry
 
 REPO = Path(__file__).resolve().parents[2]
 

@@ -8,8 +8,8 @@ pytest.importorskip("torch")
 import torch  # noqa: E402
 from torch.nn import functional as F  # noqa: E402
 
-from ispa_export import networks as N  # noqa: E402
-from ispa_server.geometry import AZIMUTH_BINS, ELEVATION_BINS, TILT_BINS  # noqa: E402
+from ispa_pose.geometry import AZIMUTH_BINS, ELEVATION_BINS, TILT_BINS  # noqa: E402
+from ispa_train import networks as N  # noqa: E402
 
 B = 2
 G = N.GRID

@@ -1,7 +1,7 @@
 """The overlay's silhouette at the photo's resolution: smooth at any photo size.
 
 The server renders the template at the session's image_size and resamples its mask into
-the photo (``ispa_server.silhouette``); the client traces that mask's outline on the
+the photo (``ispa_pose.silhouette``); the client traces that mask's outline on the
 photo (``ispa_client.overlay``).  On a photo ten or twenty times the render's size a
 plainly resampled binary mask is a staircase of render pixels; these tests fail on it.
 """
@@ -17,7 +17,7 @@ from PIL import Image
 
 from ispa_client.overlay import _OUTLINE, outline_width, render_overlay
 from ispa_client.types import AlignmentResult, Timings, Viewpoint
-from ispa_server.silhouette import photo_silhouette
+from ispa_pose.silhouette import photo_silhouette
 
 RENDER = 64
 SCALE = 20.0
@@ -97,7 +97,7 @@ class _DiscRenderer:
         self.size, self.resizable, self.sizes = size, resizable, []
 
     def render(self, vp: object, *, parts: bool = False, size: int | None = None) -> object:
-        from ispa_server.rendering import RenderResult
+        from ispa_pose.rendering import RenderResult
 
         n = size or self.size
         self.sizes.append(n)
@@ -111,9 +111,9 @@ class _DiscRenderer:
 def test_the_silhouette_of_a_large_photo_is_rendered_again_at_its_resolution(
     resizable: bool,
 ) -> None:
-    from ispa_server.aligner import OUTLINE_MAX_RENDER, Aligner, PhotoFeatures
-    from ispa_server.geometry import Viewpoint
-    from ispa_server.preprocess import Box, square_crop_matrix
+    from ispa_pose.aligner import OUTLINE_MAX_RENDER, Aligner, PhotoFeatures
+    from ispa_pose.geometry import Viewpoint
+    from ispa_pose.preprocess import Box, square_crop_matrix
 
     side = 1600
     pf = PhotoFeatures(

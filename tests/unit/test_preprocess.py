@@ -13,10 +13,9 @@ import cv2
 import numpy as np
 import pytest
 
-from ispa_export.synthesis import jitter_box, nocs_grid, sample_viewpoint, synthesize
-from ispa_server.geometry import Viewpoint, backproject, project
-from ispa_server.limits import DEFAULT_IMAGE_SIZE
-from ispa_server.preprocess import (
+from ispa_pose.geometry import Viewpoint, backproject, project
+from ispa_pose.limits import DEFAULT_IMAGE_SIZE
+from ispa_pose.preprocess import (
     BOX_MARGIN,
     DISPARITY_SIZE,
     GRID,
@@ -33,6 +32,7 @@ from ispa_server.preprocess import (
     template_render_side,
     warp,
 )
+from ispa_train.synthesis import jitter_box, nocs_grid, sample_viewpoint, synthesize
 
 REPO = Path(__file__).resolve().parents[2]
 SIZE = 96
@@ -239,8 +239,8 @@ def test_jitter_box_stays_within_a_few_percent() -> None:
 
 @pytest.fixture(scope="module")
 def chair_renderer() -> Iterator[object]:
-    from ispa_server.rendering import RendererUnavailable, TemplateRenderer
-    from ispa_server.templates import TemplateRegistry
+    from ispa_pose.rendering import RendererUnavailable, TemplateRenderer
+    from ispa_pose.templates import TemplateRegistry
 
     try:
         r = TemplateRenderer(TemplateRegistry.load(REPO / "templates").for_category("chair"), SIZE)

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from ispa_lab import reliability as lab
-from ispa_server.geometry import Viewpoint
-from ispa_server.reliability import (
+from ispa_pose.geometry import Viewpoint
+from ispa_pose.reliability import (
     FEATURES,
     Reliability,
     discard_stale,

@@ -9,12 +9,13 @@ from pathlib import Path
 import pytest
 
 from ispa.pose.v1 import pose_pb2
+from ispa_pose.aligner import AlignResult, AlignStep, StepTimings, Timings
+from ispa_pose.geometry import DEFAULT_DISTANCE, Viewpoint, relative_delta
+from ispa_pose.loop_settings import LoopSettings
 from ispa_server import converters as conv
-from ispa_server.aligner import AlignResult, AlignStep, StepTimings, Timings
 from ispa_server.calls import request_id_from, token_matches
 from ispa_server.core import Alignment, PoseCore
 from ispa_server.errors import InvalidImage, InvalidRequest
-from ispa_server.geometry import DEFAULT_DISTANCE, Viewpoint, relative_delta
 from ispa_server.main import parse_args
 from ispa_server.sessions import SessionOptions, default_options
 from ispa_server.settings import ServerSettings
@@ -165,20 +166,26 @@ def test_settings_env_prefix_and_overrides(monkeypatch: pytest.MonkeyPatch) -> N
         ServerSettings(default_image_size=50)
     monkeypatch.delenv("ISPA_DEFAULT_IMAGE_SIZE", raising=False)
     # Unset, the template render size follows the networks' input: 1.2x, as trained.
-    assert default_options(ServerSettings()).image_size == 192
-    assert default_options(ServerSettings(), input_size=224).image_size == 272
-    assert default_options(ServerSettings(default_image_size=160), 224).image_size == 160
-    monkeypatch.delenv("ISPA_DEFAULT_MAX_JUMP_DEG", raising=False)
-    assert default_options(ServerSettings()).max_jump_deg == 45.0  # the shipped networks' rule
+    measured = LoopSettings(max_iterations=3, tau_deg=(5.0,) * 3, hypotheses=2, max_jump_deg=30.0)
+    assert default_options(ServerSettings(), measured).image_size == 192
+    assert default_options(ServerSettings(), measured, input_size=224).image_size == 272
+    assert default_options(ServerSettings(default_image_size=160), measured, 224).image_size == 160
+    # Unset, every loop default is the model set's; each ISPA_DEFAULT_* overrides one field.
+    for var in ("MAX_ITERATIONS", "TAU_DEG", "COARSE_HYPOTHESES", "MAX_JUMP_DEG", "MIRROR_AVERAGE"):
+        monkeypatch.delenv(f"ISPA_DEFAULT_{var}", raising=False)
+    assert default_options(ServerSettings(), measured).loop == measured
     monkeypatch.setenv("ISPA_DEFAULT_MAX_JUMP_DEG", "180")
-    assert default_options(ServerSettings()).max_jump_deg == 180.0
+    monkeypatch.setenv("ISPA_DEFAULT_TAU_DEG", "0.5")
+    got = default_options(ServerSettings(), measured)
+    assert (got.max_jump_deg, got.tau, got.max_iterations) == (180.0, (0.5,) * 3, 3)
     for bad in (0.0, 181.0):
         with pytest.raises(ValueError):
             ServerSettings(default_max_jump_deg=bad)
-    monkeypatch.delenv("ISPA_DEFAULT_MIRROR_AVERAGE", raising=False)
-    assert default_options(ServerSettings()).mirror_average is False
     monkeypatch.setenv("ISPA_DEFAULT_MIRROR_AVERAGE", "true")
-    assert default_options(ServerSettings()).mirror_average is True
+    assert default_options(ServerSettings(), measured).mirror_average is True
+    monkeypatch.setenv("ISPA_DEFAULT_COARSE_HYPOTHESES", "17")
+    with pytest.raises(ValueError):
+        ServerSettings()
 
 
 def test_a_sessions_max_jump_reaches_its_alignments() -> None:

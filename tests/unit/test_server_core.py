@@ -6,7 +6,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from types import SimpleNamespace
 
-from ispa_server.aligner import Timings
+from ispa_pose.aligner import Timings
 from ispa_server.core import PoseCore, for_request
 from ispa_server.sessions import SessionOptions
 

@@ -5,10 +5,10 @@ from __future__ import annotations
 import grpc
 import pytest
 
+from ispa_pose.aligner import AlignmentCancelled, InvalidInput
+from ispa_pose.templates import UnknownTemplate
 from ispa_server import errors
-from ispa_server.aligner import AlignmentCancelled, InvalidInput
 from ispa_server.errors import status_for
-from ispa_server.templates import UnknownTemplate
 
 C = grpc.StatusCode
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from ispa_export.synthesis import Augment, jpeg_roundtrip, texture_object, truncate_box
-from ispa_server.preprocess import Box
+from ispa_pose.preprocess import Box
+from ispa_train.synthesis import Augment, jpeg_roundtrip, texture_object, truncate_box
 
 
 def _object(size: int = 64) -> tuple[np.ndarray, np.ndarray]:
@@ -64,8 +64,8 @@ def test_augment_defaults_are_training_only_probabilities() -> None:
 def test_synthesize_without_augment_draws_the_same_photo_as_before(tmp_path) -> None:
     """augment=None must not consume random numbers: the held-out protocol stays the same."""
     trimesh = pytest.importorskip("trimesh")
-    from ispa_export.synthesis import synthesize
-    from ispa_server.rendering import RendererUnavailable, TemplateRenderer
+    from ispa_pose.rendering import RendererUnavailable, TemplateRenderer
+    from ispa_train.synthesis import synthesize
 
     scene = trimesh.Scene(trimesh.creation.box(extents=(0.5, 0.4, 0.7)))
     try:

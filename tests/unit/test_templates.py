@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ispa_server.meshes import merged_mesh
-from ispa_server.parts import CATEGORIES, PART_NAMES
-from ispa_server.templates import Template, TemplateRegistry, UnknownTemplate
+from ispa_pose.meshes import merged_mesh
+from ispa_pose.parts import CATEGORIES, PART_NAMES
+from ispa_pose.templates import Template, TemplateRegistry, UnknownTemplate
 
 TEMPLATES = Path(__file__).resolve().parents[2] / "templates"
 SYMMETRY = {"chair": 1, "sofa": 1, "diningtable": 2, "bed": 1}

@@ -1,6 +1,6 @@
 """Training on a tiny synthetic feature cache: pairs, labels, schedule, checkpoints, resume.
 
-The cache has the exact layout :func:`ispa_export.dataset.build_category` writes (the
+The cache has the exact layout :func:`ispa_train.dataset.build_category` writes (the
 grid has all 2,304 views since pairs index it by its layout), with small random
 float16 features.  Codes planted in the features tell which photo, which grid view
 and which category a sampled pair came from.
@@ -19,10 +19,7 @@ import pytest
 pytest.importorskip("torch")
 import torch  # noqa: E402
 
-from ispa_export import dataset as D  # noqa: E402
-from ispa_export import networks as N  # noqa: E402
-from ispa_export import train as T  # noqa: E402
-from ispa_server.geometry import (  # noqa: E402
+from ispa_pose.geometry import (  # noqa: E402
     AZIMUTH_BINS,
     ELEVATION_BINS,
     TILT_BINS,
@@ -30,6 +27,9 @@ from ispa_server.geometry import (  # noqa: E402
     geodesic_error_deg,
     wrap_angle,
 )
+from ispa_train import dataset as D  # noqa: E402
+from ispa_train import networks as N  # noqa: E402
+from ispa_train import train as T  # noqa: E402
 
 PHOTOS = 40
 INSTANCES = 4
@@ -558,8 +558,8 @@ def test_synthesize_vp_spans_the_photo_distances() -> None:
 
 
 def run_dataset_cli(monkeypatch: pytest.MonkeyPatch, tmp_path: Path, *args: str) -> list[Any]:
-    """``python -m ispa_export.dataset ARGS`` up to the point it would render: the
-    configurations it hands to :func:`~ispa_export.dataset.build_category`."""
+    """``python -m ispa_train.dataset ARGS`` up to the point it would render: the
+    configurations it hands to :func:`~ispa_train.dataset.build_category`."""
     cfgs: list[Any] = []
     monkeypatch.setattr(D, "build_category", lambda cfg, *a, **k: cfgs.append(cfg) or tmp_path)
     templates = Path(__file__).resolve().parents[2] / "templates"
@@ -700,8 +700,8 @@ def test_build_photos_on_one_tiny_mesh(
 ) -> None:
     import trimesh
 
-    from ispa_server.rendering import RendererUnavailable
-    from ispa_server.templates import TemplateRegistry
+    from ispa_pose.rendering import RendererUnavailable
+    from ispa_pose.templates import TemplateRegistry
 
     ext = np.array([0.6, 0.5, 0.4])
     trimesh.creation.box(extents=ext / np.linalg.norm(ext)).export(tmp_path / "box.ply")
@@ -761,7 +761,7 @@ def test_build_photos_on_one_tiny_mesh(
 
 
 def test_coarse_labels_and_the_aligners_coarse_decoding_agree() -> None:
-    from ispa_server.aligner import Aligner
+    from ispa_pose.aligner import Aligner
 
     class LabelRunner:
         """Returns the training label of one photo as the coarse head's logits."""
@@ -831,8 +831,8 @@ def test_scaled_variant_changes_proportions_and_stays_unit_diagonal() -> None:
 def test_a_224_cache_trains_exports_and_serves_224_crops(tmp_path: Path) -> None:
     """Input size flows from the cache through the checkpoint and the manifest to the
     server's aligner: 14×14 descriptor maps, 56×56 disparity, 224² crops."""
-    from ispa_export import onnx_export as E
-    from ispa_server.model_set import ModelSet
+    from ispa_pose.model_set import ModelSet
+    from ispa_train import onnx_export as E
 
     root = tmp_path / "cache"
     root.mkdir()
@@ -879,8 +879,8 @@ def test_dataset_refuses_to_add_another_input_size_to_a_cache(tmp_path: Path) ->
 def test_a_lite2_cache_trains_exports_and_serves_120_channel_features(tmp_path: Path) -> None:
     """The trunk flows from the cache through the checkpoint and the manifest to the
     server: the exported correspondence network is Lite2's, its features 120 channels."""
-    from ispa_export import onnx_export as E
-    from ispa_server.model_set import ModelSet
+    from ispa_pose.model_set import ModelSet
+    from ispa_train import onnx_export as E
 
     root = tmp_path / "cache"
     root.mkdir()
@@ -929,7 +929,7 @@ def test_dataset_refuses_to_add_another_trunk_to_a_cache(tmp_path: Path) -> None
 def test_a_lite2_cache_below_its_tuned_block_tunes_lite2s_last_block(tmp_path: Path) -> None:
     """--tune-trunk on Lite2 features: the cache holds 14 of its 15 blocks, the tuned block
     is Lite2's last (120 → 120 channels), and the export puts it on top of Lite2's 14."""
-    from ispa_export import onnx_export as E
+    from ispa_train import onnx_export as E
 
     root = tmp_path / "below"
     root.mkdir()
@@ -986,7 +986,7 @@ def test_a_scorer_branch_trained_listwise_exports_and_ranks_like_torch(
     not depend on it), the listwise loss trains it, and pose.onnx's ``aligned`` is it."""
     import onnxruntime as ort
 
-    from ispa_export import onnx_export as E
+    from ispa_train import onnx_export as E
 
     cfg = config(cache, tmp_path / "run", steps=2, val_every=2, scorer_branch=True, scorer_groups=2)
     before = T.Heads(scorer_branch=True).state_dict()
@@ -1094,7 +1094,7 @@ def category_source(cache: Path, category: str = "chair") -> T.PairSource:
 
 
 def test_the_loop_on_the_grid_ends_where_cnn_r_leads_every_start(cache: Path) -> None:
-    from ispa_export.mining import refine_on_grid
+    from ispa_train.mining import refine_on_grid
 
     cat = category_source(cache).cats[0]
     photos = np.arange(12)
@@ -1110,7 +1110,7 @@ def test_the_loop_on_the_grid_ends_where_cnn_r_leads_every_start(cache: Path) ->
 
 
 def test_the_loop_on_the_grid_refuses_a_later_step_beyond_max_jump(cache: Path) -> None:
-    from ispa_export.mining import refine_on_grid
+    from ispa_train.mining import refine_on_grid
 
     cat = category_source(cache).cats[0]
     heads = GridHeads(cat["photo_vp"], step=60.0)  # 60° every time: the second is refused
@@ -1174,7 +1174,7 @@ def test_validation_replays_the_choice_among_refined_hypotheses(cache: Path) -> 
 @pytest.fixture(scope="module")
 def model_set(cache: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A tiny trained set (2 steps on the test cache), exported as the server loads it."""
-    from ispa_export import onnx_export as E
+    from ispa_train import onnx_export as E
 
     root = tmp_path_factory.mktemp("set")
     ckpt = T.train(config(cache, root / "run", steps=2, val_every=2))
@@ -1185,7 +1185,7 @@ def model_set(cache: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
 def test_a_model_set_loads_back_into_heads_that_reproduce_its_networks(model_set: Path) -> None:
     import onnxruntime as ort
 
-    from ispa_export.onnx_import import heads_from_model_set
+    from ispa_train.onnx_import import heads_from_model_set
 
     heads = heads_from_model_set(model_set)
     heads.eval()
@@ -1212,7 +1212,7 @@ def test_a_model_set_loads_back_into_heads_that_reproduce_its_networks(model_set
 def test_loading_a_model_set_checks_what_it_loaded(
     model_set: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    from ispa_export import onnx_import as I
+    from ispa_train import onnx_import as I
 
     real = I._load_part
     monkeypatch.setattr(  # CNN_D left at its random initialization
@@ -1255,7 +1255,7 @@ def test_a_model_sets_scorer_retrained_alone_leaves_every_other_output(
     """--init-from --scorer-only --scorer-branch --scorer-groups --scorer-mined: only the
     scorer changes; the exported Δ, CNN_G and CNN_D outputs are the model set's."""
 
-    from ispa_export import onnx_export as E
+    from ispa_train import onnx_export as E
 
     cfg = config(
         cache, tmp_path / "run", steps=2, val_every=2, init_from=str(model_set),
@@ -1288,8 +1288,8 @@ def test_cli_scorer_retraining_flags(monkeypatch: pytest.MonkeyPatch) -> None:
 
 
 def test_a_set_with_a_scorer_branch_loads_only_with_its_branch(cache: Path, tmp_path: Path) -> None:
-    from ispa_export import onnx_export as E
-    from ispa_export.onnx_import import heads_from_model_set
+    from ispa_train import onnx_export as E
+    from ispa_train.onnx_import import heads_from_model_set
 
     ckpt = T.train(config(cache, tmp_path / "run", steps=1, val_every=1, scorer_branch=True))
     E.export(ckpt, tmp_path / "models")
@@ -1306,7 +1306,7 @@ def test_a_model_sets_cnn_g_retrained_alone_leaves_every_other_output(
     """--init-from --coarse-only --classifier-shift --classifier-dropout: only CNN_G
     changes; the exported pose, direct, CNN_D and descriptor outputs are the model set's."""
 
-    from ispa_export import onnx_export as E
+    from ispa_train import onnx_export as E
 
     cfg = config(
         cache, tmp_path / "run", steps=3, val_every=3, init_from=str(model_set),

@@ -28,10 +28,10 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from ispa_server.aligner import Aligner, PhotoFeatures
-from ispa_server.geometry import DEFAULT_DISTANCE, Viewpoint
-from ispa_server.preprocess import INPUT_SIZE, Box, mask_box, normalize, square_crop_matrix, warp
-from ispa_server.rendering import TemplateRenderer, render_or_fail
+from ispa_pose.aligner import Aligner, PhotoFeatures
+from ispa_pose.geometry import DEFAULT_DISTANCE, Viewpoint
+from ispa_pose.preprocess import INPUT_SIZE, Box, mask_box, normalize, square_crop_matrix, warp
+from ispa_pose.rendering import TemplateRenderer, render_or_fail
 
 MATCH_GRID = 40
 """Descriptors are upsampled to this grid for matching (4 px cells in the crop)."""

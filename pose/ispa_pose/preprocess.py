@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from ispa_server.geometry import Viewpoint, backproject, project
+from ispa_pose.geometry import Viewpoint, backproject, project
 
 INPUT_SIZE = 160
 """Network input side in pixels of the shipped networks (stride-16 descriptor maps are

@@ -1,6 +1,6 @@
 """Synthetic photos of meshes: viewpoints, lighting, materials, backgrounds, crops.
 
-Used for training data (``ispa_export``) and for evaluation (``ispa-eval``), so that
+Used for training data (``ispa_train``) and for evaluation (``ispa-eval``), so that
 both draw photos the same way; the two only differ in which meshes and which
 background photos they are given.  Deterministic for a given ``numpy`` Generator.
 """
@@ -14,9 +14,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ispa_server.geometry import YFOV_DEG, Viewpoint
-from ispa_server.preprocess import INPUT_SIZE, Box, grid_side, mask_box, square_crop_matrix, warp
-from ispa_server.rendering import LightConfig, TemplateRenderer, backproject
+from ispa_pose.geometry import YFOV_DEG, Viewpoint
+from ispa_pose.preprocess import INPUT_SIZE, Box, grid_side, mask_box, square_crop_matrix, warp
+from ispa_pose.rendering import LightConfig, TemplateRenderer, backproject
 
 IMAGE_EXTS = {".jpg", ".jpeg", ".png", ".webp", ".bmp"}
 

@@ -47,8 +47,8 @@ import numpy as np
 import onnx
 from onnx import TensorProto, helper, numpy_helper
 
-from ispa_server.networks import NETWORK_NAMES, TILT_CONVENTION, Manifest, sha256
-from ispa_server.reliability import RELIABILITY_FILE, discard_stale
+from ispa_pose.networks import NETWORK_NAMES, TILT_CONVENTION, Manifest, sha256
+from ispa_pose.reliability import RELIABILITY_FILE, discard_stale
 
 log = logging.getLogger(__name__)
 PARITY_TOLERANCE = 1e-4

@@ -1,8 +1,8 @@
 """Build the committed template store from the imported Sweet Home 3D templates.
 
-``python -m ispa_export.make_templates --index data/sweethome3d/index.json --out templates``
+``python -m ispa_train.make_templates --index data/sweethome3d/index.json --out templates``
 copies each category's template mesh (the split's ``template`` entries, all CC0),
-labels its faces with :mod:`ispa_server.parts`, picks keypoints, and writes
+labels its faces with :mod:`ispa_pose.parts`, picks keypoints, and writes
 ``registry.json``.  Run once; the output is committed.
 """
 
@@ -16,9 +16,9 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from ispa_export.importer import read_index
-from ispa_server.meshes import merged_mesh, to_scene
-from ispa_server.parts import PART_NAMES, keypoints, label_faces
+from ispa_pose.meshes import merged_mesh, to_scene
+from ispa_pose.parts import PART_NAMES, keypoints, label_faces
+from ispa_train.importer import read_index
 
 SYMMETRY = {"chair": 1, "sofa": 1, "diningtable": 2, "bed": 1}
 """Rotational symmetry about +z of each shipped template (the table is rectangular)."""

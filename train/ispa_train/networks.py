@@ -4,7 +4,7 @@
   (112 channels); stands in for the paper's GoogLeNet up to pool4.  Frozen below
   its last block; that block (:data:`TUNED_BLOCKS`) is fine-tuned on our data when
   training asks for it (``ispa-train --tune-trunk``).  EfficientNet-Lite2 (:data:`TRUNKS`,
-  ``python -m ispa_export.dataset --trunk lite2``: 120 channels) is the larger one.
+  ``python -m ispa_train.dataset --trunk lite2``: 120 channels) is the larger one.
 * :class:`CorrespondenceNet` — the Siamese branch: trunk + a trainable 1×1 head giving
   L2-normalized d-dimensional descriptors F on an h×w grid.
 * :func:`correlation` — the normalized correlation layer: S[k, i, j] = ⟨F_a(k), F_b(i, j)⟩
@@ -31,7 +31,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ispa_server.geometry import COARSE_BINS
+from ispa_pose.geometry import COARSE_BINS
 
 
 @dataclass(frozen=True)
@@ -92,7 +92,7 @@ only, adds ~0.3 s.
 DESCRIPTOR_DIM = 64
 GRID = 10
 """Descriptor grid side of the shipped networks (160² input); the heads take ``grid`` for
-others (:func:`ispa_server.preprocess.grid_side`)."""
+others (:func:`ispa_pose.preprocess.grid_side`)."""
 COARSE_AZIMUTH_BINS = COARSE_BINS.azimuth_bins
 COARSE_ELEVATION_EDGES = COARSE_BINS.elevation_edges
 """Coarse elevation classes: [-10,0), [0,10), ..., [50,70] degrees (7 classes)."""

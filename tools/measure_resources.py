@@ -11,7 +11,7 @@ Starts ``ispa-server`` as a subprocess on free loopback ports and reads its
 
 Usage (from the repository root, with the server's dependencies installed)::
 
-    python docker/measure_resources.py [--sessions 1,8,16,32] [--aligns 20] [--json out.json]
+    python tools/measure_resources.py [--sessions 1,8,16,32] [--aligns 20] [--json out.json]
 
 ``ISPA_*`` variables in the environment reach the server (e.g. ``ISPA_INFERENCE_THREADS``);
 ``ISPA_RENDER_PROCESSES`` defaults to 0 here, as in the Kubernetes manifest.
@@ -67,9 +67,9 @@ class Proc:
 
 
 def _photo(size: int):  # -> (size, size, 3) uint8
-    from ispa_server.geometry import Viewpoint
-    from ispa_server.rendering import TemplateRenderer
-    from ispa_server.templates import TemplateRegistry
+    from ispa_pose.geometry import Viewpoint
+    from ispa_pose.rendering import TemplateRenderer
+    from ispa_pose.templates import TemplateRegistry
 
     template = TemplateRegistry.load(REPO / "templates").for_category("chair")
     with TemplateRenderer(template, size, background=(128, 128, 128)) as r:

@@ -18,18 +18,18 @@ Cache layout (one ``.npz`` per category under ``--cache``):
   ``grid_disp`` (V, 2, 40, 40) float16, ``grid_nocs``, ``grid_mask`` and
   ``grid_multisample`` (the MSAA samples of the grid renders; absent = 4, the caches
   made before it was recorded).  A cache whose grid was rendered with other samples
-  than :data:`~ispa_server.rendering.TEMPLATE_MULTISAMPLE` gets its grid rebuilt;
+  than :data:`~ispa_pose.rendering.TEMPLATE_MULTISAMPLE` gets its grid rebuilt;
 * ``feature_blocks``: how many trunk blocks the features went through (absent = all
-  the trunk's, :data:`~ispa_export.networks.TRUNKS`).  ``--below-tuned`` caches the
+  the trunk's, :data:`~ispa_train.networks.TRUNKS`).  ``--below-tuned`` caches the
   activations below the block that ``ispa-train --tune-trunk`` fine-tunes;
 * ``input_size``: the network input side (absent = 160, the shipped networks'); with
   ``--input-size 224`` the maps above are 14×14 (disparity 56×56) and the template grid
-  is rendered larger in proportion (:func:`~ispa_server.preprocess.template_render_side`);
+  is rendered larger in proportion (:func:`~ispa_pose.preprocess.template_render_side`);
   the photos are rendered at :data:`PHOTO_RENDER_SIZE` whatever the input, like the
   evaluation's;
 * ``trunk``: the ImageNet trunk the features come from (absent = ``lite0``, the shipped
   networks'; ``--trunk lite2``: 120 channels instead of 112, see
-  :data:`~ispa_export.networks.TRUNKS`).
+  :data:`~ispa_train.networks.TRUNKS`).
 """
 
 from __future__ import annotations
@@ -47,14 +47,14 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from ispa_export.importer import read_index
-from ispa_export.networks import DEFAULT_TRUNK, TRUNKS, TUNED_BLOCKS, Trunk, trunk_spec
-from ispa_export.synthesis import Augment, load_backgrounds, nocs_grid, synthesize
-from ispa_server.geometry import Viewpoint, distance_for_fov
-from ispa_server.meshes import to_scene
-from ispa_server.preprocess import INPUT_SIZE, normalize, prepare_render, template_render_side
-from ispa_server.rendering import PYRENDER_MULTISAMPLE, TEMPLATE_MULTISAMPLE, TemplateRenderer
-from ispa_server.templates import Template, TemplateRegistry
+from ispa_pose.geometry import Viewpoint, distance_for_fov
+from ispa_pose.meshes import to_scene
+from ispa_pose.preprocess import INPUT_SIZE, normalize, prepare_render, template_render_side
+from ispa_pose.rendering import PYRENDER_MULTISAMPLE, TEMPLATE_MULTISAMPLE, TemplateRenderer
+from ispa_pose.templates import Template, TemplateRegistry
+from ispa_train.importer import read_index
+from ispa_train.networks import DEFAULT_TRUNK, TRUNKS, TUNED_BLOCKS, Trunk, trunk_spec
+from ispa_train.synthesis import Augment, load_backgrounds, nocs_grid, synthesize
 
 log = logging.getLogger(__name__)
 
@@ -80,7 +80,7 @@ class PhotoRecipe:
         scaled anisotropically (:func:`scaled_variant`).
     jpeg, truncation : float
         Probabilities of a JPEG round trip and of a truncated crop box
-        (:class:`~ispa_export.synthesis.Augment`).
+        (:class:`~ispa_train.synthesis.Augment`).
     """
 
     photos: Mapping[str, int]
@@ -135,7 +135,7 @@ def input_size(cache: Mapping[str, Any]) -> int:
 
 
 def trunk_name(cache: Mapping[str, Any]) -> str:
-    """The trunk (a :data:`~ispa_export.networks.TRUNKS` key) a cache's features come from
+    """The trunk (a :data:`~ispa_train.networks.TRUNKS` key) a cache's features come from
     (``lite0`` when not recorded)."""
     return str(cache.get("trunk", DEFAULT_TRUNK))
 
@@ -171,13 +171,13 @@ class CacheConfig:
     trunk: str = DEFAULT_TRUNK
     photo_fov: tuple[float, float] | None = None
     """Draw each photo's field of view uniformly in this range (degrees), the camera
-    moved so the object keeps its size (:func:`~ispa_server.geometry.distance_for_fov`);
-    None = the templates' :data:`~ispa_server.geometry.YFOV_DEG`."""
+    moved so the object keeps its size (:func:`~ispa_pose.geometry.distance_for_fov`);
+    None = the templates' :data:`~ispa_pose.geometry.YFOV_DEG`."""
 
 
 def scaled_variant(scene: Any, rng: np.random.Generator) -> Any:
     """Scale width (x), depth (y) and height (z) independently, then re-normalize."""
-    from ispa_server.meshes import normalize_scene
+    from ispa_pose.meshes import normalize_scene
 
     s = np.clip(np.exp(rng.normal(0.0, SHAPE_SCALE_SIGMA, 3)), 0.7, 1.4)
     t = np.diag([*s, 1.0])
@@ -383,7 +383,7 @@ def synthesize_vp(
     rng: np.random.Generator, distances: tuple[float, float] = RECIPES[DEFAULT_RECIPE].distances
 ) -> Viewpoint:
     """A training-photo viewpoint at a random distance in ``distances``."""
-    from ispa_export.synthesis import sample_viewpoint
+    from ispa_train.synthesis import sample_viewpoint
 
     v = sample_viewpoint(rng)
     lo, hi = distances
@@ -397,7 +397,7 @@ def _given(value: Any, default: Any) -> Any:
 
 
 def main(argv: list[str] | None = None) -> None:
-    """``python -m ispa_export.dataset --category chair --photos 6000``."""
+    """``python -m ispa_train.dataset --category chair --photos 6000``."""
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--category", action="append", required=True)
     ap.add_argument(

@@ -30,9 +30,9 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from ispa_server.geometry import AZIMUTH_BINS, ELEVATION_BINS, TILT_BINS, MuLawBins
-from ispa_server.preprocess import INPUT_SIZE
-from ispa_server.rendering import PYRENDER_MULTISAMPLE
+from ispa_pose.geometry import AZIMUTH_BINS, ELEVATION_BINS, TILT_BINS, MuLawBins
+from ispa_pose.preprocess import INPUT_SIZE
+from ispa_pose.rendering import PYRENDER_MULTISAMPLE
 
 NETWORK_NAMES = ("correspondence", "coarse", "disparity", "pose")
 
@@ -135,7 +135,7 @@ class NetworkSet:
 
     The manifest's ``baselines`` (the direct classifier, ``direct``) are loaded too when
     it names them: the aligner can start from the direct classifier's estimate
-    (:attr:`~ispa_server.aligner.AlignOptions.direct_start`).
+    (:attr:`~ispa_pose.aligner.AlignOptions.direct_start`).
 
     Parameters
     ----------

@@ -16,7 +16,7 @@ Sources:
 * ``ispa-import folder DIR --category chair --up z --front=-y`` converts any folder of
   OBJ/PLY/GLB/OFF meshes (users' own CAD models) the same way.
 * ``ispa-import generated DIR`` imports procedurally generated training meshes laid out as
-  ``DIR/<category>/*.ply`` (what ``ispa_export.generate`` writes: +z up, front −y) as
+  ``DIR/<category>/*.ply`` (what ``ispa_train.generate`` writes: +z up, front −y) as
   *training* instances; they never enter the held-out split.
 """
 
@@ -37,7 +37,7 @@ import numpy as np
 import trimesh
 from tqdm import tqdm
 
-from ispa_server.meshes import frame_rotation, load_canonical, normalize_scene, to_scene
+from ispa_pose.meshes import frame_rotation, load_canonical, normalize_scene, to_scene
 
 log = logging.getLogger(__name__)
 
@@ -247,7 +247,7 @@ def load_split(library: Library = LIBRARIES["free"]) -> dict[str, dict[str, str]
     ``shape`` names the entry whose shape it repeats (a colour variant); both are always
     in the same split.
     """
-    text = resources.files("ispa_export").joinpath(library.split_file).read_text()
+    text = resources.files("ispa_train").joinpath(library.split_file).read_text()
     return json.loads(text)["entries"]
 
 

@@ -3,7 +3,7 @@
 For the scorer (``ispa-train --scorer-mined``): at test time it chooses among the views
 the loop ended at from CNN_G's starts, so its hard negatives are best taken from those
 views rather than from random turns.  :func:`refine_on_grid` replays the server's loop
-(:mod:`ispa_server.aligner`: CNN_G's top-k starts, CNN_R's decoded Δ, the first step
+(:mod:`ispa_pose.aligner`: CNN_G's top-k starts, CNN_R's decoded Δ, the first step
 free and later steps that turn the azimuth by more than ``max_jump`` refused, a stop
 within τ) with every render replaced by the nearest cached grid view (2.5° azimuth, 5°
 elevation), so it runs on cached features at training time.
@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from ispa_server.geometry import (
+from ispa_pose.geometry import (
     AZIMUTH_BINS,
     COARSE_BINS,
     ELEVATION_BINS,
@@ -44,10 +44,10 @@ def refine_on_grid(
 
     Parameters
     ----------
-    heads : ispa_export.train.Heads
+    heads : ispa_train.train.Heads
         Run in evaluation mode; its mode is restored.
     cat : dict
-        One category of :class:`ispa_export.train.PairSource` (photo and grid arrays).
+        One category of :class:`ispa_train.train.PairSource` (photo and grid arrays).
     photos : (n,) int
         Indices into the category's photos.
 
@@ -58,7 +58,7 @@ def refine_on_grid(
     logit : (n, hypotheses) float
         The scorer's logit there (``aligned``).
     """
-    from ispa_export.train import GRID_EL, grid_index  # train imports this module
+    from ispa_train.train import GRID_EL, grid_index  # train imports this module
 
     was = heads.training
     heads.eval()

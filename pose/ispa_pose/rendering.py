@@ -32,11 +32,11 @@ import numpy as np
 import trimesh
 
 # The camera model (field of view, intrinsics, projection) lives in geometry; these two are
-# re-exported for ispa_export.synthesis, which imports them from here.
-from ispa_server.geometry import YFOV_DEG, Viewpoint, backproject, camera_pose, project  # noqa: F401
+# re-exported for ispa_train.synthesis, which imports them from here.
+from ispa_pose.geometry import YFOV_DEG, Viewpoint, backproject, camera_pose, project  # noqa: F401
 
 if TYPE_CHECKING:
-    from ispa_server.templates import Template
+    from ispa_pose.templates import Template
 
 TEMPLATE_BACKGROUND = (128, 128, 128)
 """Default background: mid-grey, so dark and light parts of a template both stand out."""
@@ -49,7 +49,7 @@ of a single-sampled render (192², ``ispa-bench-render --sizes 192 --multisample
 chair 24.6 → 9.1 ms, sofa 32.6 → 10.4, table 8.9 → 4.8, bed 65.2 → 21.1) and changes
 only pixels at edges.
 The template grid the networks train on is rendered the same way
-(:mod:`ispa_export.dataset`)."""
+(:mod:`ispa_train.dataset`)."""
 PHOTO_MULTISAMPLE = 4
 """MSAA samples of synthetic photos (bare scenes): anti-aliased like a camera's image."""
 PYRENDER_MULTISAMPLE = 4
@@ -295,7 +295,7 @@ class TemplateRenderer:
         Render one frame on creation so shader compilation is paid up front.
     multisample : int, optional
         MSAA samples (0 = off).  Default: :data:`TEMPLATE_MULTISAMPLE` for a
-        :class:`~ispa_server.templates.Template`, :data:`PHOTO_MULTISAMPLE` for a bare
+        :class:`~ispa_pose.templates.Template`, :data:`PHOTO_MULTISAMPLE` for a bare
         scene (a synthetic photo).
     yfov_deg : float
         Vertical field of view.  Templates are rendered (and trained) at
@@ -505,7 +505,7 @@ class TemplateRenderer:
         Parameters
         ----------
         vp : Viewpoint
-            Camera viewpoint (PASCAL3D+ convention, see :mod:`ispa_server.geometry`).
+            Camera viewpoint (PASCAL3D+ convention, see :mod:`ispa_pose.geometry`).
         parts : bool
             Also compute the part-label image (needs part labels on the object).
         size : int, optional

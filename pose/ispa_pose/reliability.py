@@ -36,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from ispa_server.geometry import Viewpoint
+from ispa_pose.geometry import Viewpoint
 
 RELIABILITY_FILE = "reliability.json"
 """The model's file name in a model folder."""

@@ -14,14 +14,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from ispa_server.aligner import Aligner
-from ispa_server.geometry import MuLawBins
-from ispa_server.networks import Manifest, ModelSetError, NetworkSet, Runner
-from ispa_server.reliability import RELIABILITY_FILE, Reliability
-from ispa_server.rendering import TemplateRenderer
+from ispa_pose.aligner import Aligner
+from ispa_pose.geometry import MuLawBins
+from ispa_pose.loop_settings import InvalidLoopSettings, LoopSettings
+from ispa_pose.networks import Manifest, ModelSetError, NetworkSet, Runner
+from ispa_pose.reliability import RELIABILITY_FILE, Reliability
+from ispa_pose.rendering import TemplateRenderer
 
 if TYPE_CHECKING:
-    from ispa_server.templates import Template
+    from ispa_pose.templates import Template
 
 
 @dataclass
@@ -36,7 +37,7 @@ class ModelSet:
 
     networks: NetworkSet
     reliability: Reliability | None = None
-    """The folder's ``reliability.json`` (None: it has none); see ``ispa_server.reliability``."""
+    """The folder's ``reliability.json`` (None: it has none); see ``ispa_pose.reliability``."""
 
     @classmethod
     def load(cls, root: str | Path, *, threads: int | None = None, verify: bool = True) -> ModelSet:
@@ -45,13 +46,20 @@ class ModelSet:
         for other networks, raises ``ModelSetError`` as a bad network file does."""
         networks = NetworkSet(root, threads=threads, verify=verify)
         try:
+            LoopSettings.from_manifest(networks.manifest.raw.get("loop"))
             reliability = Reliability.load(root)
             if reliability is not None:
                 path = str(Path(root) / RELIABILITY_FILE)
                 reliability.check(networks.manifest.network_digests, path)
-        except ValueError as exc:
+        except (ValueError, InvalidLoopSettings) as exc:
             raise ModelSetError(str(exc)) from exc
         return cls(networks, reliability)
+
+    @property
+    def loop(self) -> LoopSettings:
+        """The loop settings this model set serves by default: its manifest's ``loop``
+        block (the point it was measured best at) over :class:`LoopSettings`' defaults."""
+        return LoopSettings.from_manifest(self.manifest.raw.get("loop"))
 
     @property
     def manifest(self) -> Manifest:

@@ -5,8 +5,8 @@ Frozen: the EfficientNet-Lite0 trunk (ImageNet weights; Lite2 for caches made wi
 ``--tune-trunk`` its last block is trained too (at ``trunk_lr_scale`` × the rate, its
 batch norms kept at their ImageNet statistics, gradients through the photo branch only:
 the template branch runs the same weights without a graph), on a cache made with
-``python -m ispa_export.dataset --below-tuned``.  Trained, jointly, from pairs drawn
-on the fly from the feature cache of :mod:`ispa_export.dataset`:
+``python -m ispa_train.dataset --below-tuned``.  Trained, jointly, from pairs drawn
+on the fly from the feature cache of :mod:`ispa_train.dataset`:
 
 * the descriptor head of the Siamese correspondence network (contrastive loss, eq. 1,
   with correspondences from canonical object coordinates, plus the pose loss through
@@ -26,9 +26,9 @@ the template view nearest to v_a − Δ on the cached grid is I_b; the label is 
 correction v_a − v_b (tilt: ψ_a, since template views are untilted).  With
 ``--pose-max-delta DEG`` CNN_R is trained as a local refiner: Δ's azimuth stays within
 ±DEG and the hard negatives train the scorer only.  With ``--init-from MODELS
---scorer-only`` a model set's networks are loaded back (:mod:`ispa_export.onnx_import`)
+--scorer-only`` a model set's networks are loaded back (:mod:`ispa_train.onnx_import`)
 and only its scorer trains; ``--scorer-mined`` takes the scorer groups' negatives from
-where the networks' own loop ends wrong (:mod:`ispa_export.mining`).
+where the networks' own loop ends wrong (:mod:`ispa_train.mining`).
 
 Checkpoints every ``--ckpt-every`` steps to ``<out>/checkpoint.pt`` and resumes from
 it; validation on held-back training instances every ``--val-every`` steps; a JSON-lines
@@ -54,11 +54,7 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
-from ispa_export import networks as N
-from ispa_export.dataset import feature_blocks, grid_multisample, input_size, trunk_name
-from ispa_export.make_templates import SYMMETRY
-from ispa_export.mining import distinct_views, refine_on_grid, wrong_views
-from ispa_server.geometry import (
+from ispa_pose.geometry import (
     AZIMUTH_BINS,
     COARSE_BINS,
     ELEVATION_BINS,
@@ -69,8 +65,12 @@ from ispa_server.geometry import (
     soft_class_labels,
     wrap_angle,
 )
-from ispa_server.parts import CATEGORIES
-from ispa_server.preprocess import INPUT_SIZE, grid_side
+from ispa_pose.parts import CATEGORIES
+from ispa_pose.preprocess import INPUT_SIZE, grid_side
+from ispa_train import networks as N
+from ispa_train.dataset import feature_blocks, grid_multisample, input_size, trunk_name
+from ispa_train.make_templates import SYMMETRY
+from ispa_train.mining import distinct_views, refine_on_grid, wrong_views
 
 log = logging.getLogger(__name__)
 
@@ -128,7 +128,7 @@ class TrainConfig:
     aligned_deg: float = 15.0
     scorer_branch: bool = False
     """The scorer as a branch of its own on the fused correlation instead of a linear layer
-    on CNN_R's feature (:class:`~ispa_export.networks.PoseEstimator`)."""
+    on CNN_R's feature (:class:`~ispa_train.networks.PoseEstimator`)."""
     scorer_groups: int = 0
     """Per step, this many training photos each with :data:`SCORER_CANDIDATES` template
     views (one aligned, the others turned beyond 25°, by ±90° or by 180°), the scorer
@@ -136,10 +136,10 @@ class TrainConfig:
     the choice the aligner asks of it among its hypotheses.  0: none (the shipped recipe)."""
     scorer_mined: bool = False
     """The scorer groups' turned views give way to the views where the networks' own loop
-    ended wrong on the photo (:mod:`ispa_export.mining`): the choice the scorer faces."""
+    ended wrong on the photo (:mod:`ispa_train.mining`): the choice the scorer faces."""
     init_from: str | None = None
     """A model-set folder (ONNX + manifest, e.g. ``models``) the heads start from instead of
-    random weights (:mod:`ispa_export.onnx_import`); a fresh run only."""
+    random weights (:mod:`ispa_train.onnx_import`); a fresh run only."""
     scorer_only: bool = False
     """Train the scorer alone; every other head stays as it starts (with ``init_from``: as
     the model set has it), its batch norms and dropout in evaluation mode."""
@@ -158,7 +158,7 @@ class TrainConfig:
     input_size: int = INPUT_SIZE
     """Network input side; :func:`train` takes it from the caches (``dataset --input-size``)."""
     trunk: str = N.DEFAULT_TRUNK
-    """ImageNet trunk (:data:`~ispa_export.networks.TRUNKS`); :func:`train` takes it from the
+    """ImageNet trunk (:data:`~ispa_train.networks.TRUNKS`); :func:`train` takes it from the
     caches (``dataset --trunk``)."""
     trunk_lr_scale: float = 0.3
     source_weights: tuple[tuple[str, float], ...] = ()
@@ -313,7 +313,7 @@ def load_category(
         path = Path(folder) / f"{category}.npz"
         if not path.is_file():
             raise FileNotFoundError(
-                f"{path} is missing: render it with python -m ispa_export.dataset --cache {folder} "
+                f"{path} is missing: render it with python -m ispa_train.dataset --cache {folder} "
                 "(make cache, make cache-generated) or leave the folder out (--cache)"
             )
         with np.load(path) as z:
@@ -321,7 +321,7 @@ def load_category(
                 raise ValueError(
                     f"{path} holds features from {feature_blocks(z)} trunk blocks; "
                     f"{'--tune-trunk needs' if tune_trunk else 'training needs'} {blocks} "
-                    f"(python -m ispa_export.dataset {'--below-tuned ' if tune_trunk else ''}"
+                    f"(python -m ispa_train.dataset {'--below-tuned ' if tune_trunk else ''}"
                     "--cache <another folder>)"
                 )
             if not out:
@@ -471,7 +471,7 @@ class PairSource:
         a quarter ±90° ± 15° (elevation ± 10°); a turn the template's symmetry makes
         aligned (a table's half-turn) is turned 90° further.  With ``mined_by``, the
         turned views give way to the views where those heads' own loop ended wrong
-        (:func:`~ispa_export.mining.refine_on_grid` from CNN_G's top
+        (:func:`~ispa_train.mining.refine_on_grid` from CNN_G's top
         :data:`SCORER_CANDIDATES` starts; each wrong end once, ends within 10° of each
         other counting as one, in CNN_G's order).
         Keys: ``fa``, ``fb``, ``alpha_b``, ``disp_b`` (the scorer's inputs), ``delta_az``
@@ -717,7 +717,7 @@ def validate(heads: Heads, src: PairSource, cfg: TrainConfig) -> dict[str, float
 
 @torch.no_grad()
 def validate_choice(heads: Heads, src: PairSource, per_category: int = 32) -> dict[str, float]:
-    """The loop's choice on held-back photos, replayed on the grid (:mod:`~ispa_export.mining`).
+    """The loop's choice on held-back photos, replayed on the grid (:mod:`~ispa_train.mining`).
 
     ``val_choice_kK``: the share of photos where the hypothesis the scorer ranks first
     among CNN_G's top K, each refined, ends within 30° (modulo the template's symmetry);
@@ -778,7 +778,7 @@ def train(cfg: TrainConfig) -> Path:
     cfg.input_size = caches_input_size([cfg.cache, *cfg.more_caches], cfg.categories)
     cfg.trunk = caches_trunk([cfg.cache, *cfg.more_caches], cfg.categories)
     if cfg.init_from is not None and not ckpt.exists():
-        from ispa_export.onnx_import import heads_from_model_set  # imports this module
+        from ispa_train.onnx_import import heads_from_model_set  # imports this module
 
         if cfg.tune_trunk:
             raise ValueError("--init-from loads frozen-trunk model sets: leave out --tune-trunk")

@@ -1,7 +1,7 @@
 """The template's silhouette drawn in a photo's pixels (``AlignResponse.silhouette_png``).
 
 The loop renders the template at the session's ``image_size`` (192² by default), while
-the photo may be thousands of pixels wide.  :meth:`~ispa_server.aligner.Aligner.silhouette`
+the photo may be thousands of pixels wide.  :meth:`~ispa_pose.aligner.Aligner.silhouette`
 therefore renders the template once more at about the photo's resolution (one render
 pixel per photo pixel, up to 1024²; where the renderer cannot change size — OSMesa — the
 session's frame is used).  The mask is then smoothed a little in render pixels and

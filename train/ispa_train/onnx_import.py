@@ -8,7 +8,7 @@ adds the folded bias and nothing else (unit scale, zero mean, unit variance).  L
 layers keep their names in the graphs and are loaded by name; convolutions, whose
 folded weights are renamed, in the graph's order, which is the modules' (every shape is
 checked).  :func:`heads_from_model_set` then compares the torch heads with onnxruntime
-on ``ispa-export``'s random inputs (:func:`~ispa_export.onnx_export.random_inputs`), and refuses a set it does not reproduce.
+on ``ispa-export``'s random inputs (:func:`~ispa_train.onnx_export.random_inputs`), and refuses a set it does not reproduce.
 """
 
 from __future__ import annotations
@@ -23,10 +23,10 @@ import torch
 from onnx import numpy_helper
 from torch import nn
 
-from ispa_export import networks as N
-from ispa_export.onnx_export import PARITY_TOLERANCE, random_inputs, specs
-from ispa_export.train import Heads
-from ispa_server.preprocess import INPUT_SIZE
+from ispa_pose.preprocess import INPUT_SIZE
+from ispa_train import networks as N
+from ispa_train.onnx_export import PARITY_TOLERANCE, random_inputs, specs
+from ispa_train.train import Heads
 
 # (ONNX file, the Heads attribute it holds, the prefix torch.onnx gave its parameters).
 # correspondence.onnx also holds the trunk, ImageNet's and frozen: only the head is read.
@@ -90,7 +90,7 @@ def _load_part(model: onnx.ModelProto, module: nn.Module, prefix: str, skip: str
 def heads_from_model_set(models: str | Path, scorer_branch: bool = False) -> Heads:
     """The torch heads of the ONNX model set in ``models`` (a folder with manifest.json).
 
-    With ``scorer_branch`` the scorer is a new branch (:class:`~ispa_export.networks.
+    With ``scorer_branch`` the scorer is a new branch (:class:`~ispa_train.networks.
     PoseEstimator`), freshly initialized, where the set's scorer was a linear layer.
     Raises ValueError where the set cannot be loaded, or where the loaded heads do not
     reproduce its networks within ``ispa-export``'s parity tolerance.

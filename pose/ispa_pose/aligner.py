@@ -34,10 +34,11 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 import numpy as np
 
-from ispa_server.geometry import (
+from ispa_pose.geometry import (
     AZIMUTH_BINS,
     COARSE_BINS,
     DEFAULT_DISTANCE,
@@ -48,9 +49,10 @@ from ispa_server.geometry import (
     geodesic_error_deg,
     wrap_angle,
 )
-from ispa_server.limits import MAX_HYPOTHESES, MAX_ITERATIONS_RANGE
-from ispa_server.networks import Runner
-from ispa_server.preprocess import (
+from ispa_pose.limits import MAX_HYPOTHESES, MAX_ITERATIONS_RANGE
+from ispa_pose.loop_settings import LoopSettings
+from ispa_pose.networks import Runner
+from ispa_pose.preprocess import (
     INPUT_SIZE,
     Box,
     mask_box,
@@ -58,9 +60,9 @@ from ispa_server.preprocess import (
     prepare_render,
     square_crop_matrix,
 )
-from ispa_server.reliability import Reliability
-from ispa_server.rendering import RenderResult, TemplateRenderer, render_or_fail
-from ispa_server.silhouette import photo_silhouette
+from ispa_pose.reliability import Reliability
+from ispa_pose.rendering import RenderResult, TemplateRenderer, render_or_fail
+from ispa_pose.silhouette import photo_silhouette
 
 COARSE_AZIMUTH_BINS = COARSE_BINS.azimuth_bins
 RENDER_ELEVATION_RANGE = (-10.0, 65.0)
@@ -104,6 +106,10 @@ def softmax(x: np.ndarray) -> np.ndarray:
     """Softmax over the last axis."""
     e = np.exp(x - x.max(axis=-1, keepdims=True))
     return e / e.sum(axis=-1, keepdims=True)
+
+
+_LOOP = LoopSettings()
+"""The library's loop defaults (a model set's own are :attr:`ModelSet.loop`)."""
 
 
 @dataclass(frozen=True)
@@ -162,19 +168,47 @@ class AlignOptions:
         ignored with ``start``.
     """
 
-    tau: tuple[float, float, float] = (1.0, 1.0, 1.0)
-    max_iterations: int = 5
+    tau: tuple[float, float, float] = _LOOP.tau_deg
+    max_iterations: int = _LOOP.max_iterations
     start: Viewpoint | None = None
-    hypotheses: int = 1
+    hypotheses: int = _LOOP.hypotheses
     mirror: bool = False
-    flip: bool = False
+    flip: bool = _LOOP.flip
     reflect: bool = False
     direct_start: bool = False
     max_azimuth_step: float = 180.0
-    guard_deg: float = 0.0
-    max_jump_deg: float = 180.0
-    mirror_average: bool = False
+    guard_deg: float = _LOOP.guard_deg
+    max_jump_deg: float = _LOOP.max_jump_deg
+    mirror_average: bool = _LOOP.mirror_average
     mirror_coarse: bool = False
+
+    @classmethod
+    def from_loop(cls, loop: LoopSettings, **call: Any) -> AlignOptions:
+        """One call's options: ``loop``'s settings plus what only the call knows
+        (``start``, ``mirror`` and the lab's experiment switches)."""
+        return cls(
+            tau=loop.tau_deg,
+            max_iterations=loop.max_iterations,
+            hypotheses=loop.hypotheses,
+            flip=loop.flip,
+            guard_deg=loop.guard_deg,
+            max_jump_deg=loop.max_jump_deg,
+            mirror_average=loop.mirror_average,
+            **call,
+        )
+
+    @property
+    def loop(self) -> LoopSettings:
+        """The loop settings these options run with."""
+        return LoopSettings(
+            max_iterations=self.max_iterations,
+            tau_deg=tuple(float(t) for t in self.tau),  # type: ignore[arg-type]
+            hypotheses=self.hypotheses,
+            flip=self.flip,
+            guard_deg=float(self.guard_deg),
+            max_jump_deg=float(self.max_jump_deg),
+            mirror_average=self.mirror_average,
+        )
 
     def validate(self) -> None:
         """Raise :class:`InvalidInput` on out-of-range options."""
@@ -364,19 +398,19 @@ class Aligner:
     Parameters
     ----------
     runner : Runner
-        Runs the four networks (a :class:`~ispa_server.networks.NetworkSet`, or a
+        Runs the four networks (a :class:`~ispa_pose.networks.NetworkSet`, or a
         batching layer in front of one).
     bins : (3,) MuLawBins
         Azimuth, elevation and tilt bins of the pose head (from the manifest).
     tilt_sign : float
         +1, or −1 for model sets trained with the old, opposite tilt sign (the
-        manifest's :attr:`~ispa_server.networks.Manifest.tilt_sign`).
+        manifest's :attr:`~ispa_pose.networks.Manifest.tilt_sign`).
     direct : bool
         Whether the runner has the direct classifier (``direct``), for
         :attr:`AlignOptions.direct_start`.
     input_size : int
         Side of the networks' input crops (the manifest's
-        :attr:`~ispa_server.networks.Manifest.input_size`).
+        :attr:`~ispa_pose.networks.Manifest.input_size`).
     reliability : Reliability, optional
         The model set's reliability model (:meth:`reliability`); None: it has none.
     """
@@ -454,7 +488,7 @@ class Aligner:
         return decode_direct(out["azimuth"], out["elevation"], out["tilt"])
 
     def reliability(self, pf: PhotoFeatures, result: AlignResult, symmetry: int) -> float | None:
-        """The estimated probability that ``result`` is right (``ispa_server.reliability``).
+        """The estimated probability that ``result`` is right (``ispa_pose.reliability``).
 
         None when the model set has no reliability model or no direct classifier.
         ``symmetry`` is the aligned template's rotational symmetry about +z.
@@ -825,7 +859,7 @@ class Aligner:
         back through the inverse of the photo's crop.  The template is rendered again at
         about the photo's resolution for this (one render pixel per photo pixel, at most
         :data:`OUTLINE_MAX_RENDER`²), where the renderer can change size; the mask is
-        then resampled smoothly (:func:`~ispa_server.silhouette.photo_silhouette`).
+        then resampled smoothly (:func:`~ispa_pose.silhouette.photo_silhouette`).
         """
         at = Viewpoint(vp.azimuth, vp.elevation, vp.tilt, DEFAULT_DISTANCE)
         r = render_or_fail(renderer, at)

@@ -19,13 +19,13 @@ import numpy as np
 import torch
 from torch import nn
 
-from ispa_export import networks as N
-from ispa_export.train import Heads
-from ispa_server.geometry import AZIMUTH_BINS, ELEVATION_BINS, TILT_BINS
-from ispa_server.networks import TILT_CONVENTION, Manifest, sha256
-from ispa_server.preprocess import DISPARITY_SHIFT, INPUT_SIZE, disparity_side, grid_side
-from ispa_server.reliability import RELIABILITY_FILE, discard_stale
-from ispa_server.rendering import PYRENDER_MULTISAMPLE, TEMPLATE_MULTISAMPLE
+from ispa_pose.geometry import AZIMUTH_BINS, ELEVATION_BINS, TILT_BINS
+from ispa_pose.networks import TILT_CONVENTION, Manifest, sha256
+from ispa_pose.preprocess import DISPARITY_SHIFT, INPUT_SIZE, disparity_side, grid_side
+from ispa_pose.reliability import RELIABILITY_FILE, discard_stale
+from ispa_pose.rendering import PYRENDER_MULTISAMPLE, TEMPLATE_MULTISAMPLE
+from ispa_train import networks as N
+from ispa_train.train import Heads
 
 log = logging.getLogger(__name__)
 PARITY_TOLERANCE = 1e-4
