@@ -10,7 +10,7 @@ PROTO := proto/ispa/pose/v1/pose.proto
 needs = @test -e $(1) || { echo "make $@: $(1) is missing: run 'make $(2)' first" >&2; exit 1; }
 
 .PHONY: help setup apt venv serve test test-full grpcurl lint typecheck proto proto-check data sweethome3d sweethome3d-nonfree cache-nonfree eval-nonfree generated heldout-generated eval-generated templates cache-generated train-sh3d \
-        cache train export ensemble generated-scorer train-scorer reliability eval eval-plain eval-apps bench bench-render test-container clean
+        cache train export ensemble generated-scorer train-scorer reliability eval eval-real sweep eval-plain eval-apps bench bench-render test-container clean
 
 help: ## List the targets
 	@grep -hE '^[a-zA-Z0-9_-]+:.*## ' $(MAKEFILE_LIST) | awk 'BEGIN {FS = ":.*## "} {printf "  \033[36m%-20s\033[0m %s\n", $$1, $$2}'
@@ -112,21 +112,20 @@ HELDOUT_GENERATED := chair:ChairFactory:900-905 chair:OfficeChairFactory:900-903
 heldout-generated: $(INFINIGEN_VENV)/.installed ## Generate the held-out Infinigen furniture into data/heldout-generated (~5 min)
 	$(INFINIGEN_VENV)/bin/python tools/infinigen/generate.py data/heldout-generated $(HELDOUT_GENERATED)
 
-# The loop as the server runs it by default: the consensus guard off (ISPA_DEFAULT_CONSENSUS_GUARD_DEG;
-# e.g. EVAL_GUARD=45 to measure it) and no step after a hypothesis' first turning the azimuth by more
-# than 45 degrees (ISPA_DEFAULT_MAX_JUMP_DEG; EVAL_MAX_JUMP=180 takes every step).
-EVAL_GUARD ?= 0
-EVAL_MAX_JUMP ?= 45
+# Every evaluation runs the loop as the server serves it: the model set's LoopSettings (its
+# manifest's loop block). EVAL_ARGS adds ispa-eval flags, e.g. EVAL_ARGS="--max-iterations 10".
+EVAL_ARGS ?=
+REAL_PHOTOS ?= ../shared/real-dev
 eval-nonfree: sweethome3d-nonfree ## make eval's protocol on the non-free catalogs' held-out shapes; writes build/eval-nonfree.json
 	$(VENV)/bin/ispa-eval --index data/sweethome3d-nonfree/index.json --split test \
-	  --backgrounds /usr/share/backgrounds/mate/nature --count 50 --seed 7 --guard $(EVAL_GUARD) --max-jump $(EVAL_MAX_JUMP) \
+	  --backgrounds /usr/share/backgrounds/mate/nature --count 50 --seed 7 $(EVAL_ARGS) \
 	  --json build/eval-nonfree.json --records build/eval-nonfree.jsonl
 
 eval-generated: venv ## ispa-eval --meshes on each category of data/heldout-generated; writes build/eval-generated-<category>.json
 	$(call needs,data/heldout-generated/chair,heldout-generated)
 	for c in chair sofa diningtable bed; do \
 	  $(VENV)/bin/ispa-eval --meshes data/heldout-generated/$$c --category $$c --up z --front=-y \
-	    --backgrounds /usr/share/backgrounds/mate/nature --count 50 --seed 7 --guard $(EVAL_GUARD) --max-jump $(EVAL_MAX_JUMP) \
+	    --backgrounds /usr/share/backgrounds/mate/nature --count 50 --seed 7 $(EVAL_ARGS) \
 	    --json build/eval-generated-$$c.json --records build/eval-generated-$$c.jsonl || exit 1; \
 	done
 
@@ -221,9 +220,43 @@ ensemble: venv ## Combine the model sets in MEMBERS into ENSEMBLE_OUT (mean prob
 	@test -n "$(MEMBERS)" || { echo 'make ensemble: set MEMBERS="DIR DIR ..." (exported model sets)' >&2; exit 1; }
 	$(VENV)/bin/ispa-ensemble $(MEMBERS) --out $(ENSEMBLE_OUT)
 
-eval: sweethome3d ## Evaluate the committed models on the held-out instances; writes models/evaluation.json and the model card table
+# make eval writes build/; MODEL_CARD=1 also refreshes the committed figures (models/evaluation.json,
+# docs/evaluation.png and the table in models/README.md).
+EVAL_OUT = $(if $(MODEL_CARD),--json models/evaluation.json --plot docs/evaluation.png --model-card models/README.md,--json build/evaluation.json --plot build/evaluation.png)
+eval: sweethome3d ## Evaluate the shipped models on the held-out instances at the served settings; writes build/evaluation.json (MODEL_CARD=1: the model card's figures)
 	$(VENV)/bin/ispa-eval --index data/sweethome3d/index.json --split test --backgrounds /usr/share/backgrounds/mate/nature \
-	  --count 50 --seed 7 --guard $(EVAL_GUARD) --max-jump $(EVAL_MAX_JUMP) --json models/evaluation.json --plot docs/evaluation.png --model-card models/README.md
+	  --count 50 --seed 7 $(EVAL_ARGS) $(EVAL_OUT) --records build/evaluation.jsonl
+
+eval-real: venv ## ispa-eval on labelled real photos in REAL_PHOTOS (a folder with labels.json; default ../shared/real-dev); writes build/eval-real.json
+	$(call needs,$(REAL_PHOTOS)/labels.json,eval-real REAL_PHOTOS=DIR)
+	$(VENV)/bin/ispa-eval --photos $(REAL_PHOTOS) $(EVAL_ARGS) --json build/eval-real.json --records build/eval-real.jsonl --misses build/real-misses
+
+# The loop's settings grid (iterations 1,2,3,5,10 x tau 1,3,5 x hypotheses 1,2,4) replayed from one
+# run per held-out set at the grid's largest point; writes build/sweep/ and the model card's table.
+SWEEP_RUN = $(VENV)/bin/ispa-eval --max-iterations 10 --tau 1 --hypotheses 4 --all-steps --threads 1 --count 50 --seed 7 \
+  --backgrounds /usr/share/backgrounds/mate/nature --json /dev/null
+# The budget: 1.3x the in-process Align time of the settings served before the sweep existed
+# (5 iterations, tau 1, k 1), measured in the same runs. MODEL_CARD=1 also writes the chosen point
+# into models/manifest.json's loop block (what the server serves) and the table into the model card.
+SWEEP_BUDGET ?= --budget-vs "n5 τ1 k1" --budget-ratio 1.3
+SWEEP_OUT = $(if $(MODEL_CARD),--plot docs/loop-sweep.png --model-card models/README.md --write-manifest models/manifest.json,--plot build/sweep/sweep.png)
+sweep: sweethome3d sweethome3d-nonfree ## Measure the loop's settings grid on the held-out sets and choose the served point (make heldout-generated first; ~10 min); writes build/sweep/ (MODEL_CARD=1: the manifest and model card)
+	$(call needs,data/heldout-generated/chair,heldout-generated)
+	mkdir -p build/sweep
+	$(SWEEP_RUN) --index data/sweethome3d/index.json --split test --records build/sweep/sh3d.jsonl & a=$$!; \
+	$(SWEEP_RUN) --index data/sweethome3d-nonfree/index.json --split test --records build/sweep/nonfree.jsonl; b=$$?; wait $$a && test $$b = 0
+	for pair in "chair sofa" "diningtable bed"; do set -- $$pair; \
+	  $(SWEEP_RUN) --meshes data/heldout-generated/$$1 --category $$1 --up z --front=-y --records build/sweep/gen-$$1.jsonl & a=$$!; \
+	  $(SWEEP_RUN) --meshes data/heldout-generated/$$2 --category $$2 --up z --front=-y --records build/sweep/gen-$$2.jsonl; b=$$?; \
+	  wait $$a && test $$b = 0 || exit 1; \
+	done
+	$(SWEEP_RUN) --index data/sweethome3d/index.json --split test --seed 11 --records build/sweep/sh3d-s11.jsonl & a=$$!; \
+	  test ! -e $(REAL_PHOTOS)/labels.json || $(SWEEP_RUN) --photos $(REAL_PHOTOS) --records build/sweep/real.jsonl; b=$$?; wait $$a && test $$b = 0
+	$(PY) -m ispa_lab.loop_sweep sh3d=build/sweep/sh3d.jsonl nonfree=build/sweep/nonfree.jsonl \
+	  generated=build/sweep/gen-chair.jsonl,build/sweep/gen-sofa.jsonl,build/sweep/gen-diningtable.jsonl,build/sweep/gen-bed.jsonl \
+	  $$(test -e build/sweep/real.jsonl && echo real=build/sweep/real.jsonl) sh3d-seed11=build/sweep/sh3d-s11.jsonl \
+	  --choose-on sh3d --choose-on nonfree --choose-on generated $(SWEEP_BUDGET) \
+	  --json build/sweep/sweep.json $(SWEEP_OUT)
 
 # Plain backgrounds (white, greys, beige: like product photos), for eval-plain.
 PLAIN_BACKGROUNDS := build/plain-backgrounds
@@ -234,7 +267,7 @@ $(PLAIN_BACKGROUNDS)/.made: | venv
 
 eval-plain: sweethome3d $(PLAIN_BACKGROUNDS)/.made ## make eval's protocol over plain backgrounds (product photos); writes build/eval-plain.json
 	$(VENV)/bin/ispa-eval --index data/sweethome3d/index.json --split test --backgrounds $(PLAIN_BACKGROUNDS) \
-	  --count 50 --seed 7 --guard $(EVAL_GUARD) --max-jump $(EVAL_MAX_JUMP) --json build/eval-plain.json --records build/eval-plain.jsonl
+	  --count 50 --seed 7 $(EVAL_ARGS) --json build/eval-plain.json --records build/eval-plain.jsonl
 
 # The reliability model (AlignResponse.reliability, ispa_pose.reliability) of RELIABILITY_MODELS:
 # fitted on photos of shapes those networks never trained on and that no evaluation above
@@ -243,7 +276,7 @@ eval-plain: sweethome3d $(PLAIN_BACKGROUNDS)/.made ## make eval's protocol over 
 # refuses a reliability.json fitted for other networks. ~5 min on 2 cores.
 RELIABILITY_MODELS ?= models
 RELIABILITY_DIR ?= build/reliability
-RELIABILITY_EVAL = $(VENV)/bin/ispa-eval --models $(RELIABILITY_MODELS) --threads 1 --max-jump $(EVAL_MAX_JUMP) \
+RELIABILITY_EVAL = $(VENV)/bin/ispa-eval --models $(RELIABILITY_MODELS) --threads 1 \
   --count 50 --json /dev/null
 reliability: sweethome3d-nonfree $(PLAIN_BACKGROUNDS)/.made ## Fit the reliability model of RELIABILITY_MODELS (make generated-scorer first); writes its reliability.json
 	$(call needs,data/generated-scorer/index.json,generated-scorer)

@@ -35,17 +35,21 @@ RUN apt-get update \
  && rm -rf /var/lib/apt/lists/* \
  && python3 -m venv /opt/ispa
 COPY pyproject.toml README.md ./
+COPY client/pyproject.toml client/README.md ./client/
 
 # --- deps: the venv with the pinned dependencies of the server extra -----------------
-# The base install's and the server extra's pins and the build backend, read from
-# pyproject.toml: code changes do not re-download ~250 MB of wheels, and the code layer
-# below builds offline (--no-build-isolation).
+# The client's, the pose library's and the server's pins and the build backend, read from
+# the two pyproject.toml files (ispa[...] self-references dropped): code changes do not
+# re-download ~250 MB of wheels, and the code layer below builds offline
+# (--no-build-isolation).
 FROM venv AS deps
 RUN --mount=type=cache,target=/root/.cache/pip \
     --mount=type=secret,id=ca \
     if [ -s /run/secrets/ca ]; then export PIP_CERT=/run/secrets/ca; fi; \
     python3 -c 'import tomllib; d = tomllib.load(open("pyproject.toml", "rb")); p = d["project"]; \
-print("\n".join(d["build-system"]["requires"] + p["dependencies"] + p["optional-dependencies"]["server"]))' \
+c = tomllib.load(open("client/pyproject.toml", "rb"))["project"]; x = p["optional-dependencies"]; \
+reqs = d["build-system"]["requires"] + c["dependencies"] + x["pose"] + x["server"]; \
+print("\n".join(r for r in reqs if not r.startswith(("ispa[", "ispa-client")))))' \
       > /tmp/requirements.txt \
  && /opt/ispa/bin/pip install -r /tmp/requirements.txt
 # Keeps that RUN from being the stage's last instruction: as the last one it was rebuilt
@@ -55,9 +59,9 @@ LABEL org.opencontainers.image.title="ispa dependencies"
 
 # --- build: the ispa packages alone, in an otherwise empty venv at the same path ------
 # (so the console scripts' shebang is /opt/ispa/bin/python3); small, so a code change
-# rebuilds small layers. export/ (training, torch) and lab/ (evaluation, benchmarks,
-# matplotlib) are not in the build context: only ispa_client and ispa_server are
-# installed, without dependencies (deps has them; the server extra has no matplotlib).
+# rebuilds small layers. train/ (training, torch) and lab/ (evaluation, benchmarks,
+# matplotlib) are not in the build context: only ispa_client (client/), ispa_pose and
+# ispa_server are installed, without dependencies (deps has them; no matplotlib).
 FROM venv AS build
 RUN --mount=type=cache,target=/root/.cache/pip \
     --mount=type=secret,id=ca \
@@ -66,11 +70,12 @@ RUN --mount=type=cache,target=/root/.cache/pip \
       > /tmp/build-requirements.txt \
  && /opt/ispa/bin/pip install -r /tmp/build-requirements.txt
 COPY client ./client
+COPY pose ./pose
 COPY server ./server
-RUN /opt/ispa/bin/pip install --no-deps --no-build-isolation --no-index '.[server]' \
+RUN /opt/ispa/bin/pip install --no-deps --no-build-isolation --no-index ./client '.[server]' \
  && site=$(/opt/ispa/bin/python -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])') \
  && mkdir /stage \
- && tar -cf - "$site"/ispa "$site"/ispa_client "$site"/ispa_server "$site"/ispa-*.dist-info \
+ && tar -cf - "$site"/ispa "$site"/ispa_client "$site"/ispa_pose "$site"/ispa_server "$site"/ispa-*.dist-info "$site"/ispa_client-*.dist-info \
       /opt/ispa/bin/ispa /opt/ispa/bin/ispa-server | tar -xf - -C /stage
 
 # --- runtime -----------------------------------------------------------------------

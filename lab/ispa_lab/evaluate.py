@@ -741,14 +741,19 @@ def model_card_table(rep: dict[str, Any]) -> str:
 
 def write_model_card(path: Path, rep: dict[str, Any], command: str) -> None:
     """Replace the evaluation section of the model card (between markers) with the table."""
-    begin, end = "<!-- eval:begin -->", "<!-- eval:end -->"
+    replace_section(path, "eval", f"Produced by `{command}`.\n\n{model_card_table(rep)}")
+
+
+def replace_section(path: Path, key: str, body: str) -> None:
+    """Put ``body`` between the ``<!-- key:begin -->`` and ``<!-- key:end -->`` markers of
+    ``path`` (appended with the markers where it has none; created where missing)."""
+    begin, end = f"<!-- {key}:begin -->", f"<!-- {key}:end -->"
     text = path.read_text() if path.exists() else f"# Model card\n\n{begin}\n{end}\n"
     if begin not in text or end not in text.split(begin, 1)[1]:
         text = text.replace(begin, "") + f"\n{begin}\n{end}\n"
     head, rest = text.split(begin, 1)
     _, tail = rest.split(end, 1)
-    body = f"\nProduced by `{command}`.\n\n{model_card_table(rep)}\n"
-    path.write_text(head + begin + body + end + tail)
+    path.write_text(head + begin + f"\n{body}\n" + end + tail)
 
 
 def make_evaluation(

@@ -27,6 +27,7 @@ import argparse
 import itertools
 import json
 import logging
+import os
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -34,7 +35,9 @@ from typing import Any
 
 import numpy as np
 
+from ispa_lab.evaluate import replace_section
 from ispa_pose.geometry import Viewpoint, symmetric_error_deg, wrap_angle
+from ispa_pose.loop_settings import LoopSettings
 
 log = logging.getLogger("ispa.loop_sweep")
 
@@ -239,9 +242,13 @@ def plot(table: dict[str, dict[str, Any]], path: Path, tau: float = 1.0) -> None
     plt.close(fig)
 
 
-def markdown(table: dict[str, dict[str, Any]], points: Sequence[Point]) -> str:
-    """One row per point: each set's MedErr / Acc π/6 / gross, and the slowest set's p50."""
+def markdown(
+    table: dict[str, dict[str, Any]], points: Sequence[Point], timed: Sequence[str] | None = None
+) -> str:
+    """One row per point: each set's MedErr / Acc π/6 / gross, and the slowest p50 of the
+    ``timed`` sets (default: every set)."""
     names = list(table)
+    timed = list(timed or names)
     head = "| setting | " + " | ".join(names) + " | Align p50 (in-process) |"
     rows = [head, "|" + "---|" * (len(names) + 2)]
     for p in points:
@@ -251,7 +258,7 @@ def markdown(table: dict[str, dict[str, Any]], points: Sequence[Point]) -> str:
             cells.append(
                 f"{r['med_err_deg']:.1f}° / {r['acc_pi_6']:.2f} / {100 * r['gross']:.0f} %"
             )
-        ms = max(table[n][p.label()]["pooled"]["align_ms_p50"] for n in names)
+        ms = max(table[n][p.label()]["pooled"]["align_ms_p50"] for n in timed)
         rows.append(f"| {p.label()} | " + " | ".join(cells) + f" | {ms:.0f} ms |")
     return "\n".join(rows)
 
@@ -259,7 +266,10 @@ def markdown(table: dict[str, dict[str, Any]], points: Sequence[Point]) -> str:
 def main(argv: list[str] | None = None) -> None:
     """CLI: replay ``NAME=RECORDS.jsonl`` files over the grid, choose, write JSON/plot."""
     ap = argparse.ArgumentParser(prog="python -m ispa_lab.loop_sweep", description=__doc__)
-    ap.add_argument("sets", nargs="+", metavar="NAME=RECORDS", help="ispa-eval --all-steps records")
+    ap.add_argument(
+        "sets", nargs="+", metavar="NAME=RECORDS[,RECORDS...]",
+        help="ispa-eval --all-steps records (several files pooled into one set)",
+    )  # fmt: skip
     ap.add_argument("--templates", type=Path, default=Path("templates"))
     ap.add_argument("--run-tau", type=float, default=1.0, help="the τ the records were run at")
     ap.add_argument(
@@ -275,9 +285,27 @@ def main(argv: list[str] | None = None) -> None:
         default=None,
         help="latency budget for the choice (in-process p50)",
     )
+    ap.add_argument(
+        "--budget-vs", metavar="POINT", default=None,
+        help="instead of --budget-ms: --budget-ratio times this point's p50 in the same runs "
+        "(a label such as 'n5 τ1 k1': the settings served before)",
+    )  # fmt: skip
+    ap.add_argument("--budget-ratio", type=float, default=1.3)
     ap.add_argument("--json", type=Path)
     ap.add_argument("--plot", type=Path)
+    ap.add_argument(
+        "--model-card", type=Path,
+        help="write the table, the plot's link and the choice into the model card "
+        "(between <!-- sweep:begin --> and <!-- sweep:end -->)",
+    )  # fmt: skip
+    ap.add_argument(
+        "--write-manifest", type=Path, metavar="MANIFEST",
+        help="write the chosen point into MANIFEST's loop block (the model set's served "
+        "settings; needs --budget-ms); the block's other fields are kept",
+    )  # fmt: skip
     a = ap.parse_args(argv)
+    if a.write_manifest and a.budget_ms is None and a.budget_vs is None:
+        ap.error("--write-manifest needs --budget-ms or --budget-vs")
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     from ispa_pose.templates import TemplateRegistry
 
@@ -289,13 +317,19 @@ def main(argv: list[str] | None = None) -> None:
         name, sep, path = spec.partition("=")
         if not sep:
             ap.error(f"expected NAME=RECORDS, not {spec!r}")
-        table[name] = sweep(read_records(Path(path)), symmetries, points, a.run_tau)
+        recs = [r for part in path.split(",") for r in read_records(Path(part))]
+        table[name] = sweep(recs, symmetries, points, a.run_tau)
     doc: dict[str, Any] = {"sets": table}
+    if a.budget_vs is not None:
+        sets = a.choose_on or list(table)
+        base = max(table[s][a.budget_vs]["pooled"]["align_ms_p50"] for s in sets)
+        a.budget_ms = a.budget_ratio * base
+        doc["budget_vs"] = {"point": a.budget_vs, "ratio": a.budget_ratio, "ms": base}
     if a.budget_ms is not None:
         doc["chosen"] = choose(table, a.choose_on or list(table), a.budget_ms)
         doc["budget_ms"] = a.budget_ms
         doc["chosen_on"] = a.choose_on or list(table)
-    print(markdown(table, points))  # noqa: T201 - the CLI's output
+    print(markdown(table, points, doc.get("chosen_on")))  # noqa: T201 - the CLI's output
     if "chosen" in doc:
         on = ", ".join(doc["chosen_on"])
         print(f"\nchosen: {doc['chosen']} (budget {a.budget_ms:.0f} ms on {on})")  # noqa: T201
@@ -303,7 +337,58 @@ def main(argv: list[str] | None = None) -> None:
         a.json.parent.mkdir(parents=True, exist_ok=True)
         a.json.write_text(json.dumps(doc, indent=1))
     if a.plot:
-        plot(table, a.plot)
+        chosen_tau = (
+            table[next(iter(table))][doc["chosen"]]["point"]["tau"] if "chosen" in doc else 1.0
+        )
+        plot(table, a.plot, tau=chosen_tau)
+    if a.model_card:
+        rel = None if a.plot is None else os.path.relpath(a.plot, a.model_card.parent)
+        replace_section(a.model_card, "sweep", model_card_section(doc, points, rel))
+    if a.write_manifest:
+        write_manifest(a.write_manifest, Point(**table[next(iter(table))][doc["chosen"]]["point"]))
+
+
+def model_card_section(doc: dict[str, Any], points: Sequence[Point], plot: str | None) -> str:
+    """The model card's sweep section: how it was made, the choice, the table, the plot."""
+    table = doc["sets"]
+    names = ", ".join(f"`{n}`" for n in table)
+    out = [
+        f"Produced by `make sweep` (`python -m ispa_lab.loop_sweep`) on {names}: each cell is "
+        "MedErr (modulo symmetry) / Acc π/6 / gross > 90°; the last column is the slowest "
+        "set's median in-process Align time among those the choice is made on (features, "
+        "CNN_G and the steps taken, as timed in the runs, two at a time on 2 cores; the "
+        "same loop through gRPC adds ~10 %).",
+    ]
+    if "chosen" in doc:
+        chosen_on = ", ".join(f"`{n}`" for n in doc["chosen_on"])
+        out.append(
+            f"\n**Chosen: {doc['chosen']}**, the most accurate point (mean Acc π/6 over "
+            f"{chosen_on}, then the lower mean MedErr, then the faster) within "
+            f"{doc['budget_ms']:.0f} ms"
+            + (
+                f" ({doc['budget_vs']['ratio']:g}× the {doc['budget_vs']['ms']:.0f} ms of "
+                f"{doc['budget_vs']['point']}, the settings served before, in the same runs)."
+                if "budget_vs" in doc
+                else "."
+            )
+        )
+    out.append("\n" + markdown(table, points, doc.get("chosen_on")))
+    if plot is not None:
+        out.append(f"\n![the loop's settings swept]({plot})")
+    return "\n".join(out)
+
+
+def write_manifest(path: Path, point: Point) -> LoopSettings:
+    """Set ``point``'s iterations, τ and hypotheses in the manifest's ``loop`` block
+    (its other settings kept); returns the block's settings."""
+    manifest = json.loads(path.read_text())
+    loop = LoopSettings.from_manifest(manifest.get("loop")).with_overrides(
+        max_iterations=point.iterations, tau_deg=point.tau, hypotheses=point.hypotheses
+    )
+    manifest["loop"] = loop.to_manifest()
+    path.write_text(json.dumps(manifest, indent=1))
+    log.info("%s: loop %s", path, loop.label())
+    return loop
 
 
 if __name__ == "__main__":

@@ -1,11 +1,13 @@
 """The loop's settings: the one home of its defaults.
 
 :class:`LoopSettings` says how the render-and-compare loop runs when nobody chooses
-otherwise: how many iterations, when to stop, how many starts, and the step rules. Its
-field defaults are the library's; a model set's ``manifest.json`` may carry a ``loop``
-block (the point it was measured best at, written by ``python -m ispa_lab.loop_sweep
---write-manifest``), which :meth:`LoopSettings.from_manifest` reads over them and
-:attr:`ispa_pose.model_set.ModelSet.loop` serves. The server's ``ISPA_DEFAULT_*``
+otherwise: how many iterations, when to stop, how many starts, and the step rules. A
+model set's ``manifest.json`` carries a ``loop`` block, the point it was measured best at
+(``make sweep MODEL_CARD=1``, ``python -m ispa_lab.loop_sweep --write-manifest``), which
+:meth:`LoopSettings.from_manifest` reads and :attr:`ispa_pose.model_set.ModelSet.loop`
+serves. The field defaults below are the shipped set's measured point (model card,
+"Choosing the loop's settings"): what a model set without a block, or a field missing
+from one, falls back to. The server's ``ISPA_DEFAULT_*``
 variables, ``ispa-eval``'s and the CLI's flags only override single fields.
 
 A call's :class:`~ispa_pose.aligner.AlignOptions` is made from these
@@ -50,9 +52,9 @@ class LoopSettings:
         CNN_R's left/right self-ensemble in every step (~1.4× the latency).
     """
 
-    max_iterations: int = 5
-    tau_deg: tuple[float, float, float] = (1.0, 1.0, 1.0)
-    hypotheses: int = 1
+    max_iterations: int = 3
+    tau_deg: tuple[float, float, float] = (5.0, 5.0, 5.0)
+    hypotheses: int = 2
     flip: bool = False
     guard_deg: float = 0.0
     max_jump_deg: float = 45.0

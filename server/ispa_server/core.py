@@ -164,8 +164,10 @@ class PoseCore:
         self.metrics = metrics
 
     @contextmanager
-    def _session(self, session_id: str, *, count_rebuild: bool = True) -> Iterator[Session]:
-        """Hold a session for one call.
+    def _session(
+        self, session_id: str, spec: SessionSpec, *, count_rebuild: bool = True
+    ) -> Iterator[Session]:
+        """Hold a session for one call (``spec``: its id decoded, once per call).
 
         The thread also enters :attr:`caller_scope` (it registers with the inference
         batcher, when there is one), and a renderer that fails
@@ -174,7 +176,7 @@ class PoseCore:
         instead of reusing a broken OpenGL context.
         """
         with (
-            self.store.acquire(session_id, count_rebuild=count_rebuild) as session,
+            self.store.acquire(session_id, spec=spec, count_rebuild=count_rebuild) as session,
             self.caller_scope(),
         ):
             try:
@@ -238,7 +240,7 @@ class PoseCore:
         """Align one photo in a session (rebuilding the session if this replica lacks it)."""
         t0 = time.perf_counter()
         spec, template = self._session_template(session_id)
-        with self._session(session_id) as session:
+        with self._session(session_id, spec) as session:
             opts = self._options(spec.options, overrides.tau, overrides.max_iterations)
             opts = replace(opts, start=overrides.start)
             pf = self.aligner.photo_features(photo.rgb, photo.box)
@@ -287,7 +289,7 @@ class PoseCore:
             raise InvalidRequest("set exactly one of session_id and category")
         opts = self._options(spec.options, tau, max_iterations)
         results: list[AlignResult] = []
-        with self._session(session_id, count_rebuild=not shared) as session:
+        with self._session(session_id, spec, count_rebuild=not shared) as session:
             for photo in (frame, reference):
                 pf = self.aligner.photo_features(photo.rgb, photo.box)
                 r = self._run(session.renderer, pf, opts, cancelled, None)
@@ -313,7 +315,7 @@ class PoseCore:
         """Align (session defaults) unless ``viewpoint`` is given, then transfer part labels."""
         t0 = time.perf_counter()
         spec, template = self._session_template(session_id)
-        with self._session(session_id) as session:
+        with self._session(session_id, spec) as session:
             pf = self.aligner.photo_features(photo.rgb, photo.box)
             aligned = Timings()
             if viewpoint is None:

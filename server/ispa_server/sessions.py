@@ -380,7 +380,7 @@ class SessionStore:
         return session_id
 
     def acquire(
-        self, session_id: str, *, count_rebuild: bool = True
+        self, session_id: str, *, spec: SessionSpec | None = None, count_rebuild: bool = True
     ) -> AbstractContextManager[Session]:
         """Use a session for one call, rebuilding it from its id when it is not here.
 
@@ -389,9 +389,11 @@ class SessionStore:
         :class:`SessionLimitReached` when a new session is needed and no slot is free;
         whatever the factory raises (``UnknownTemplate``) passes through. A rebuild is
         reported to ``events.on_rebuild`` unless ``count_rebuild`` is False (for
-        server-made sessions that nobody created).
+        server-made sessions that nobody created). ``spec``: the id already decoded by the
+        caller (:func:`decode_session_id`; decoded here when None).
         """
-        spec = decode_session_id(session_id)
+        if spec is None:
+            spec = decode_session_id(session_id)
         rebuilt = self._events.on_rebuild if count_rebuild else None
         return self._use(session_id, spec, rebuilt=rebuilt)
 

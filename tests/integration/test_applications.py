@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 import skimage
 import trimesh
-from conftest import RunningServer, _backgrounds, _heldout_index, png
+from conftest import MODELS, RunningServer, _backgrounds, _heldout_index, png
 from PIL import Image
 
 from ispa.pose.v1 import pose_pb2, pose_pb2_grpc
@@ -30,6 +30,7 @@ from ispa_lab.applications_eval import build_parser, load_setup
 from ispa_lab.localization import CameraSimulator
 from ispa_pose.geometry import Viewpoint as ServerViewpoint
 from ispa_pose.meshes import merged_mesh, to_scene
+from ispa_pose.model_set import ModelSet
 from ispa_pose.parts import label_faces
 from ispa_pose.preprocess import BOX_MARGIN
 from ispa_pose.rendering import TemplateRenderer
@@ -232,18 +233,13 @@ def test_cli_localize_simulate_writes_a_strip_and_parts_an_overlay(
 
 
 def test_applications_eval_aligns_with_the_servers_defaults(tmp_path: Path) -> None:
-    """``make eval-apps`` measures what the service answers: the server's default options,
+    """``make eval-apps`` measures what the service answers: the model set's loop settings,
     the consensus guard included, unless the command line says otherwise."""
     Image.fromarray(np.full((64, 64, 3), 90, np.uint8)).save(tmp_path / "bg.png")
-    server = default_options(ServerSettings(metrics_port=None))
+    served = ModelSet.load(MODELS, verify=False).loop
     a = build_parser().parse_args(["parts", "--backgrounds", str(tmp_path)])
-    o = load_setup(a).options
-    assert (o.guard_deg, o.hypotheses, o.max_iterations) == (
-        server.consensus_guard_deg,
-        server.coarse_hypotheses,
-        server.max_iterations,
-    )
-    assert o.max_jump_deg == server.max_jump_deg
+    assert load_setup(a).options.loop == served
+    assert default_options(ServerSettings(metrics_port=None), served).loop == served
     a = build_parser().parse_args(
         ["parts", "--backgrounds", str(tmp_path), "--guard", "45", "--max-jump", "30"]
     )

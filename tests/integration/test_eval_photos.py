@@ -379,3 +379,31 @@ def test_loop_sweep_replays_a_larger_run_to_the_answers_of_smaller_runs(
         replay(next(iter(big.values())), Point(2, 0.5, 1), run_tau=1.0)
     with pytest.raises(ValueError, match="not --all-steps|--all-steps"):
         read_records(tmp_path / "n1t1k1.jsonl")
+
+
+def test_ispa_align_and_ispa_eval_without_loop_flags_give_the_same_answers(
+    photo_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """What is measured is what is served: ``ispa align`` against a live server and
+    ``ispa-eval`` with no loop flags run the model set's LoopSettings and answer alike."""
+    from conftest import running_server, test_settings
+
+    from ispa_client import cli
+
+    rec = tmp_path / "served.jsonl"
+    main(["--photos", str(photo_dir), "--models", str(MODELS), "--templates", str(TEMPLATES),
+          "--records", str(rec), "--threads", "1"])  # fmt: skip
+    measured = {r["mesh"]: r for r in map(json.loads, rec.read_text().splitlines())}
+    labels = json.loads((photo_dir / "labels.json").read_text())
+    capsys.readouterr()
+    with running_server(test_settings(max_sessions=4)) as srv:
+        for name, r in measured.items():
+            box = labels[name].get("box")
+            argv = ["align", str(photo_dir / name), "--category", labels[name]["category"],
+                    "--json", "--server", srv.target]  # fmt: skip
+            if box:
+                argv += ["--box", ",".join(str(int(x)) for x in box)]
+            assert cli.main(argv) == 0
+            v = json.loads(capsys.readouterr().out)["viewpoint"]
+            served = Viewpoint(v["azimuth"], v["elevation"], v["tilt"])
+            assert geodesic_error_deg(served, Viewpoint(*r["final"])) < 0.5, (name, v, r["final"])

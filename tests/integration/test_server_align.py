@@ -20,9 +20,9 @@ from ispa_client.errors import InvalidArgument
 from ispa_pose.aligner import RENDER_ELEVATION_RANGE
 from ispa_pose.geometry import Viewpoint as ServerViewpoint
 from ispa_pose.geometry import symmetric_error_deg, wrap_angle
+from ispa_pose.model_set import ModelSet
 from ispa_pose.templates import TemplateRegistry
 from ispa_server.calls import SESSION_HEADER
-from ispa_server.settings import ServerSettings
 
 
 def create(stub: pose_pb2_grpc.PoseServiceStub, category: str = "chair", **options) -> str:
@@ -123,7 +123,7 @@ def test_consensus_guard_session_option_reaches_the_loop(
 def test_max_jump_session_option_bounds_every_later_step(
     server: RunningServer, heldout_chair: HeldOutPhoto
 ) -> None:
-    """A session's max_jump_deg is in effect (unset: the server's default): after each
+    """A session's max_jump_deg is in effect (unset: the model set's): after each
     hypothesis' first step no step in the trajectory turns the azimuth farther than it,
     and with it off (180) the same photo's trajectory has such a step (else the test says
     so)."""
@@ -138,7 +138,8 @@ def test_max_jump_session_option_bounds_every_later_step(
 
     with PoseClient(server.target, timeout=60) as client:
         with client.session("chair") as plain:
-            assert plain.options.max_jump_deg == ServerSettings().default_max_jump_deg
+            served = ModelSet.load(server.app.settings.models_dir, verify=False).loop
+            assert plain.options.max_jump_deg == served.max_jump_deg
         with client.session("chair", max_iterations=8, tau=0.0, max_jump_deg=180.0) as off:
             assert off.options.max_jump_deg == 180.0
             base = off.align(heldout_chair.rgb, box=heldout_chair.box)
@@ -465,3 +466,28 @@ def test_a_malformed_reliability_file_stops_the_server_from_loading_it(tmp_path)
         with pytest.raises(ModelSetError, match=f"reliability.json:? {what}"):
             with running_server(test_settings(models_dir=models)):
                 pass
+
+
+def test_a_calls_session_id_is_decoded_once(
+    server: RunningServer, heldout_chair: HeldOutPhoto, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Align, TransferParts: one strict decode of the session id per call."""
+    import ispa_server.core as core_mod
+    import ispa_server.sessions as sessions_mod
+
+    real = sessions_mod.decode_session_id
+    calls: list[str] = []
+
+    def counting(session_id: str) -> Any:
+        calls.append(session_id)
+        return real(session_id)
+
+    monkeypatch.setattr(core_mod, "decode_session_id", counting)
+    monkeypatch.setattr(sessions_mod, "decode_session_id", counting)
+    with PoseClient(server.target, timeout=60) as client, client.session("chair") as s:
+        calls.clear()
+        s.align(heldout_chair.rgb, box=heldout_chair.box, max_iterations=1)
+        assert len(calls) == 1
+        calls.clear()
+        s.transfer_parts(heldout_chair.rgb, box=heldout_chair.box)
+        assert len(calls) == 1

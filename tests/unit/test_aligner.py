@@ -7,6 +7,8 @@ the true correction.  The loop must then walk to the truth and stop below τ.
 
 from __future__ import annotations
 
+import functools
+
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
@@ -125,6 +127,10 @@ def assert_updated_is_rendered_plus_delta(s: AlignStep) -> None:
     assert u.tilt == pytest.approx(float(wrap_angle(r.tilt + d[2])), abs=1e-6)
 
 
+# The loop these tests were written for: τ 1°, one hypothesis, every step taken (the
+# served defaults are the model set's measured point, which other tests check).
+Classic = functools.partial(AlignOptions, tau=(1.0, 1.0, 1.0), hypotheses=1, max_jump_deg=180.0)
+
 PHOTO = np.full((90, 120, 3), 90, np.uint8)
 TRUTH = Viewpoint(37.0, 12.0, 4.0)
 
@@ -144,7 +150,7 @@ def az_gap(a: Viewpoint, b: Viewpoint) -> float:
 
 def test_loop_converges_to_the_truth_and_stops_below_tau() -> None:
     aligner, r, _ = setup()
-    res = aligner.align(r, PHOTO, options=AlignOptions(max_iterations=10))  # type: ignore[arg-type]
+    res = aligner.align(r, PHOTO, options=Classic(max_iterations=10))  # type: ignore[arg-type]
     assert res.converged
     assert 2 <= res.iterations < 10
     assert len(res.trajectory) == res.iterations == len(r.rendered)
@@ -167,7 +173,7 @@ def test_max_azimuth_step_clips_every_iterations_azimuth_change() -> None:
     truth = Viewpoint(150.0, 12.0, 4.0)
     start = Viewpoint(10.0, 12.0, 0.0)
     aligner, r, _ = setup(truth)
-    opts = AlignOptions(start=start, max_iterations=10, max_azimuth_step=30.0)
+    opts = Classic(start=start, max_iterations=10, max_azimuth_step=30.0)
     res = aligner.align(r, PHOTO, options=opts)  # type: ignore[arg-type]
     moves = [s.delta[0] for s in res.trajectory]
     # 140° to go at ≤ 30° a step: four clipped steps, then the rest, then convergence.
@@ -178,7 +184,7 @@ def test_max_azimuth_step_clips_every_iterations_azimuth_change() -> None:
         assert_updated_is_rendered_plus_delta(s)
     # Unclipped, the oracle jumps there in one step.
     aligner, r, _ = setup(truth)
-    res = aligner.align(r, PHOTO, options=AlignOptions(start=start, max_iterations=10))  # type: ignore[arg-type]
+    res = aligner.align(r, PHOTO, options=Classic(start=start, max_iterations=10))  # type: ignore[arg-type]
     assert abs(res.trajectory[0].delta[0]) > 100.0
 
 
@@ -210,7 +216,7 @@ def test_max_jump_ends_a_hypothesis_before_a_later_swing() -> None:
         r = FakeRenderer()
         runner = SwingsAfter(OracleRunner(r, TRUTH), after=2)
         steps: list[AlignStep] = []
-        opts = AlignOptions(start=start, tau=(0.0,) * 3, max_iterations=5, **kw)  # type: ignore[arg-type]
+        opts = Classic(start=start, tau=(0.0,) * 3, max_iterations=5, **kw)  # type: ignore[arg-type]
         return Aligner(runner).align(r, PHOTO, options=opts, on_step=steps.append), steps, r  # type: ignore[arg-type]
 
     # The first step may turn by anything (120° here); the oracle then stands at the truth
@@ -227,7 +233,7 @@ def test_max_jump_ends_a_hypothesis_before_a_later_swing() -> None:
 
 def test_tau_zero_runs_exactly_max_iterations() -> None:
     aligner, r, _ = setup()
-    res = aligner.align(r, PHOTO, options=AlignOptions(tau=(0.0, 0.0, 0.0), max_iterations=7))  # type: ignore[arg-type]
+    res = aligner.align(r, PHOTO, options=Classic(tau=(0.0, 0.0, 0.0), max_iterations=7))  # type: ignore[arg-type]
     assert not res.converged
     assert res.iterations == len(res.trajectory) == len(r.rendered) == 7
     assert [s.index for s in res.trajectory] == list(range(7))
@@ -240,7 +246,7 @@ def test_on_step_sees_every_step_in_order_and_steps_chain() -> None:
     res = aligner.align(
         r,  # type: ignore[arg-type]
         PHOTO,
-        options=AlignOptions(tau=(0.0, 0.0, 0.0), max_iterations=4, start=start),
+        options=Classic(tau=(0.0, 0.0, 0.0), max_iterations=4, start=start),
         on_step=seen.append,
     )
     assert tuple(seen) == res.trajectory
@@ -267,7 +273,7 @@ def test_cancelled_stops_before_the_next_iteration() -> None:
         aligner.align(
             r,  # type: ignore[arg-type]
             PHOTO,
-            options=AlignOptions(tau=(0.0, 0.0, 0.0), max_iterations=10),
+            options=Classic(tau=(0.0, 0.0, 0.0), max_iterations=10),
             on_step=seen.append,
             cancelled=cancelled,
         )
@@ -278,7 +284,7 @@ def test_cancelled_stops_before_the_next_iteration() -> None:
 def test_start_skips_the_coarse_classifier() -> None:
     aligner, r, runner = setup()
     start = Viewpoint(200.0, 25.0, 3.0)
-    res = aligner.align(r, PHOTO, options=AlignOptions(start=start, hypotheses=3))  # type: ignore[arg-type]
+    res = aligner.align(r, PHOTO, options=Classic(start=start, hypotheses=3))  # type: ignore[arg-type]
     assert "coarse" not in runner.calls
     assert res.coarse == start.wrapped()
     assert res.trajectory[0].rendered == as_rendered(start.wrapped())
@@ -300,7 +306,7 @@ def test_hypotheses_keep_the_most_confident_and_report_every_one() -> None:
     # Coarse ranks bin 7 (−11.25°) first; the truth is 1° from bin 3's centre.
     truth = Viewpoint(-100.25, 15.0, 0.0)
     aligner, r, _ = setup(truth, coarse_order=(7, 3, 12))
-    opts = AlignOptions(tau=(0.0, 0.0, 0.0), max_iterations=1, hypotheses=3)
+    opts = Classic(tau=(0.0, 0.0, 0.0), max_iterations=1, hypotheses=3)
     res = aligner.align(r, PHOTO, options=opts)  # type: ignore[arg-type]
     assert len(res.alternatives) == 3
     assert res.hypothesis == 1
@@ -319,7 +325,7 @@ def test_the_winner_is_the_best_score_whatever_the_dynamics() -> None:
         coarse_order=(0, 4, 8, 15),
         confusion=lambda d: 12.0 - abs(d) / 15.0,
     )
-    opts = AlignOptions(tau=(0.0, 0.0, 0.0), max_iterations=2, hypotheses=4)
+    opts = Classic(tau=(0.0, 0.0, 0.0), max_iterations=2, hypotheses=4)
     res = aligner.align(r, PHOTO, options=opts)  # type: ignore[arg-type]
     scores = [s for _, s in res.alternatives]
     assert len(scores) == 4
@@ -330,7 +336,7 @@ def test_the_winner_is_the_best_score_whatever_the_dynamics() -> None:
 
 def test_renders_are_clipped_to_the_trained_elevations() -> None:
     aligner, r, _ = setup(Viewpoint(0.0, 30.0, 0.0))
-    opts = AlignOptions(tau=(0.0, 0.0, 0.0), max_iterations=1, start=Viewpoint(0.0, 80.0, 0.0))
+    opts = Classic(tau=(0.0, 0.0, 0.0), max_iterations=1, start=Viewpoint(0.0, 80.0, 0.0))
     aligner.align(r, PHOTO, options=opts)  # type: ignore[arg-type]
     assert r.rendered[0].elevation == RENDER_ELEVATION_RANGE[1]
 
@@ -342,7 +348,7 @@ def test_elevation_correction_is_relative_to_the_rendered_elevation() -> None:
     below = float(ELEVATION_BINS.centers_deg()[1])
     truth = Viewpoint(0.0, RENDER_ELEVATION_RANGE[1] + below, 0.0)
     aligner, r, _ = setup(truth)
-    opts = AlignOptions(tau=(0.0, 0.0, 0.0), max_iterations=1, start=Viewpoint(0.0, 80.0, 0.0))
+    opts = Classic(tau=(0.0, 0.0, 0.0), max_iterations=1, start=Viewpoint(0.0, 80.0, 0.0))
     res = aligner.align(r, PHOTO, options=opts)  # type: ignore[arg-type]
     assert res.trajectory[0].rendered.elevation == RENDER_ELEVATION_RANGE[1]
     assert res.trajectory[0].delta[1] == pytest.approx(below, abs=1e-3)
@@ -355,7 +361,7 @@ def test_tilt_delta_is_the_photos_tilt_and_convergence_is_the_estimate_standing_
     truth = Viewpoint(10.0, 20.0, float(TILT_BINS.centers_deg()[TILT_BINS.n // 2 + 3]))
     assert abs(truth.tilt) > 2.0
     aligner, r, _ = setup(truth)
-    opts = AlignOptions(tau=(1.0, 1.0, 1.0), max_iterations=6, start=Viewpoint(10.0, 20.0, 0.0))
+    opts = Classic(tau=(1.0, 1.0, 1.0), max_iterations=6, start=Viewpoint(10.0, 20.0, 0.0))
     res = aligner.align(r, PHOTO, options=opts)  # type: ignore[arg-type]
     assert all(s.delta[2] == pytest.approx(truth.tilt, abs=1e-3) for s in res.trajectory)
     assert all(s.rendered.tilt == 0.0 for s in res.trajectory)
@@ -428,7 +434,7 @@ def test_mirror_aligns_the_mirrored_photo_too_and_keeps_the_more_confident(
         photo_height=low if mirror_wins else high,
     )  # fmt: skip
     seen: list[AlignStep] = []
-    opts = AlignOptions(tau=(0.0, 0.0, 0.0), max_iterations=3, mirror=True)
+    opts = Classic(tau=(0.0, 0.0, 0.0), max_iterations=3, mirror=True)
     res = Aligner(runner).align(r, SIDED, box=Box(0, 0, 100, 90), options=opts, on_step=seen.append)  # type: ignore[arg-type]
     assert runner.calls.count("coarse") == 2 and len(r.rendered) == 6
     assert len(res.alternatives) == 2 and len(seen) == 6
@@ -457,7 +463,7 @@ def test_mirror_of_a_start_is_mirrored_and_the_mirrored_run_sees_the_mirrored_cr
     r = FakeRenderer()
     runner = MirrorAwareRunner(r, TRUTH)
     start = Viewpoint(50.0, 10.0, 3.0)
-    opts = AlignOptions(tau=(0.0, 0.0, 0.0), max_iterations=1, start=start, mirror=True)
+    opts = Classic(tau=(0.0, 0.0, 0.0), max_iterations=1, start=start, mirror=True)
     sided = SIDED.copy()
     sided[20:30, 15:25] = 0  # a mark inside the box, off its centre
     Aligner(runner).align(r, sided, box=Box(10, 5, 70, 80), options=opts)  # type: ignore[arg-type]
@@ -488,24 +494,24 @@ def test_mirror_of_a_start_is_mirrored_and_the_mirrored_run_sees_the_mirrored_cr
 @pytest.mark.parametrize(
     "opts",
     [
-        AlignOptions(tau=(math.nan, 1.0, 1.0)),
-        AlignOptions(tau=(1.0, -0.1, 1.0)),
-        AlignOptions(tau=(1.0, 1.0, math.inf)),
-        AlignOptions(tau=(1.0, 1.0)),  # type: ignore[arg-type]
-        AlignOptions(max_iterations=0),
-        AlignOptions(max_iterations=51),
-        AlignOptions(hypotheses=0),
-        AlignOptions(hypotheses=COARSE_AZIMUTH_BINS + 1),
-        AlignOptions(start=Viewpoint(math.nan, 0.0, 0.0)),
-        AlignOptions(max_azimuth_step=0.0),
-        AlignOptions(max_azimuth_step=180.5),
-        AlignOptions(max_azimuth_step=math.nan),
-        AlignOptions(guard_deg=-1.0),
-        AlignOptions(guard_deg=180.5),
-        AlignOptions(guard_deg=math.nan),
-        AlignOptions(max_jump_deg=0.0),
-        AlignOptions(max_jump_deg=181.0),
-        AlignOptions(max_jump_deg=math.nan),
+        Classic(tau=(math.nan, 1.0, 1.0)),
+        Classic(tau=(1.0, -0.1, 1.0)),
+        Classic(tau=(1.0, 1.0, math.inf)),
+        Classic(tau=(1.0, 1.0)),  # type: ignore[arg-type]
+        Classic(max_iterations=0),
+        Classic(max_iterations=51),
+        Classic(hypotheses=0),
+        Classic(hypotheses=COARSE_AZIMUTH_BINS + 1),
+        Classic(start=Viewpoint(math.nan, 0.0, 0.0)),
+        Classic(max_azimuth_step=0.0),
+        Classic(max_azimuth_step=180.5),
+        Classic(max_azimuth_step=math.nan),
+        Classic(guard_deg=-1.0),
+        Classic(guard_deg=180.5),
+        Classic(guard_deg=math.nan),
+        Classic(max_jump_deg=0.0),
+        Classic(max_jump_deg=181.0),
+        Classic(max_jump_deg=math.nan),
     ],
 )
 def test_validate_rejects_out_of_range_options(opts: AlignOptions) -> None:
@@ -520,16 +526,16 @@ def test_validate_rejects_out_of_range_options(opts: AlignOptions) -> None:
 @pytest.mark.parametrize(
     "opts",
     [
-        AlignOptions(),
-        AlignOptions(tau=(0.0, 0.0, 0.0), max_iterations=1),
-        AlignOptions(max_iterations=50, hypotheses=COARSE_AZIMUTH_BINS),
-        AlignOptions(start=Viewpoint(540.0, 10.0, 0.0)),
-        AlignOptions(max_azimuth_step=0.5),
-        AlignOptions(max_azimuth_step=180.0),
-        AlignOptions(guard_deg=0.0),
-        AlignOptions(guard_deg=180.0),
-        AlignOptions(max_jump_deg=0.5),
-        AlignOptions(max_jump_deg=180.0),
+        Classic(),
+        Classic(tau=(0.0, 0.0, 0.0), max_iterations=1),
+        Classic(max_iterations=50, hypotheses=COARSE_AZIMUTH_BINS),
+        Classic(start=Viewpoint(540.0, 10.0, 0.0)),
+        Classic(max_azimuth_step=0.5),
+        Classic(max_azimuth_step=180.0),
+        Classic(guard_deg=0.0),
+        Classic(guard_deg=180.0),
+        Classic(max_jump_deg=0.5),
+        Classic(max_jump_deg=180.0),
     ],
 )
 def test_validate_accepts_the_limits(opts: AlignOptions) -> None:
@@ -624,16 +630,16 @@ def test_flip_refines_the_180_degree_turn_and_the_scorer_picks_it() -> None:
     # CNN_G's only guess is the back: class 1 (−146.25°), 180° from the truth's 37°.
     runner = FlipConfusedRunner(r, TRUTH, coarse_order=(1,))
     aligner = Aligner(runner)
-    plain = aligner.align(r, PHOTO, options=AlignOptions(max_iterations=6))  # type: ignore[arg-type]
+    plain = aligner.align(r, PHOTO, options=Classic(max_iterations=6))  # type: ignore[arg-type]
     assert az_gap(plain.viewpoint, TRUTH) > 150  # stuck on the far side
     assert plain.score < 0.01  # ... and the scorer says so
-    res = aligner.align(r, PHOTO, options=AlignOptions(max_iterations=6, flip=True))  # type: ignore[arg-type]
+    res = aligner.align(r, PHOTO, options=Classic(max_iterations=6, flip=True))  # type: ignore[arg-type]
     assert len(res.alternatives) == 2 and res.hypothesis == 1
     assert az_gap(res.viewpoint, TRUTH) < 1.0 and res.score > 0.99
     assert res.coarse.azimuth == pytest.approx(-146.25 + 180.0)
     # A given start is flipped too.
     start = Viewpoint(-140.0, 10.0, 0.0)
-    res = aligner.align(r, PHOTO, options=AlignOptions(max_iterations=6, flip=True, start=start))  # type: ignore[arg-type]
+    res = aligner.align(r, PHOTO, options=Classic(max_iterations=6, flip=True, start=start))  # type: ignore[arg-type]
     assert [s.hypothesis for s in res.trajectory] == [1] * res.iterations
     assert az_gap(res.viewpoint, TRUTH) < 1.0
 
@@ -641,7 +647,7 @@ def test_flip_refines_the_180_degree_turn_and_the_scorer_picks_it() -> None:
 def test_without_a_scorer_output_the_delta_mass_decides() -> None:
     r = FakeRenderer()
     runner = FlipConfusedRunner(r, TRUTH, coarse_order=(1,), scorer=False)
-    res = Aligner(runner).align(r, PHOTO, options=AlignOptions(max_iterations=6, flip=True))  # type: ignore[arg-type]
+    res = Aligner(runner).align(r, PHOTO, options=Classic(max_iterations=6, flip=True))  # type: ignore[arg-type]
     # Both ends look aligned to the Δ heads: the ±5° mass ties and the first hypothesis stays.
     assert res.hypothesis == 0 and res.score > 0.99
     assert az_gap(res.viewpoint, TRUTH) > 150
@@ -653,7 +659,7 @@ def test_tilt_sign_of_old_model_sets_is_corrected() -> None:
     assert Manifest({}).tilt_sign == -1.0  # exported before the switch to PASCAL3D+'s sign
     assert Manifest({"viewpoint_convention": {"tilt": TILT_CONVENTION}}).tilt_sign == 1.0
     r = FakeRenderer()
-    opts = AlignOptions(max_iterations=10)
+    opts = Classic(max_iterations=10)
     new = Aligner(OracleRunner(r, TRUTH)).align(r, PHOTO, options=opts)  # type: ignore[arg-type]
     r2 = FakeRenderer()
     old = Aligner(OracleRunner(r2, TRUTH), tilt_sign=-1.0).align(r2, PHOTO, options=opts)  # type: ignore[arg-type]
@@ -664,7 +670,7 @@ def test_tilt_sign_of_old_model_sets_is_corrected() -> None:
 def test_direct_start_adds_the_direct_classifiers_estimate_as_a_hypothesis() -> None:
     r = FakeRenderer()
     runner = OracleRunner(r, TRUTH, coarse_order=(0,))  # CNN_G: the far side of the circle
-    opts = AlignOptions(tau=(0.0, 0.0, 0.0), max_iterations=1, hypotheses=1, direct_start=True)
+    opts = Classic(tau=(0.0, 0.0, 0.0), max_iterations=1, hypotheses=1, direct_start=True)
     res = Aligner(runner, direct=True).align(r, PHOTO, options=opts)  # type: ignore[arg-type]
     assert runner.calls.count("direct") == 1 and len(res.alternatives) == 2
     # The second start is the direct estimate, 1° classes decoded to their centres.
@@ -672,7 +678,7 @@ def test_direct_start_adds_the_direct_classifiers_estimate_as_a_hypothesis() -> 
         az_gap(r.rendered[1], TRUTH) < 1.0 and abs(r.rendered[1].elevation - TRUTH.elevation) < 1.0
     )
     # Without the network, or without the option, nothing changes.
-    for aligner, o in ((Aligner(runner), opts), (Aligner(runner, direct=True), AlignOptions())):
+    for aligner, o in ((Aligner(runner), opts), (Aligner(runner, direct=True), Classic())):
         runner.calls.clear()
         res = aligner.align(r, PHOTO, options=o)  # type: ignore[arg-type]
         assert "direct" not in runner.calls and len(res.alternatives) == 1
@@ -711,7 +717,7 @@ def test_guard_answers_the_direct_estimate_where_cnn_g_agrees_and_the_loop_walks
     the view at TRUTH; CNN_R walks to a view 150° away. With the guard the answer is the
     direct estimate (and says so); without it, or where CNN_G disagrees, the loop's."""
     away = Viewpoint(TRUTH.azimuth + 150.0, TRUTH.elevation, TRUTH.tilt).wrapped()
-    opts = AlignOptions(tau=(0.0, 0.0, 0.0), max_iterations=3, hypotheses=1, guard_deg=45.0)
+    opts = Classic(tau=(0.0, 0.0, 0.0), max_iterations=3, hypotheses=1, guard_deg=45.0)
 
     def align(cnn_g_at: float, walks_to: Viewpoint, o: AlignOptions = opts):  # type: ignore[no-untyped-def]
         r = FakeRenderer()
@@ -729,7 +735,7 @@ def test_guard_answers_the_direct_estimate_where_cnn_g_agrees_and_the_loop_walks
     res, _ = align(TRUTH.azimuth, TRUTH)
     assert not res.guarded and az_gap(res.viewpoint, TRUTH) < 1.0
     # Off by default (the direct classifier is not even run), and ignored with a start.
-    for o in (AlignOptions(tau=(0.0,) * 3, max_iterations=3), replace(opts, start=away)):
+    for o in (Classic(tau=(0.0,) * 3, max_iterations=3), replace(opts, start=away)):
         res, runner = align(TRUTH.azimuth, away, o)
         assert not res.guarded and "direct" not in runner.calls
         assert az_gap(res.viewpoint, away) < 1.0
@@ -806,7 +812,7 @@ def test_mirror_average_runs_cnn_r_on_the_mirrored_pair_in_one_batch(
 ) -> None:
     r = SidedRenderer()
     runner = PairedRunner(answers=((20.0, 4.0, 60.0), mirrored_answer))
-    opts = AlignOptions(
+    opts = Classic(
         tau=(0.0,) * 3, max_iterations=2, start=Viewpoint(10, 15, 0), mirror_average=True
     )
     res = Aligner(runner).align(r, SIDED, box=Box(0, 0, 100, 90), options=opts)  # type: ignore[arg-type]
@@ -875,7 +881,7 @@ def test_mirror_coarse_averages_cnn_gs_sectors_with_the_mirrored_photos_turned_b
     want = (photo_p / photo_p.sum() + (mirror_p / mirror_p.sum())[::-1]) / 2
     assert [q for _, q in both] == pytest.approx([want[9], want[2]])
     # Through align: the start is the averaged top sector; without the option the photo's.
-    opts = AlignOptions(max_iterations=1, mirror_coarse=True)
+    opts = Classic(max_iterations=1, mirror_coarse=True)
     res = aligner.align(r, SIDED, options=opts)  # type: ignore[arg-type]
     assert res.coarse.azimuth == pytest.approx(33.75)
     off = aligner.align(r, SIDED, options=replace(opts, mirror_coarse=False))  # type: ignore[arg-type]
@@ -911,9 +917,9 @@ def test_reflect_refines_the_front_to_back_reflection_of_every_start() -> None:
     # CNN_G's guess is class 12 (101.25°), near the reflection: the loop walks to 110°.
     runner = ReflectionConfusedRunner(r, truth, coarse_order=(12,))
     aligner = Aligner(runner)  # type: ignore[arg-type]
-    plain = aligner.align(r, PHOTO, options=AlignOptions(max_iterations=6))  # type: ignore[arg-type]
+    plain = aligner.align(r, PHOTO, options=Classic(max_iterations=6))  # type: ignore[arg-type]
     assert abs(plain.viewpoint.azimuth - 110.0) < 1.0
-    res = aligner.align(r, PHOTO, options=AlignOptions(max_iterations=6, reflect=True))  # type: ignore[arg-type]
+    res = aligner.align(r, PHOTO, options=Classic(max_iterations=6, reflect=True))  # type: ignore[arg-type]
     assert len(res.alternatives) == 2 and res.hypothesis == 1
     assert res.coarse.azimuth == pytest.approx(180.0 - 101.25)
     assert az_gap(res.viewpoint, truth) < 1.0
@@ -922,7 +928,7 @@ def test_reflect_refines_the_front_to_back_reflection_of_every_start() -> None:
     both = aligner.align(
         r,
         PHOTO,
-        options=AlignOptions(max_iterations=2, flip=True, reflect=True),
+        options=Classic(max_iterations=2, flip=True, reflect=True),
         on_step=steps.append,
     )  # type: ignore[arg-type]
     assert len(both.alternatives) == 4

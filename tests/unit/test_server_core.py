@@ -31,8 +31,10 @@ class FakeStore:
         self.log = log
 
     @contextmanager
-    def acquire(self, session_id: str, *, count_rebuild: bool = True) -> Iterator[object]:
-        self.log.append("acquire")
+    def acquire(
+        self, session_id: str, *, spec: object = None, count_rebuild: bool = True
+    ) -> Iterator[object]:
+        self.log.append(f"acquire {spec}")
         yield SimpleNamespace(renderer=None)
         self.log.append("release")
 
@@ -54,6 +56,6 @@ def test_calls_run_inside_the_injected_caller_scope() -> None:
         None,  # type: ignore[arg-type]
         caller_scope=scope,
     )
-    with core._session("sid"):
+    with core._session("sid", "spec"):  # type: ignore[arg-type]  # handed on as decoded
         log.append("work")
-    assert log == ["acquire", "enter", "work", "exit", "release"]
+    assert log == ["acquire spec", "enter", "work", "exit", "release"]
