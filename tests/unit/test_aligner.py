@@ -8,7 +8,6 @@ the true correction.  The loop must then walk to the truth and stop below τ.
 from __future__ import annotations
 
 import functools
-
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
