@@ -228,7 +228,7 @@ eval: sweethome3d ## Evaluate the shipped models on the held-out instances at th
 	  --count 50 --seed 7 $(EVAL_ARGS) $(EVAL_OUT) --records build/evaluation.jsonl
 
 eval-real: venv ## ispa-eval on labelled real photos in REAL_PHOTOS (a folder with labels.json; default ../shared/real-dev); writes build/eval-real.json
-	$(call needs,$(REAL_PHOTOS)/labels.json,eval-real REAL_PHOTOS=DIR)
+	@test -e $(REAL_PHOTOS)/labels.json || { echo "make eval-real: no $(REAL_PHOTOS)/labels.json: name a folder of labelled photos, make eval-real REAL_PHOTOS=DIR" >&2; exit 1; }
 	$(VENV)/bin/ispa-eval --photos $(REAL_PHOTOS) $(EVAL_ARGS) --json build/eval-real.json --records build/eval-real.jsonl --misses build/real-misses
 
 # The loop's settings grid (iterations 1,2,3,5,10 x tau 1,3,5 x hypotheses 1,2,4) replayed from one

@@ -93,6 +93,8 @@ SECTIONS = ("latency", "throughput", "reference", "memory", "soak")
 PHOTO_SECTIONS = ("latency", "throughput", "reference", "soak")
 """The sections that align held-out photos (they need the dataset index)."""
 ITERATION_COUNTS = (1, 3, 5, 10)
+SERVED = "served"
+"""The latency row at the served settings (the session's own: the model set's LoopSettings)."""
 CLIENT_COUNTS = (1, 2, 4, 8, 16)
 DEFAULT_SIZE = DEFAULT_IMAGE_SIZE
 SMALL_SIZE = 96
@@ -271,7 +273,7 @@ def bench_latency(cfg: BenchConfig, photos: list[HeldOutPhoto]) -> dict[str, Any
 
     inproc_cpu: list[float] = []
 
-    def inproc(photo: HeldOutPhoto, n: int) -> tuple[float, Any, list]:
+    def inproc(photo: HeldOutPhoto, n: int | str) -> tuple[float, Any, list]:
         timed.log.clear()
         time.sleep(SETTLE_S)
         c0 = cpu_seconds()
@@ -282,13 +284,23 @@ def bench_latency(cfg: BenchConfig, photos: list[HeldOutPhoto]) -> dict[str, Any
             renderer,
             rgb,
             photo.box,
-            AlignOptions.from_loop(loop.with_overrides(tau_deg=0.0, max_iterations=n)),
+            AlignOptions.from_loop(
+                loop if n == SERVED else one.with_overrides(tau_deg=0.0, max_iterations=int(n))
+            ),
         )
         t2 = time.perf_counter()
         inproc_cpu.append(cpu_seconds() - c0)
         return (t2 - t0) * 1000, (res, (t1 - t0) * 1000), list(timed.log)
 
-    out: dict[str, Any] = {"iterations": {}, "trials": trials, "image_size": size}
+    # The fixed iteration counts run one hypothesis (the per-iteration cost, comparable
+    # across model sets and settings); "served" runs the served settings as they are.
+    one = loop.with_overrides(hypotheses=1)
+    out: dict[str, Any] = {
+        "iterations": {},
+        "trials": trials,
+        "image_size": size,
+        "served_loop": loop.to_manifest(),
+    }
     breakdown_runs: list[tuple[Any, float, list]] = []
     try:
         for batching in (True, False):
@@ -296,21 +308,29 @@ def bench_latency(cfg: BenchConfig, photos: list[HeldOutPhoto]) -> dict[str, Any
             with ServerProcess(_server_args(cfg, flag)) as srv:
                 ch = open_channel(srv.target)
                 stub = pose_pb2_grpc.PoseServiceStub(ch)
-                sid = stub.CreateSession(
-                    pose_pb2.CreateSessionRequest(
-                        category=cfg.category,
-                        options=session_options(loop, size),
-                    ),
-                    timeout=120,
-                ).session_id
-                md = ((SESSION_HEADER, sid),)
-                counts = ITERATION_COUNTS if batching else (5,)
+                sids = {
+                    name: stub.CreateSession(
+                        pose_pb2.CreateSessionRequest(
+                            category=cfg.category, options=session_options(settings, size)
+                        ),
+                        timeout=120,
+                    ).session_id
+                    for name, settings in (("served", loop), ("k1", one))
+                }
+                # "served": the session's own settings, as a user gets them (the headline);
+                # then fixed iteration counts with τ 0 (every iteration run) and k = 1.
+                counts: tuple[int | str, ...] = (SERVED, *ITERATION_COUNTS) if batching else (5,)
                 for n in counts:
                     reqs = []
                     for p in chairs:
-                        r = align_request(p.png, p.box_tuple, max_iterations=n, tau=0.0)
+                        if n == SERVED:
+                            r = align_request(p.png, p.box_tuple)
+                        else:
+                            r = align_request(p.png, p.box_tuple, max_iterations=int(n), tau=0.0)
+                        sid = sids["served" if n == SERVED else "k1"]
                         r.session_id = sid
                         reqs.append(r)
+                    md = ((SESSION_HEADER, sid),)
                     g_cpu: list[float] = []
                     _grpc_align_ms(stub, reqs[0], md, g_cpu, srv.pid)  # warm both paths
                     inproc(chairs[0], n)
@@ -642,8 +662,10 @@ def run(cfg: BenchConfig, sections: Sequence[str]) -> dict[str, Any]:
         lat = bench_latency(cfg, photos)
         report["latency"] = lat
         five = lat["iterations"]["5"]
-        report["align_ms_p50"] = five["grpc"]["p50_ms"]
-        report["align_ms_p95"] = five["grpc"]["p95_ms"]
+        served = lat["iterations"][SERVED]
+        report["align_ms_p50"] = served["grpc"]["p50_ms"]
+        report["align_ms_p95"] = served["grpc"]["p95_ms"]
+        report["align_ms_p50_5_iterations"] = five["grpc"]["p50_ms"]
         report["serving_overhead_ratio"] = five["ratio_of_medians"]
         report["serving_overhead_ratio_paired"] = five["median_paired_ratio"]
         report["serving_cpu_ratio"] = five["cpu_ratio"]
@@ -695,6 +717,7 @@ def run(cfg: BenchConfig, sections: Sequence[str]) -> dict[str, Any]:
 HEADLINE = (
     "align_ms_p50",
     "align_ms_p95",
+    "align_ms_p50_5_iterations",
     "serving_overhead_ratio",
     "serving_overhead_ratio_paired",
     "serving_cpu_ratio",

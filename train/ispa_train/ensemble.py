@@ -388,6 +388,11 @@ def ensemble(roots: list[Path], out: Path) -> dict[str, Any]:
         "tilt": TILT_CONVENTION,
         "rotation": "R = Rz(tilt) Rx(elevation - 90) Rz(-azimuth), world to camera",
     }
+    # The loop's served settings (LoopSettings) were measured for the members: kept when they
+    # all agree, else dropped (the library's defaults) until make sweep measures the ensemble.
+    loops = [m.manifest.raw.get("loop") for m in members]
+    if any(loop != loops[0] for loop in loops):
+        manifest.pop("loop", None)
     manifest["backbone"] = " | ".join(str(m.manifest.raw.get("backbone")) for m in members)
     manifest["training"] = {
         "trained": all(m.manifest.raw.get("training", {}).get("trained", False) for m in members),
