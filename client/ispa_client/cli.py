@@ -45,6 +45,7 @@ from ispa_client.localization import (
     SURVEY_RULE,
     valid_survey,
 )
+from ispa_client.overlay import DEFAULT_MAX_SIDE
 from ispa_client.types import AlignmentResult, AlignmentStep, ServingStatus, Viewpoint
 
 
@@ -168,9 +169,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--overlay",
         default=None,
-        metavar="OUT.png",
-        help="write a diagnostic picture of the alignment",
+        metavar="OUT.jpg",
+        help="write a picture of the alignment (JPEG when the name ends in .jpg; longest "
+        f"side {DEFAULT_MAX_SIDE} px unless --full-resolution)",
     )
+    p.add_argument(
+        "--full-resolution", action="store_true",
+        help="draw the overlay at the photo's own size",
+    )  # fmt: skip
     p.set_defaults(handler=_align)
 
     p = sub.add_parser(
@@ -257,9 +263,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--overlay",
         default=None,
-        metavar="OUT.png",
-        help="also write the image with the parts in colour and a legend",
+        metavar="OUT.jpg",
+        help="also write the image with the parts in colour and a legend (JPEG when the "
+        f"name ends in .jpg; longest side {DEFAULT_MAX_SIDE} px unless --full-resolution)",
     )
+    p.add_argument(
+        "--full-resolution", action="store_true",
+        help="draw the overlay at the photo's own size",
+    )  # fmt: skip
     p.set_defaults(handler=_parts)
     return parser
 
@@ -328,9 +339,11 @@ def _align(client: PoseClient, args: argparse.Namespace) -> int:
         else:
             result = s.align(args.image, **kwargs)
     if args.overlay:
-        from ispa_client.overlay import render_overlay
+        from ispa_client.overlay import render_overlay, save_picture
 
-        render_overlay(load_rgb(args.image), result, args.box).save(args.overlay)
+        side = None if args.full_resolution else DEFAULT_MAX_SIDE
+        save_picture(render_overlay(load_rgb(args.image), result, args.box, max_side=side),
+                     args.overlay)  # fmt: skip
     if args.json:
         _print_json(jsonable(result))
     else:
@@ -437,7 +450,9 @@ def _simulate(client: PoseClient, args: argparse.Namespace) -> int:
     if args.strip:
         from PIL import Image
 
-        Image.fromarray(sim.strip).save(args.strip)
+        from ispa_client.overlay import save_picture
+
+        save_picture(Image.fromarray(sim.strip), args.strip)
     steps = [
         {
             "camera": _vp_dict(st.camera),
@@ -492,47 +507,18 @@ def _client_vp(v: Any) -> Viewpoint:
     return Viewpoint(v.azimuth, v.elevation, v.tilt)
 
 
-_PART_COLOURS = (
-    (230, 60, 60),
-    (60, 200, 60),
-    (70, 120, 255),
-    (240, 200, 0),
-    (200, 60, 220),
-    (0, 210, 210),
-    (255, 140, 0),
-    (150, 150, 150),
-)
-
-
-def _parts_overlay(rgb: np.ndarray, labels: np.ndarray, names: Sequence[str]) -> Any:
-    """The image with each part tinted in its colour, outlined, and a legend (pillow only)."""
-    from PIL import Image, ImageDraw
-
-    palette = np.array([(0, 0, 0), *(_PART_COLOURS * 8)[: max(len(names), 1)]], np.float32)
-    lab = np.clip(labels, 0, len(palette) - 1)
-    on = (lab > 0)[..., None]
-    mixed = np.where(on, 0.45 * rgb + 0.55 * palette[lab], rgb).astype(np.uint8)
-    edge = np.zeros(lab.shape, bool)
-    edge[:-1] |= lab[:-1] != lab[1:]
-    edge[:, :-1] |= lab[:, :-1] != lab[:, 1:]
-    mixed[edge] = 255
-    canvas = Image.fromarray(mixed, "RGB")
-    draw = ImageDraw.Draw(canvas)
-    for i, name in enumerate(names):
-        y = 4 + 14 * i
-        draw.rectangle((4, y, 14, y + 10), fill=tuple(int(c) for c in palette[i + 1]))
-        draw.text((18, y - 1), f"{i + 1} {name}", fill=(255, 255, 255))
-    return canvas
-
-
 def _parts(client: PoseClient, args: argparse.Namespace) -> int:
     with client.session(args.category, template_id=args.template_id) as s:
         parts = s.transfer_parts(args.image, args.box)
     with open(args.out, "wb") as f:
         f.write(parts.label_png)
     if args.overlay:
-        rgb = load_rgb(args.image)
-        _parts_overlay(rgb, parts.labels, parts.part_names).save(args.overlay)
+        from ispa_client.overlay import render_parts_overlay, save_picture
+
+        side = None if args.full_resolution else DEFAULT_MAX_SIDE
+        picture = render_parts_overlay(load_rgb(args.image), parts.labels, parts.part_names,
+                                       max_side=side)  # fmt: skip
+        save_picture(picture, args.overlay)
     counts = np.bincount(parts.labels.ravel(), minlength=len(parts.part_names) + 1)
     pixels = {name: int(counts[i + 1]) for i, name in enumerate(parts.part_names)}
     if args.json:

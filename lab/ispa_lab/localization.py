@@ -159,39 +159,49 @@ def clip_box(b: Box, shape: tuple[int, ...]) -> Box:
 
 
 def strip_image(
-    reference: np.ndarray, episode: Episode, tile: int = 160, captions: bool = True
+    reference: np.ndarray, episode: Episode, tile: int = 240, captions: bool = True
 ) -> np.ndarray:
     """A strip picture: the reference, then the camera's view at every step.
 
+    Each tile has a two-line caption under it (the camera's viewpoint; the move it was
+    told to make), its letters a tenth of the tile high and outlined, so that they read
+    at the strip's own size.
+
     Returns
     -------
-    (tile + 20, (1 + n)·tile, 3) uint8, captions (viewpoint, move) under each tile.
+    (tile + caption, (1 + n)·tile, 3) uint8
     """
+    from PIL import Image, ImageDraw
+
+    from ispa_client.overlay import draw_text
+
     tiles = [reference] + list(episode.frames)
-    labels = ["reference"]
+    labels = [("reference", "")]
     for i, s in enumerate(episode.steps):
         c, m = s.camera, s.move
-        text = f"{i}: {c.azimuth:.0f}/{c.elevation:.0f}/{c.tilt:.0f}"
-        if s.moved:
-            text += f" -> {m[0]:+.0f},{m[1]:+.0f},{m[2]:+.0f}"
-        labels.append(text)
+        move = f"move {m[0]:+.0f} {m[1]:+.0f} {m[2]:+.0f}" if s.moved else "stop"
+        labels.append((f"{i}: {c.azimuth:.0f}/{c.elevation:.0f}/{c.tilt:.0f}", move))
     if len(labels) < len(tiles):
         f = episode.final
-        labels.append(f"end: {f.azimuth:.0f}/{f.elevation:.0f}/{f.tilt:.0f}")
-    pad = 20 if captions else 0
+        labels.append((f"end: {f.azimuth:.0f}/{f.elevation:.0f}/{f.tilt:.0f}", ""))
+    px = max(12, tile // 10)
+    pad = (2 * px + px // 2 + 4) if captions else 0
     out = np.zeros((tile + pad, tile * len(tiles), 3), np.uint8)
-    for i, (img, text) in enumerate(zip(tiles, labels, strict=True)):
+    for i, img in enumerate(tiles):
         h, w = img.shape[:2]
         s = tile / max(h, w)
         small = cv2.resize(img, (max(1, round(w * s)), max(1, round(h * s))))
         y, x = (tile - small.shape[0]) // 2, i * tile + (tile - small.shape[1]) // 2
         out[y : y + small.shape[0], x : x + small.shape[1]] = small
-        if captions:
-            cv2.putText(
-                out, text, (i * tile + 3, tile + 14), cv2.FONT_HERSHEY_SIMPLEX, 0.33,
-                (255, 255, 255), 1, cv2.LINE_AA,
-            )  # fmt: skip
-    return out
+    if not captions:
+        return out
+    canvas = Image.fromarray(out, "RGB")
+    draw = ImageDraw.Draw(canvas)
+    for i, (first, second) in enumerate(labels):
+        draw_text(draw, (i * tile + 4, tile + 2), first, px)
+        if second:
+            draw_text(draw, (i * tile + 4, tile + 2 + px + px // 4), second, px)
+    return np.asarray(canvas)
 
 
 @dataclass

@@ -8,6 +8,7 @@ plainly resampled binary mask is a staircase of render pixels; these tests fail 
 
 from __future__ import annotations
 
+import dataclasses
 import io
 
 import cv2
@@ -75,7 +76,7 @@ def test_overlay_outline_follows_the_mask_at_the_photos_resolution(size: tuple[i
     h, w = size
     mask = _disc(size, w / 2, h / 2, h / 3)
     photo = np.full((h, w, 3), 40, np.uint8)
-    out = np.asarray(render_overlay(photo, _result(mask)))
+    out = np.asarray(render_overlay(photo, _result(mask), max_side=None))
     assert out.shape == (h, w, 3)
     drawn = np.all(out == _OUTLINE, axis=-1)
     # Along the row through the centre, the outline crosses the right edge of the disc
@@ -135,3 +136,71 @@ def test_the_silhouette_of_a_large_photo_is_rendered_again_at_its_resolution(
     ideal = _disc((side, side), xs.mean(), ys.mean(), radius)
     assert (sil & ideal).sum() / (sil | ideal).sum() > 0.99
     assert _outline_length(sil) / (2 * np.pi * radius) < 1.02
+
+
+def _stepped(mask: np.ndarray) -> AlignmentResult:
+    from ispa_client.types import AlignmentStep, StepTimings, ViewpointDelta
+
+    r = _result(mask)
+    views = [Viewpoint(10.0 + 8 * i, 5.0 + i, 0.5 * i, 2.2) for i in range(4)]
+    steps = tuple(
+        AlignmentStep(index=i, rendered=views[i], delta=ViewpointDelta(8.0, 1.0, 0.5),
+                      updated=views[i + 1], timings=StepTimings(0, 0, 0))  # fmt: skip
+        for i in range(3)
+    )
+    return dataclasses.replace(r, trajectory=steps, iterations=3, coarse=views[0])
+
+
+def _drawn(out: np.ndarray, box: tuple[int, int, int, int], colour: tuple[int, int, int]) -> int:
+    x0, y0, x1, y1 = box
+    return int(np.all(out[y0:y1, x0:x1] == colour, axis=-1).sum())
+
+
+def test_a_phone_photo_overlay_is_readable_small_and_quick(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """A 4000 x 3000 photo: the written picture is 1600 px wide, its caption at least 2.5 %
+    of the shorter side high and its plot a third of the width, both drawn where the
+    layout says; as JPEG it is well under 2 MB, and drawing takes well under a second."""
+    import time
+
+    from ispa_client.overlay import _SERIES, _TEXT, save_picture
+
+    h, w = 3000, 4000
+    rng = np.random.default_rng(0)
+    photo = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)  # busy, like a real photo
+    result = _stepped(_disc((h, w), w / 2, h / 2, h / 3))
+    t0 = time.perf_counter()
+    img = render_overlay(photo, result, (800, 400, 3200, 2700))
+    path = save_picture(img, tmp_path / "overlay.jpg")
+    elapsed = time.perf_counter() - t0
+    layout = img.info["layout"]
+    assert img.size == (1600, 1200) == (layout.width, layout.height)
+    assert layout.text_px >= 0.025 * 1200
+    x0, y0, x1, y1 = layout.caption
+    assert y1 - y0 >= 0.025 * 1200 and x1 - x0 > 8 * layout.text_px
+    out = np.asarray(img)
+    assert _drawn(out, layout.caption, _TEXT) > 20 * layout.text_px  # letters, not a gap
+    assert layout.plot is not None
+    px0, py0, px1, py1 = layout.plot
+    assert px1 - px0 >= 0.30 * 1600 and py1 - py0 >= 0.15 * 1200
+    for _name, colour in _SERIES:
+        assert _drawn(out, layout.plot, colour) > 100
+    with Image.open(path) as back:
+        assert back.format == "JPEG" and back.size == (1600, 1200)
+    assert path.stat().st_size < 2_000_000
+    assert elapsed < 2.0, elapsed  # < 1 s on the development machine; slack for CI
+    full = render_overlay(photo, result, max_side=None)
+    assert full.size == (w, h) and full.info["layout"].text_px >= 0.025 * h
+
+
+def test_the_parts_overlay_has_a_legend_sized_with_the_photo() -> None:
+    from ispa_client.overlay import render_parts_overlay
+
+    h, w = 3000, 4000
+    labels = np.zeros((h, w), np.uint8)
+    labels[1000:2000, 1000:2000] = 1
+    labels[2000:2600, 1000:2000] = 2
+    img = render_parts_overlay(np.full((h, w, 3), 120, np.uint8), labels, ["seat", "legs"])
+    layout = img.info["layout"]
+    assert img.size == (1600, 1200) and layout.legend is not None
+    x0, y0, x1, y1 = layout.legend
+    assert y1 - y0 >= 2 * 0.025 * 1200 and x1 - x0 >= 2 * layout.text_px
