@@ -10,7 +10,7 @@ PROTO := proto/ispa/pose/v1/pose.proto
 needs = @test -e $(1) || { echo "make $@: $(1) is missing: run 'make $(2)' first" >&2; exit 1; }
 
 .PHONY: help setup apt venv serve test test-full grpcurl lint typecheck proto proto-check data sweethome3d sweethome3d-nonfree cache-nonfree eval-nonfree generated heldout-generated eval-generated templates cache-generated train-sh3d \
-        cache train export ensemble generated-scorer train-scorer reliability eval eval-real sweep eval-plain eval-apps bench bench-render test-container clean
+        cache train export ensemble generated-scorer train-scorer reliability eval eval-real sweep eval-plain eval-apps foreground eval-parts bench bench-render test-container clean
 
 help: ## List the targets
 	@grep -hE '^[a-zA-Z0-9_-]+:.*## ' $(MAKEFILE_LIST) | awk 'BEGIN {FS = ":.*## "} {printf "  \033[36m%-20s\033[0m %s\n", $$1, $$2}'
@@ -297,6 +297,29 @@ reliability: sweethome3d-nonfree $(PLAIN_BACKGROUNDS)/.made ## Fit the reliabili
 eval-apps: sweethome3d ## Measure the applications (localization, part transfer) on held-out meshes; writes build/localize.json, build/parts.json
 	$(PY) -m ispa_lab.applications_eval localize --episodes 50 --survey 12 --survey 0 --strips build/strips --n-strips 1 --json build/localize.json & \
 	$(PY) -m ispa_lab.applications_eval parts --images 50 --with-truth --json build/parts.json & wait
+
+# The foreground network of part transfer (ispa_train.foreground): synthetic photos of the training
+# meshes over two thirds of the indoor room photos (FG_BACKGROUNDS; the other third is held out for
+# eval-parts), painted with FG_TEXTURES; both folders are training-only and never committed.
+FG_BACKGROUNDS ?= ../shared/backgrounds-indoor
+FG_TEXTURES ?= ../shared/textures
+FG_RUN ?= runs/foreground
+build/bg-indoor/.made:
+	@test -d $(FG_BACKGROUNDS) || { echo "no $(FG_BACKGROUNDS): name a folder of indoor photos, FG_BACKGROUNDS=DIR" >&2; exit 1; }
+	mkdir -p build/bg-indoor/train build/bg-indoor/eval
+	i=0; for f in $$(ls $(FG_BACKGROUNDS) | grep -iE '\.(jpe?g|png)$$' | sort); do \
+	  if [ $$((i % 3)) = 0 ]; then d=eval; else d=train; fi; ln -sf $$(realpath $(FG_BACKGROUNDS)/$$f) build/bg-indoor/$$d/$$f; i=$$((i+1)); \
+	done
+	touch $@
+foreground: sweethome3d build/bg-indoor/.made ## Train the foreground network of part transfer and add it to models/ (~35 min; resumable)
+	for s in 0 1; do $(PY) -m ispa_train.foreground data --out data/cache/foreground-$$s.npz --count 4000 --seed $$s \
+	  --backgrounds build/bg-indoor/train $(if $(wildcard $(FG_TEXTURES)),--textures $(FG_TEXTURES)) & done; wait
+	$(PY) -m ispa_train.foreground train data/cache/foreground-0.npz data/cache/foreground-1.npz --run $(FG_RUN)
+	$(PY) -m ispa_train.foreground export $(FG_RUN) --models models
+
+eval-parts: sweethome3d build/bg-indoor/.made ## Part transfer's object mask and parts on held-out shapes over held-out indoor photos, against GrabCut alone; writes build/parts-indoor*.json
+	$(PY) -m ispa_lab.applications_eval parts --images 50 --backgrounds build/bg-indoor/eval --json build/parts-indoor.json & \
+	$(PY) -m ispa_lab.applications_eval parts --images 50 --backgrounds build/bg-indoor/eval --silhouette grabcut --json build/parts-indoor-grabcut.json & wait
 
 bench-render: venv ## Render benchmark: per-frame time at 128² and 224², creation and warm-up
 	$(VENV)/bin/ispa-bench-render

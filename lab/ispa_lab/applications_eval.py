@@ -70,7 +70,7 @@ from ispa_pose.meshes import merged_mesh, to_scene
 from ispa_pose.model_set import ModelSet
 from ispa_pose.part_transfer import DEFAULT_SETTINGS, TransferSettings, transfer_parts
 from ispa_pose.parts import CATEGORIES, label_faces
-from ispa_pose.preprocess import template_render_side
+from ispa_pose.preprocess import Box, template_render_side
 from ispa_pose.rendering import TemplateRenderer
 from ispa_pose.templates import TemplateRegistry
 from ispa_train.importer import read_index
@@ -333,6 +333,37 @@ def iou_counts(pred: np.ndarray, truth: np.ndarray, n_labels: int) -> np.ndarray
     return np.stack([inter, cp + ct - inter])
 
 
+def mask_scores(pred: np.ndarray, truth: np.ndarray) -> tuple[float, float, float]:
+    """IoU, precision and recall of a predicted object mask against the true one."""
+    inter = float(np.logical_and(pred, truth).sum())
+    union = float(np.logical_or(pred, truth).sum())
+    p, t = float(pred.sum()), float(truth.sum())
+    return (inter / union if union else 1.0, inter / p if p else 0.0, inter / t if t else 1.0)
+
+
+def box_mask(box: Box | None, shape: tuple[int, ...]) -> np.ndarray:
+    """The box as an object mask (the whole photo without one)."""
+    m = np.zeros(shape[:2], bool)
+    if box is None:
+        m[:] = True
+        return m
+    x0, y0, x1, y1 = (round(float(v)) for v in (box.x0, box.y0, box.x1, box.y1))
+    m[max(0, y0) : max(0, y1), max(0, x0) : max(0, x1)] = True
+    return m
+
+
+def mask_summary(scores: Sequence[tuple[float, float, float]]) -> dict[str, float]:
+    """Medians of IoU, precision and recall over images."""
+    a = np.asarray(scores, np.float64).reshape(-1, 3)
+    med = np.median(a, axis=0) if len(a) else np.full(3, np.nan)
+    return {
+        "count": len(a),
+        "median_iou": round(float(med[0]), 4),
+        "median_precision": round(float(med[1]), 4),
+        "median_recall": round(float(med[2]), 4),
+    }
+
+
 @dataclass
 class PartsScore:
     """IoU accumulators of one method on one category."""
@@ -394,6 +425,7 @@ def parts_category(
     paste = PartsScore.empty(n_labels)
     truth_scores = {"transfer": PartsScore.empty(n_labels), "paste": PartsScore.empty(n_labels)}
     align_err: list[float] = []
+    fg: dict[str, list[tuple[float, float, float]]] = {"transfer": [], "box": []}
     t0 = time.perf_counter()
     with (
         setup.models.template_renderer(template, setup.image_size) as tr,
@@ -415,6 +447,8 @@ def parts_category(
                 scores[i].add(out.labels, gt)
                 if i == 0:
                     paste.add(out.baseline, gt)
+                    fg["transfer"].append(mask_scores(out.labels > 0, gt > 0))
+                    fg["box"].append(mask_scores(box_mask(box, gt.shape), gt > 0))
             if with_truth:
                 out = transfer_parts(setup.aligner, tr, photo.full, pf, vp, len(names))
                 truth_scores["transfer"].add(out.labels, gt)
@@ -428,6 +462,8 @@ def parts_category(
             {"settings": asdict(s), **scores[i].report(names)} for i, s in enumerate(candidates)
         ],
         "paste_baseline": paste.report(names),
+        "foreground": {k: mask_summary(v) for k, v in fg.items()},
+        "foreground_iou": {k: [round(x[0], 4) for x in v] for k, v in fg.items()},
         "seconds": round(time.perf_counter() - t0, 1),
     }
     if with_truth:
@@ -438,7 +474,7 @@ def parts_category(
 TUNING_GRID: dict[str, Sequence[Any]] = {
     "window_px": (8.0, 14.0, 24.0),
     "temperature": (0.02, 0.05, 0.1, float("inf")),
-    "silhouette": ("grabcut", "render"),
+    "silhouette": ("object", "net", "grabcut", "render"),
     "superpixels": (0, 150, 300),
     "vote": ("mass", "median"),
     "fit_box": (False, True),
@@ -487,6 +523,17 @@ def markdown_parts(rep: dict[str, Any]) -> str:
         for n in r["part_names"]:
             rows.append(f"| {c} | {n} | {t['iou'][n]:.3f} | {p['iou'][n]:.3f} |")
         rows.append(f"| {c} | **mean** | **{t['miou']:.3f}** | **{p['miou']:.3f}** |")
+    rows += [
+        "",
+        "| category | object mask: median IoU / precision / recall | the box as the mask |",
+        "|---|---|---|",
+    ]
+    for c, r in rep["categories"].items():
+        cells = [
+            f"{f['median_iou']:.3f} / {f['median_precision']:.3f} / {f['median_recall']:.3f}"
+            for f in (r["foreground"]["transfer"], r["foreground"]["box"])
+        ]
+        rows.append(f"| {c} | " + " | ".join(cells) + " |")
     return "\n".join(rows)
 
 
@@ -546,6 +593,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--images", type=int, default=50, help="per category")
     p.add_argument("--tune", action="store_true", help="score a settings grid on train meshes")
     p.add_argument("--with-truth", action="store_true", help="also transfer from the true view")
+    p.add_argument(
+        "--silhouette", choices=("object", "net", "grabcut", "render"), default=None,
+        help="how the object's mask is cut (TransferSettings.silhouette; default: the "
+        "default settings')",
+    )  # fmt: skip
     return ap
 
 
@@ -603,7 +655,10 @@ def main(argv: list[str] | None = None) -> None:
             f"controller {m}:\n" + markdown_localization(rep["controllers"][m]) for m in modes
         )
     else:
-        candidates = tuning_candidates(TUNING_GRID) if a.tune else [DEFAULT_SETTINGS]
+        first = DEFAULT_SETTINGS
+        if a.silhouette:
+            first = replace(first, silhouette=a.silhouette)
+        candidates = tuning_candidates(TUNING_GRID) if a.tune else [first]
         split = "train" if a.tune else "test"
         config.update(images=a.images, split=split)
         for c in cats:
@@ -614,7 +669,22 @@ def main(argv: list[str] | None = None) -> None:
             log.info("%s: %.0f s", c, rep["categories"][c]["seconds"])
         if a.tune:
             rep["tuning"] = tuning_table(rep, candidates)
+        rep["foreground"] = {
+            k: round(
+                float(
+                    np.median(
+                        [x for c in rep["categories"].values() for x in c["foreground_iou"][k]]
+                    )
+                ),
+                4,
+            )  # fmt: skip
+            for k in ("transfer", "box")
+        }
         table = markdown_parts(rep)
+        table += (
+            f"\n\nall categories: object mask median IoU {rep['foreground']['transfer']:.3f}, "
+            f"the box {rep['foreground']['box']:.3f}"
+        )
     if a.json:
         a.json.parent.mkdir(parents=True, exist_ok=True)
         a.json.write_text(json.dumps(rep, indent=1))

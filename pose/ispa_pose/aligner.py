@@ -424,12 +424,15 @@ class Aligner:
         direct: bool = False,
         input_size: int = INPUT_SIZE,
         reliability: Reliability | None = None,
+        foreground: bool = False,
     ) -> None:
         self.runner = runner
         self.reliability_model = reliability
         self.input_size = input_size
         self.tilt_sign = tilt_sign
         self.has_direct = direct
+        self.has_foreground = foreground
+        """The model set has the foreground network (``ispa_train.foreground``)."""
         self.az_bins, self.el_bins, self.tilt_bins = bins
         centers = self.az_bins.centers_deg()
         self._aligned = np.abs(centers) < ALIGNED_WINDOW_DEG

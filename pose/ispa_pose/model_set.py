@@ -92,6 +92,7 @@ class ModelSet:
             direct="direct" in self.networks.names,
             input_size=self.manifest.input_size,
             reliability=self.reliability,
+            foreground="foreground" in self.networks.names,
         )
 
     def template_renderer(

@@ -135,7 +135,9 @@ class NetworkSet:
 
     The manifest's ``baselines`` (the direct classifier, ``direct``) are loaded too when
     it names them: the aligner can start from the direct classifier's estimate
-    (:attr:`~ispa_pose.aligner.AlignOptions.direct_start`).
+    (:attr:`~ispa_pose.aligner.AlignOptions.direct_start`); so are its ``extras`` (the
+    foreground network of part transfer, ``foreground``), which the reliability model's
+    digests do not cover.
 
     Parameters
     ----------
@@ -170,8 +172,12 @@ class NetworkSet:
             opts.inter_op_num_threads = 1
         self._sessions: dict[str, Any] = {}
         baselines = dict(self.manifest.raw.get("baselines") or {})
-        for name in (*NETWORK_NAMES, *sorted(baselines)):
-            entry = files[name] if name in files else baselines[name]
+        # Extras serve other uses than the viewpoint (the foreground network of part
+        # transfer); like baselines they are checked and loaded when named.
+        extras = dict(self.manifest.raw.get("extras") or {})
+        optional = {**baselines, **extras}
+        for name in (*NETWORK_NAMES, *sorted(optional)):
+            entry = files[name] if name in files else optional[name]
             path = self.root / entry["file"]
             if not path.exists():
                 raise ModelSetError(f"missing model file {path}")

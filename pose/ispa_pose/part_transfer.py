@@ -5,8 +5,9 @@ correspondence descriptors F_b are computed.  Every photo location gets a distri
 over the template's parts: a softmax, over the template's on-object cells, of the
 descriptor correlation with the photo's descriptor there plus a spatial prior (the
 two images are aligned, so a part can only have moved a little).  Labels are kept
-inside the object's silhouette (GrabCut seeded by the aligned render and the box); each
-pixel takes its most probable part.  The paper also smooths with superpixels (median
+inside the object's mask (GrabCut seeded by the aligned render, cut in a working frame
+twice the networks' input and resampled smoothly into the photo's pixels; nothing
+farther than a set reach from the render); each pixel takes its most probable part.  The paper also smooths with superpixels (median
 label per region); both that and a probability-mass vote per SLIC region are kept as
 settings, but neither measured better than per-pixel labels on top of the GrabCut
 silhouette (``docs/applications.md``), so the default has no superpixels.  The trivial
@@ -50,8 +51,14 @@ class TransferSettings:
         Softmax temperature on descriptor cosine similarity; ``math.inf`` ignores the
         descriptors (each location takes the labels of the render near it).
     silhouette : str
-        ``"grabcut"`` (GrabCut seeded by the render and the box), or ``"render"`` (the
-        aligned render's own mask, i.e. no segmentation of the photo).
+        ``"object"`` (the object's mask cut by :func:`object_mask` in a
+        :data:`WORK_SIDE`² working frame — GrabCut seeded by the foreground network where
+        the model set has one, else by the aligned render — and resampled smoothly into
+        the photo's pixels; labels only inside it), ``"net"`` (the foreground network's
+        mask alone, no GrabCut), ``"grabcut"`` (GrabCut in the networks' 160² crop, seeded
+        by the render and the box: the earlier default, blocky on large photos and prone
+        to spill onto the background), or ``"render"`` (the aligned render's own mask,
+        i.e. no segmentation of the photo).
     superpixels : int
         Number of SLIC regions to vote in; 0 labels every pixel on its own.
     vote : str
@@ -65,7 +72,7 @@ class TransferSettings:
 
     window_px: float = 8.0
     temperature: float = 0.05
-    silhouette: str = "grabcut"
+    silhouette: str = "object"
     superpixels: int = 0
     vote: str = "mass"
     fit_box: bool = False
@@ -139,6 +146,116 @@ def grabcut_silhouette(
     except cv2.error:
         return prior.astype(bool)
     return (mask == cv2.GC_FGD) | (mask == cv2.GC_PR_FGD)
+
+
+WORK_SIDE = 320
+"""Side of the square working frame the object's mask is cut in, pixels: the photo's
+crop at twice the networks' input, so that thin parts (legs, spindles) keep a few
+pixels; the mask is then resampled smoothly into the photo's own pixels."""
+REACH = 0.12
+"""How far (a share of the working frame) the object may reach beyond the aligned
+render: farther is definite background (the render is where the object is)."""
+
+
+FOREGROUND_SIDE = 128
+"""Input side of the foreground network (``ispa_train.foreground``)."""
+
+
+def foreground_probability(
+    aligner: Aligner, crop_rgb: np.ndarray, prior: np.ndarray
+) -> np.ndarray | None:
+    """The foreground network's probability that each pixel of the photo's crop is the
+    object, given the aligned render's alpha in the same crop (``prior``, [0, 1]); None
+    when the model set has no such network. Same side as the crop."""
+    if not getattr(aligner, "has_foreground", False):
+        return None
+    side = crop_rgb.shape[0]
+    s = FOREGROUND_SIDE
+    rgb = cv2.resize(crop_rgb, (s, s), interpolation=cv2.INTER_AREA).astype(np.float32)
+    pr = cv2.resize(prior.astype(np.float32), (s, s), interpolation=cv2.INTER_AREA)
+    x = np.concatenate([((rgb - 127.0) / 128.0).transpose(2, 0, 1), pr[None]], 0)[None]
+    logit = aligner.runner.run("foreground", {"image": x})["logit"][0, 0]
+    prob = 1.0 / (1.0 + np.exp(-logit))
+    return cv2.resize(prob.astype(np.float32), (side, side), interpolation=cv2.INTER_LINEAR)
+
+
+def object_mask(
+    rgb: np.ndarray,
+    pf: PhotoFeatures,
+    prior: np.ndarray,
+    matrix: np.ndarray,
+    probability: np.ndarray | None = None,
+    refine: bool = True,
+) -> np.ndarray:
+    """The object's mask in the working frame (``matrix``: photo → working frame),
+    GrabCut seeded by the aligned render's alpha there (``prior``).
+
+    The render's eroded interior is foreground, its dilated surroundings probable
+    foreground, a ring around them probable background, and what lies farther than
+    :data:`REACH` from the render, outside the photo or outside its crop definite
+    background: the mask cannot spill onto a floor or a wall far from the object.
+
+    With the foreground network's ``probability`` (same frame) the seeds are its answer
+    instead (sure above 0.9 or below 0.1, probable either side of 0.5), and ``refine``
+    False takes it as it is, without GrabCut.
+    """
+    side = prior.shape[0]
+    crop = cv2.warpAffine(rgb, matrix, (side, side), flags=cv2.INTER_AREA
+                          if matrix[0, 0] < 1.0 else cv2.INTER_LINEAR)  # fmt: skip
+    h, w = pf.shape
+    inside = (
+        cv2.warpAffine(np.ones((h, w), np.uint8), matrix, (side, side), flags=cv2.INTER_NEAREST) > 0
+    )
+    k = max(3, side // 64) | 1
+    ker = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))
+    if probability is not None:
+        if not refine:
+            return (probability > 0.5) & inside
+        obj = (probability > 0.5).astype(np.uint8)
+        mask = np.full((side, side), cv2.GC_BGD, np.uint8)
+        mask[probability > 0.1] = cv2.GC_PR_BGD
+        mask[probability > 0.5] = cv2.GC_PR_FGD
+        mask[probability > 0.9] = cv2.GC_FGD
+    else:
+        obj = (prior > 0.5).astype(np.uint8)
+        if obj.sum() < 20:
+            return obj.astype(bool)
+        reach = max(3, int(REACH * side)) | 1
+        far = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (reach, reach))
+        mask = np.full((side, side), cv2.GC_BGD, np.uint8)
+        mask[cv2.dilate(obj, far) > 0] = cv2.GC_PR_BGD
+        mask[cv2.dilate(obj, ker, iterations=2) > 0] = cv2.GC_PR_FGD
+        core = cv2.erode(obj, ker, iterations=2) > 0
+        mask[core] = cv2.GC_FGD if core.sum() > 50 else cv2.GC_PR_FGD
+    mask[~inside] = cv2.GC_BGD
+    if obj.sum() < 20:
+        return obj.astype(bool) & inside
+    if not ((mask == cv2.GC_BGD) | (mask == cv2.GC_PR_BGD)).any():
+        return obj.astype(bool)
+    bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
+    cv2.setRNGSeed(0)  # GrabCut's k-means: the same photo always gets the same mask
+    try:
+        cv2.grabCut(np.ascontiguousarray(crop), mask, (0, 0, 1, 1), bgd, fgd, 3,
+                    cv2.GC_INIT_WITH_MASK)  # fmt: skip
+    except cv2.error:
+        return obj.astype(bool)
+    fg = ((mask == cv2.GC_FGD) | (mask == cv2.GC_PR_FGD)).astype(np.uint8)
+    # Keep the pieces that touch the render (GrabCut also takes look-alike background
+    # blobs inside the reach).
+    n, comp = cv2.connectedComponents(fg)
+    if n > 2:
+        touching = np.unique(comp[(fg > 0) & (cv2.dilate(obj, ker) > 0)])
+        fg = np.isin(comp, touching[touching > 0]).astype(np.uint8)
+    return fg > 0
+
+
+def to_photo_mask(mask: np.ndarray, matrix: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """A working-frame mask in the photo's pixels, resampled smoothly (a curve, not a
+    staircase of working pixels, on photos far larger than the working frame)."""
+    h, w = shape
+    inv = cv2.invertAffineTransform(matrix)
+    soft = cv2.GaussianBlur(mask.astype(np.float32), (0, 0), 0.7)
+    return cv2.warpAffine(soft, inv, (w, h), flags=cv2.INTER_LINEAR, borderValue=0) > 0.5
 
 
 def _slic(rgb: np.ndarray, keep: np.ndarray, n: int) -> np.ndarray:
@@ -290,7 +407,10 @@ def transfer_parts(
         Number of parts of the template (labels are 1..n_parts).
     settings : TransferSettings
     """
-    if settings.silhouette not in ("grabcut", "render") or settings.vote not in ("mass", "median"):
+    if settings.silhouette not in ("object", "net", "grabcut", "render") or settings.vote not in (
+        "mass",
+        "median",
+    ):
         raise ValueError(f"unknown transfer settings {settings}")
     t0 = time.perf_counter()
     vp = Viewpoint(viewpoint.azimuth, viewpoint.elevation, viewpoint.tilt, DEFAULT_DISTANCE)
@@ -313,7 +433,20 @@ def transfer_parts(
         fb = aligner.runner.run("correspondence", {"image": image[None]})["descriptors"][0]
     t3 = time.perf_counter()
     crop_rgb = warp(rgb, pf.matrix, size)
-    if settings.silhouette == "grabcut":
+    sil_w = m_w = None
+    if settings.silhouette in ("object", "net"):
+        work = WORK_SIDE / size
+        m_w = pf.matrix * work
+        prob = foreground_probability(aligner, crop_rgb, warp(r.alpha, m_t, size))
+        prob_w = None
+        if prob is not None:
+            prob_w = cv2.resize(prob, (WORK_SIDE, WORK_SIDE), interpolation=cv2.INTER_LINEAR)
+        sil_w = object_mask(
+            rgb, pf, warp(r.alpha, m_t * work, WORK_SIDE), m_w, prob_w,
+            refine=settings.silhouette == "object",
+        )  # fmt: skip
+        sil = cv2.resize(sil_w.astype(np.float32), (size, size), interpolation=cv2.INTER_AREA) > 0.5
+    elif settings.silhouette == "grabcut":
         h, w = pf.shape
         inside = warp(np.ones((h, w), np.uint8), pf.matrix, size, nearest=True) > 0
         sil = grabcut_silhouette(crop_rgb, paste_alpha, inside)
@@ -342,6 +475,33 @@ def transfer_parts(
     def to_photo(img: np.ndarray) -> np.ndarray:
         return cv2.warpAffine(img, inv, (w, h), flags=cv2.INTER_NEAREST, borderValue=0)
 
+    if sil_w is not None and m_w is not None:
+        # Labels decided in the working frame (probabilities resampled smoothly), kept
+        # inside the object's mask at the photo's resolution.
+        photo_mask = to_photo_mask(sil_w, m_w, (h, w))
+        if settings.superpixels == 0 and probs[..., 1:].any():
+            up = cv2.resize(probs, (WORK_SIDE, WORK_SIDE), interpolation=cv2.INTER_LINEAR)
+            up = up.reshape(WORK_SIDE, WORK_SIDE, -1)
+            labels_w = (np.argmax(up[..., 1:], axis=-1) + 1).astype(np.uint8)
+        else:
+            labels_w = cv2.resize(
+                labels_crop, (WORK_SIDE, WORK_SIDE), interpolation=cv2.INTER_NEAREST
+            )
+        labels_w = np.where(sil_w, labels_w, 0).astype(np.uint8)
+        grown = cv2.dilate(labels_w, np.ones((3, 3), np.uint8))  # the mask's resampled rim
+        labels_w = np.where(labels_w > 0, labels_w, grown).astype(np.uint8)
+        inv_w = cv2.invertAffineTransform(m_w)
+        labels = cv2.warpAffine(labels_w, inv_w, (w, h), flags=cv2.INTER_NEAREST, borderValue=0)
+        labels = np.where(photo_mask, labels, 0).astype(np.uint8)
+        if not probs[..., 1:].any():
+            labels[:] = 0
+        return PartLabels(
+            labels=labels,
+            baseline=to_photo(paste),
+            silhouette=photo_mask,
+            render_ms=(t1 - t0) * 1000,
+            inference_ms=(t3 - t2) * 1000,
+        )
     return PartLabels(
         labels=to_photo(labels_crop),
         baseline=to_photo(paste),

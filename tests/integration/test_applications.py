@@ -109,6 +109,28 @@ def test_transfer_parts_labels_the_object_in_the_image_frame(
     assert (fg & truth).sum() / (fg | truth).sum() > 0.5
 
 
+def test_transferred_parts_stay_on_the_object(server: RunningServer) -> None:
+    """Over busy background photos, the pixels TransferParts labels lie on the object: on
+    twelve held-out photos (three per category) the labelled mask overlaps the true object
+    by a median IoU of at least 0.75, and beats the box taken as the mask by 0.2."""
+    ious, boxes = [], []
+    cases = [(c, i) for c in ("chair", "sofa", "diningtable", "bed") for i in range(3)]
+    with PoseClient(server.target, timeout=60) as client:
+        for k, (category, index) in enumerate(cases):
+            vp = ServerViewpoint((35.0, -50.0, 140.0)[index], 15.0, 0.0, 3.0)
+            p = heldout_with_parts(category, vp, seed=3 + k, index=index)
+            with client.session(category) as s:
+                r = s.transfer_parts(p.rgb, p.box)
+            fg, truth = r.labels > 0, p.parts > 0
+            ious.append((fg & truth).sum() / max((fg | truth).sum(), 1))
+            bm = np.zeros_like(truth)
+            x0, y0, x1, y1 = (round(v) for v in p.box)
+            bm[y0:y1, x0:x1] = True
+            boxes.append((bm & truth).sum() / max((bm | truth).sum(), 1))
+    assert np.median(ious) >= 0.75, ious
+    assert np.median(ious) >= np.median(boxes) + 0.2, (ious, boxes)
+
+
 def test_transfer_parts_status_codes(stub: pose_pb2_grpc.PoseServiceStub) -> None:
     sid = stub.CreateSession(
         pose_pb2.CreateSessionRequest(
@@ -199,7 +221,8 @@ def test_cli_localize_simulate_writes_a_strip_and_parts_an_overlay(
     assert out["start"] == {"azimuth": 50.0, "elevation": 10.0, "tilt": 0.0}
     with Image.open(strip) as im:
         n = 1 + len(out["steps"]) + (0 if out["converged"] else 1)
-        assert im.size == (160 * n, 180) and im.mode == "RGB"
+        # 240-px tiles with two caption lines under them, each a tenth of a tile high.
+        assert im.size[0] == 240 * n and im.size[1] >= 240 + 2 * 24 and im.mode == "RGB"
 
     assert cli_main(argv[:-1]) == 0  # the same run, human-readable
     text = capsys.readouterr().out

@@ -39,6 +39,7 @@ import argparse
 import copy
 import json
 import logging
+import shutil
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -388,6 +389,10 @@ def ensemble(roots: list[Path], out: Path) -> dict[str, Any]:
         "tilt": TILT_CONVENTION,
         "rotation": "R = Rz(tilt) Rx(elevation - 90) Rz(-azimuth), world to camera",
     }
+    # Extras (the foreground network of part transfer) are not ensembled: the first
+    # member's files come along as they are.
+    for entry in (manifest.get("extras") or {}).values():
+        shutil.copyfile(members[0].root / entry["file"], out / entry["file"])
     # The loop's served settings (LoopSettings) were measured for the members: kept when they
     # all agree, else dropped (the library's defaults) until make sweep measures the ensemble.
     loops = [m.manifest.raw.get("loop") for m in members]

@@ -234,6 +234,18 @@ def export(
         "training": meta,
         **(extra or {}),
     }
+    # The foreground network of part transfer does not depend on these networks: an
+    # export over a folder that has one keeps it (the loop's settings are not kept: they
+    # are measured for the networks, make sweep MODEL_CARD=1).
+    old = out / "manifest.json"
+    if old.exists():
+        kept = {
+            name: entry
+            for name, entry in (json.loads(old.read_text()).get("extras") or {}).items()
+            if (out / entry["file"]).exists()
+        }
+        if kept:
+            manifest["extras"] = kept
     (out / "manifest.json").write_text(json.dumps(manifest, indent=1))
     if discard_stale(out, Manifest(manifest).network_digests):
         log.info("removed %s: fitted for the networks this export replaced (make reliability "
