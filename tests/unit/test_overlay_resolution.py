@@ -144,8 +144,13 @@ def _stepped(mask: np.ndarray) -> AlignmentResult:
     r = _result(mask)
     views = [Viewpoint(10.0 + 8 * i, 5.0 + i, 0.5 * i, 2.2) for i in range(4)]
     steps = tuple(
-        AlignmentStep(index=i, rendered=views[i], delta=ViewpointDelta(8.0, 1.0, 0.5),
-                      updated=views[i + 1], timings=StepTimings(0, 0, 0))  # fmt: skip
+        AlignmentStep(
+            index=i,
+            rendered=views[i],
+            delta=ViewpointDelta(8.0, 1.0, 0.5),
+            updated=views[i + 1],
+            timings=StepTimings(0, 0, 0),
+        )  # fmt: skip
         for i in range(3)
     )
     return dataclasses.replace(r, trajectory=steps, iterations=3, coarse=views[0])

@@ -124,7 +124,8 @@ def make_data(a: argparse.Namespace) -> None:
             for t in templates.values():
                 t.close()
     data = [np.load(p) for p in parts]
-    np.savez(out, **{k: np.concatenate([d[k] for d in data]) for k in ("rgb", "prior", "mask")})
+    arrays = {k: np.concatenate([d[k] for d in data]) for k in ("rgb", "prior", "mask")}
+    np.savez(out, rgb=arrays["rgb"], prior=arrays["prior"], mask=arrays["mask"])
     for p in parts:
         p.unlink()
     log.info("wrote %s", out)
