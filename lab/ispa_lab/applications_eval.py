@@ -53,6 +53,9 @@ from ispa_lab.evaluate import (
     PHOTO_DISTANCE,
     PHOTO_SIZE,
     appearance_symmetry,
+    box_mask,
+    mask_scores,
+    mask_summary,
     randomize_untextured,
 )
 from ispa_lab.localization import (
@@ -70,7 +73,7 @@ from ispa_pose.meshes import merged_mesh, to_scene
 from ispa_pose.model_set import ModelSet
 from ispa_pose.part_transfer import DEFAULT_SETTINGS, TransferSettings, transfer_parts
 from ispa_pose.parts import CATEGORIES, label_faces
-from ispa_pose.preprocess import Box, template_render_side
+from ispa_pose.preprocess import template_render_side
 from ispa_pose.rendering import TemplateRenderer
 from ispa_pose.templates import TemplateRegistry
 from ispa_train.importer import read_index
@@ -331,37 +334,6 @@ def iou_counts(pred: np.ndarray, truth: np.ndarray, n_labels: int) -> np.ndarray
     cp = np.bincount(p, minlength=n_labels)[:n_labels]
     ct = np.bincount(t, minlength=n_labels)[:n_labels]
     return np.stack([inter, cp + ct - inter])
-
-
-def mask_scores(pred: np.ndarray, truth: np.ndarray) -> tuple[float, float, float]:
-    """IoU, precision and recall of a predicted object mask against the true one."""
-    inter = float(np.logical_and(pred, truth).sum())
-    union = float(np.logical_or(pred, truth).sum())
-    p, t = float(pred.sum()), float(truth.sum())
-    return (inter / union if union else 1.0, inter / p if p else 0.0, inter / t if t else 1.0)
-
-
-def box_mask(box: Box | None, shape: tuple[int, ...]) -> np.ndarray:
-    """The box as an object mask (the whole photo without one)."""
-    m = np.zeros(shape[:2], bool)
-    if box is None:
-        m[:] = True
-        return m
-    x0, y0, x1, y1 = (round(float(v)) for v in (box.x0, box.y0, box.x1, box.y1))
-    m[max(0, y0) : max(0, y1), max(0, x0) : max(0, x1)] = True
-    return m
-
-
-def mask_summary(scores: Sequence[tuple[float, float, float]]) -> dict[str, float]:
-    """Medians of IoU, precision and recall over images."""
-    a = np.asarray(scores, np.float64).reshape(-1, 3)
-    med = np.median(a, axis=0) if len(a) else np.full(3, np.nan)
-    return {
-        "count": len(a),
-        "median_iou": round(float(med[0]), 4),
-        "median_precision": round(float(med[1]), 4),
-        "median_recall": round(float(med[2]), 4),
-    }
 
 
 @dataclass

@@ -30,7 +30,7 @@ import logging
 import math
 import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -255,7 +255,7 @@ def best_hypothesis_error(o: Outcome, symmetry: int = 1) -> float:
 
 
 MISS_DEG = 30.0
-NOT_CATEGORIES = ("mean", "config", "pooled")
+NOT_CATEGORIES = ("mean", "config", "pooled", "parts_foreground")
 """Report keys that are not categories."""
 
 
@@ -268,6 +268,39 @@ class LabelledPhoto:
     image: np.ndarray  # (H, W, 3) uint8 RGB
     truth: Viewpoint
     box: Box | None
+    mask: np.ndarray | None = None
+    """(H, W) bool: the object's pixels (``labels.json``'s ``mask``, a PNG), or None."""
+
+
+def mask_scores(pred: np.ndarray, truth: np.ndarray) -> tuple[float, float, float]:
+    """IoU, precision and recall of a predicted object mask against the true one."""
+    inter = float(np.logical_and(pred, truth).sum())
+    union = float(np.logical_or(pred, truth).sum())
+    p, t = float(pred.sum()), float(truth.sum())
+    return (inter / union if union else 1.0, inter / p if p else 0.0, inter / t if t else 1.0)
+
+
+def box_mask(box: Box | None, shape: tuple[int, ...]) -> np.ndarray:
+    """The box as an object mask (the whole photo without one)."""
+    m = np.zeros(shape[:2], bool)
+    if box is None:
+        m[:] = True
+        return m
+    x0, y0, x1, y1 = (round(float(v)) for v in (box.x0, box.y0, box.x1, box.y1))
+    m[max(0, y0) : max(0, y1), max(0, x0) : max(0, x1)] = True
+    return m
+
+
+def mask_summary(scores: Sequence[tuple[float, float, float]]) -> dict[str, float]:
+    """Medians of IoU, precision and recall over images."""
+    a = np.asarray(scores, np.float64).reshape(-1, 3)
+    med = np.median(a, axis=0) if len(a) else np.full(3, np.nan)
+    return {
+        "count": len(a),
+        "median_iou": round(float(med[0]), 4),
+        "median_precision": round(float(med[1]), 4),
+        "median_recall": round(float(med[2]), 4),
+    }
 
 
 def read_labelled_photos(folder: Path, categories: list[str] | None = None) -> list[LabelledPhoto]:
@@ -301,10 +334,21 @@ def read_labelled_photos(folder: Path, categories: list[str] | None = None) -> l
         truth = Viewpoint(
             float(lab["azimuth"]), float(lab["elevation"]), float(lab.get("tilt", 0.0))
         ).wrapped()
+        mask = None
+        if lab.get("mask") is not None:
+            m = cv2.imread(str(folder / str(lab["mask"])), cv2.IMREAD_GRAYSCALE)
+            if m is None or m.shape != img.shape[:2]:
+                raise ValueError(f"{name}: mask must be an image of the photo's size")
+            mask = m > 127
         out.append(
             LabelledPhoto(
-                name, str(lab["category"]), cv2.cvtColor(img, cv2.COLOR_BGR2RGB), truth, box
-            )
+                name,
+                str(lab["category"]),
+                cv2.cvtColor(img, cv2.COLOR_BGR2RGB),
+                truth,
+                box,
+                mask,
+            )  # fmt: skip
         )
     if not out:
         raise ValueError(f"no labelled photos in {folder / 'labels.json'}")
@@ -366,6 +410,10 @@ class Evaluation:
     """Per-category model sets (``--category-models C=DIR``): photos of C are aligned by
     that set instead of ``models`` (per-category networks, the paper's iSPA-Net, against
     one shared set, its iSPA-Net_S)."""
+    parts: bool = False
+    """Transfer the template's parts onto every photo that has a ``mask`` (``--parts``)
+    and score the labelled pixels as the object's mask (:attr:`parts_scores`)."""
+    parts_scores: list[dict[str, Any]] = field(default_factory=list)
     all_steps: bool = False
     """Keep every step of every hypothesis in the outcomes (``--all-steps``): what
     ``ispa_lab.loop_sweep`` needs to replay the loop at fewer iterations, a larger τ or
@@ -520,8 +568,35 @@ class Evaluation:
                     out = self.evaluate_one(tr, category, ph.name, ph.truth, ph.image, ph.box)
                     if misses is not None and geodesic_error_deg(out.final, out.truth) > MISS_DEG:
                         write_miss(misses / f"{Path(ph.name).stem}.png", ph, out, tr)
+                    if self.parts and ph.mask is not None:
+                        self.score_parts(tr, ph, out.final)
             finally:
                 tr.close()
+
+    def score_parts(self, tr: TemplateRenderer, ph: LabelledPhoto, viewpoint: Viewpoint) -> None:
+        """Transfer parts at ``viewpoint`` and score the labelled pixels against the mask."""
+        from ispa_pose.part_transfer import transfer_parts
+
+        assert ph.mask is not None
+        aligner = self.aligner_for(ph.category)
+        pf = aligner.photo_features(ph.image, ph.box)
+        n = len(self.templates.for_category(ph.category).part_names)
+        got = transfer_parts(aligner, tr, ph.image, pf, viewpoint, n)
+        iou, precision, recall = mask_scores(got.labels > 0, ph.mask)
+        self.parts_scores.append({
+            "photo": ph.name, "category": ph.category, "iou": round(iou, 4),
+            "precision": round(precision, 4), "recall": round(recall, 4),
+            "box_iou": round(mask_scores(box_mask(ph.box, ph.mask.shape), ph.mask)[0], 4),
+        })  # fmt: skip
+
+    def parts_report(self) -> dict[str, Any] | None:
+        """The object mask's medians over the photos with a mask, and the box's."""
+        if not self.parts_scores:
+            return None
+        rows = self.parts_scores
+        summary = mask_summary([(r["iou"], r["precision"], r["recall"]) for r in rows])
+        summary["box_median_iou"] = round(float(np.median([r["box_iou"] for r in rows])), 4)
+        return {**summary, "photos": rows}
 
     def report(self, max_iterations: int) -> dict[str, Any]:
         """The JSON report: per category and averaged over categories."""
@@ -774,6 +849,7 @@ def make_evaluation(
         photo_fov_deg=a.photo_fov,
         start_at_truth=a.start_at_truth,
         all_steps=a.all_steps,
+        parts=a.parts,
         **({"category_models": category_models} if category_models else {}),
     )
 
@@ -882,6 +958,12 @@ def main(argv: list[str] | None = None, evaluation: Callable[..., Evaluation] = 
         "hypotheses, scores) as JSON lines",
     )  # fmt: skip
     ap.add_argument(
+        "--parts", action="store_true",
+        help="with --photos: transfer the template's parts onto every photo whose label has "
+        "a mask (a PNG of the object, the photo's size) and report the labelled pixels' IoU, "
+        "precision and recall as the object's mask, beside the box's",
+    )  # fmt: skip
+    ap.add_argument(
         "--all-steps", action="store_true",
         help="with --records, also write every step of every hypothesis (for ispa_lab.loop_sweep)",
     )  # fmt: skip
@@ -961,6 +1043,14 @@ def main(argv: list[str] | None = None, evaluation: Callable[..., Evaluation] = 
         log.info("%s: %d photos in %.0f s", cat, a.count, time.perf_counter() - t0)
     rep = ev.report(a.max_iterations)
     rep["pooled"] = ev.pooled()
+    parts = ev.parts_report()
+    if parts is not None:
+        rep["parts_foreground"] = parts
+        log.info(
+            "object mask of the transferred parts on %d photos: median IoU %.3f (precision "
+            "%.3f, recall %.3f); the box as the mask %.3f", parts["count"], parts["median_iou"],
+            parts["median_precision"], parts["median_recall"], parts["box_median_iou"],
+        )  # fmt: skip
     if a.method == "direct":
         for r in rep.values():
             if "direct" in r:

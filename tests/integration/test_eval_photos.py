@@ -407,3 +407,39 @@ def test_ispa_align_and_ispa_eval_without_loop_flags_give_the_same_answers(
             v = json.loads(capsys.readouterr().out)["viewpoint"]
             served = Viewpoint(v["azimuth"], v["elevation"], v["tilt"])
             assert geodesic_error_deg(served, Viewpoint(*r["final"])) < 0.5, (name, v, r["final"])
+
+
+def test_parts_on_photos_with_masks_score_the_object_mask(photo_dir: Path, tmp_path: Path) -> None:
+    """``ispa-eval --photos DIR --parts``: photos whose label names a mask PNG get their
+    transferred parts scored as the object's mask, beside the box taken as the mask."""
+    import shutil
+
+    d = tmp_path / "masked"
+    shutil.copytree(photo_dir, d)
+    labels = json.loads((d / "labels.json").read_text())
+    img = cv2.imread(str(d / "chair.png"))
+    bg = np.all(img == (170, 190, 200), axis=-1)  # the flat background (BGR)
+    cv2.imwrite(str(d / "chair-mask.png"), (~bg).astype(np.uint8) * 255)
+    ys, xs = np.nonzero(~bg)
+    labels["chair.png"]["mask"] = "chair-mask.png"
+    labels["chair.png"]["box"] = [
+        int(xs.min()),
+        int(ys.min()),
+        int(xs.max()) + 1,
+        int(ys.max()) + 1,
+    ]
+    (d / "labels.json").write_text(json.dumps(labels))
+    out = tmp_path / "parts.json"
+    main(["--photos", str(d), "--models", str(MODELS), "--templates", str(TEMPLATES),
+          "--json", str(out), "--parts", "--threads", "1"])  # fmt: skip
+    rep = json.loads(out.read_text())["parts_foreground"]
+    assert rep["count"] == 1 and rep["photos"][0]["photo"] == "chair.png"
+    # The chair's legs and back leave most of its box empty: the box is a poor mask.
+    assert rep["box_median_iou"] < 0.6
+    assert rep["median_iou"] > 0.8 and rep["median_iou"] > rep["box_median_iou"] + 0.2
+    bad = json.loads((d / "labels.json").read_text())
+    cv2.imwrite(str(d / "small.png"), np.zeros((8, 8), np.uint8))
+    bad["chair.png"]["mask"] = "small.png"
+    (d / "labels.json").write_text(json.dumps(bad))
+    with pytest.raises(ValueError, match="mask"):
+        read_labelled_photos(d)
