@@ -106,3 +106,17 @@ def test_client_only_cli_checks_health_and_aligns(client_env: Path, tmp_path: Pa
     v = json.loads(out.stdout)["viewpoint"]
     got = Viewpoint(v["azimuth"], v["elevation"], v["tilt"])
     assert geodesic_error_deg(got, truth) < 30.0, out.stdout
+
+
+def test_client_only_simulation_says_what_to_install(client_env: Path, tmp_path: Path) -> None:
+    """``ispa localize --simulate`` needs the lab (the renderer); with the client alone it
+    fails with one line that says what to install."""
+    ref = tmp_path / "ref.png"
+    ref.write_bytes(b"not needed")
+    out = subprocess.run(
+        [str(client_env / "bin" / "ispa"), "localize", "--simulate", "--mesh", str(ref),
+         "--reference", str(ref), "--category", "chair", "--server", "127.0.0.1:1"],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert out.returncode == 1, out.stderr
+    assert "install the lab" in out.stderr and "pip install" in out.stderr, out.stderr
