@@ -81,12 +81,10 @@ class SessionOptions:
     tau: tuple[float, float, float]
     max_iterations: int
     coarse_hypotheses: int
-    # The later options default to off, as ids minted before they existed decode; what a
-    # session gets when it chooses none is the model set's LoopSettings (default_options).
-    flip_hypotheses: bool = False
-    consensus_guard_deg: float = 0.0
-    max_jump_deg: float = 180.0
-    mirror_average: bool = False
+    flip_hypotheses: bool
+    consensus_guard_deg: float
+    max_jump_deg: float
+    mirror_average: bool
 
     @classmethod
     def from_loop(cls, loop: LoopSettings, image_size: int) -> SessionOptions:

@@ -208,12 +208,22 @@ huge_text = st.one_of(
 
 
 def forged_session_ids(valid: str) -> st.SearchStrategy[str]:
-    good_spec = SessionSpec("chair-chair", SessionOptions(96, (0.0, 0.0, 0.0), 1, 1))
+    good_spec = SessionSpec(
+        "chair-chair", SessionOptions(96, (0.0, 0.0, 0.0), 1, 1, False, 0.0, 180.0, False)
+    )
     bad_specs = [
-        SessionSpec("../../etc/passwd", SessionOptions(96, (0.0, 0.0, 0.0), 1, 1)),
-        SessionSpec("chair-chair", SessionOptions(96, (math.inf, 0.0, 0.0), 1, 1)),
-        SessionSpec("chair-chair", SessionOptions(10_000, (0.0, 0.0, 0.0), 1, 1)),
-        SessionSpec("chair-chair", SessionOptions(96, (0.0, 0.0, 0.0), 10**9, 1)),
+        SessionSpec(
+            "../../etc/passwd", SessionOptions(96, (0.0, 0.0, 0.0), 1, 1, False, 0.0, 180.0, False)
+        ),
+        SessionSpec(
+            "chair-chair", SessionOptions(96, (math.inf, 0.0, 0.0), 1, 1, False, 0.0, 180.0, False)
+        ),
+        SessionSpec(
+            "chair-chair", SessionOptions(10_000, (0.0, 0.0, 0.0), 1, 1, False, 0.0, 180.0, False)
+        ),
+        SessionSpec(
+            "chair-chair", SessionOptions(96, (0.0, 0.0, 0.0), 10**9, 1, False, 0.0, 180.0, False)
+        ),
     ]
     forged: list[str] = []
     for spec in bad_specs:

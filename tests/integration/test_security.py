@@ -89,7 +89,9 @@ def every_method(stub: pose_pb2_grpc.PoseServiceStub, sid: str) -> dict[str, Cal
 
 
 def _spec(template: str = "chair-chair") -> SessionSpec:
-    return SessionSpec(template, SessionOptions(96, (1.0, 1.0, 1.0), 1, 1))
+    return SessionSpec(
+        template, SessionOptions(96, (1.0, 1.0, 1.0), 1, 1, False, 0.0, 180.0, False)
+    )
 
 
 # --- bearer token ----------------------------------------------------------------------

@@ -65,7 +65,7 @@ def test_expired_session_is_rebuilt_transparently(ttl_server: RunningServer) -> 
 
 def test_closed_or_foreign_ids_are_rebuilt_too(ttl_server: RunningServer) -> None:
     s = ttl_server
-    options = SessionOptions(160, (2.0, 2.0, 2.0), 2, 1)
+    options = SessionOptions(160, (2.0, 2.0, 2.0), 2, 1, False, 0.0, 180.0, False)
     foreign = encode_session_id(SessionSpec("sofa-sofa2", options))  # "another replica's"
     with grpc.insecure_channel(s.target) as ch:
         stub = pose_pb2_grpc.PoseServiceStub(ch)

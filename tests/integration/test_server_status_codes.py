@@ -67,7 +67,9 @@ def raw(nbytes: int, w: int = W, h: int = H) -> pose_pb2.Image:
 
 
 UNKNOWN_TEMPLATE_ID = encode_session_id(
-    SessionSpec("lamp-nowhere", SessionOptions(192, (1.0, 1.0, 1.0), 5, 1))
+    SessionSpec(
+        "lamp-nowhere", SessionOptions(192, (1.0, 1.0, 1.0), 5, 1, False, 0.0, 180.0, False)
+    )
 )
 
 CASES: dict[str, tuple[Callable[[str], Callable], grpc.StatusCode]] = {
@@ -193,7 +195,9 @@ def test_error_case_returns_its_code(
 
 
 def test_closing_an_unknown_session_is_ok(stub: pose_pb2_grpc.PoseServiceStub) -> None:
-    sid = encode_session_id(SessionSpec("chair-chair", SessionOptions(192, (1.0,) * 3, 5, 1)))
+    sid = encode_session_id(
+        SessionSpec("chair-chair", SessionOptions(192, (1.0,) * 3, 5, 1, False, 0.0, 180.0, False))
+    )
     stub.CloseSession(pose_pb2.CloseSessionRequest(session_id=sid), timeout=30)
     stub.CloseSession(pose_pb2.CloseSessionRequest(session_id=sid), timeout=30)
 

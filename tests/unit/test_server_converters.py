@@ -20,7 +20,7 @@ from ispa_server.main import parse_args
 from ispa_server.sessions import SessionOptions, default_options
 from ispa_server.settings import ServerSettings
 
-DEFAULTS = SessionOptions(192, (1.0, 1.0, 1.0), 5, 1)
+DEFAULTS = SessionOptions(192, (1.0, 1.0, 1.0), 5, 1, False, 0.0, 180.0, False)
 NAN = float("nan")
 
 
@@ -83,7 +83,7 @@ def test_session_options_resolution() -> None:
     msg = pose_pb2.SessionOptions(image_size=128, max_iterations=3, coarse_hypotheses=2)
     msg.tau.CopyFrom(pose_pb2.Tolerance())
     o = conv.session_options(msg, DEFAULTS)
-    assert o == SessionOptions(128, (0.0, 0.0, 0.0), 3, 2)
+    assert o == SessionOptions(128, (0.0, 0.0, 0.0), 3, 2, False, 0.0, 180.0, False)
     out = conv.options_msg(o)
     assert out.HasField("image_size") and out.HasField("tau") and out.max_iterations == 3
     assert out.HasField("max_jump_deg") and out.max_jump_deg == 180.0

@@ -52,7 +52,7 @@ def test_calls_run_inside_the_injected_caller_scope() -> None:
         None,  # type: ignore[arg-type]
         SimpleNamespace(),  # type: ignore[arg-type]  # no runner to reach into
         FakeStore(log),  # type: ignore[arg-type]
-        SessionOptions(160, (1.0, 1.0, 1.0), 5, 1),
+        SessionOptions(160, (1.0, 1.0, 1.0), 5, 1, False, 0.0, 180.0, False),
         None,  # type: ignore[arg-type]
         caller_scope=scope,
     )

@@ -22,7 +22,10 @@ from ispa_server.sessions import (
     option_problems,
 )
 
-OPTS = SessionOptions(image_size=192, tau=(1.0, 0.5, 0.0), max_iterations=5, coarse_hypotheses=1)
+OPTS = SessionOptions(
+    image_size=192, tau=(1.0, 0.5, 0.0), max_iterations=5, coarse_hypotheses=1,
+    flip_hypotheses=False, consensus_guard_deg=0.0, max_jump_deg=180.0, mirror_average=False,
+)  # fmt: skip
 SPEC = SessionSpec("chair-chair", OPTS)
 
 
@@ -156,7 +159,7 @@ def test_decode_accepts_the_canonical_form() -> None:
 def test_nan_tau_cannot_be_encoded() -> None:
     with pytest.raises(ValueError):
         encode_session_id(
-            SessionSpec("chair-chair", OPTS.__class__(192, (float("nan"),) * 3, 5, 1))
+            SessionSpec("chair-chair", dataclasses.replace(OPTS, tau=(float("nan"),) * 3))
         )
 
 
