@@ -73,7 +73,11 @@ def test_create_session_reports_resolved_options(server: RunningServer) -> None:
             assert s.options.max_iterations == 3
             assert server.app.settings.default_image_size is None  # from the models:
             assert s.options.image_size == 192  # what the shipped 160² networks trained on
-            assert s.options.tau == (1.0, 1.0, 1.0)
+            # Unset options are the model set's measured loop settings.
+            served = ModelSet.load(server.app.settings.models_dir, verify=False).loop
+            assert s.options.tau == served.tau_deg
+            assert s.options.coarse_hypotheses == served.hypotheses
+            assert s.options.max_jump_deg == served.max_jump_deg
             assert s.session_id.startswith("v1.")
 
 
@@ -223,7 +227,7 @@ def test_flip_hypotheses_session_refines_each_start_and_its_turn(
 def test_stream_yields_every_iteration_then_the_unary_result(
     stub: pose_pb2_grpc.PoseServiceStub, heldout_chair: HeldOutPhoto
 ) -> None:
-    sid = create(stub)
+    sid = create(stub, coarse_hypotheses=1)  # one hypothesis: its steps are the trajectory
     md = ((SESSION_HEADER, sid),)
     tau = pose_pb2.Tolerance()  # zeros: never converged, every iteration runs
     req = align_request(sid, heldout_chair, tau=tau, max_iterations=4)
@@ -328,7 +332,7 @@ def test_sixteen_concurrent_clients_on_sixteen_sessions(
 
     def one(i: int) -> tuple[int, float]:
         with PoseClient(server.target, timeout=120) as client:
-            with client.session("chair", max_iterations=2, tau=0.0) as s:
+            with client.session("chair", max_iterations=2, tau=0.0, coarse_hypotheses=1) as s:
                 barrier.wait(60)  # every session exists; now align all at once
                 t0 = time.perf_counter()
                 r = s.align(heldout_chair.rgb, box=heldout_chair.box)
