@@ -49,7 +49,7 @@ RUN --mount=type=cache,target=/root/.cache/pip \
     python3 -c 'import tomllib; d = tomllib.load(open("pyproject.toml", "rb")); p = d["project"]; \
 c = tomllib.load(open("client/pyproject.toml", "rb"))["project"]; x = p["optional-dependencies"]; \
 reqs = d["build-system"]["requires"] + c["dependencies"] + x["pose"] + x["server"]; \
-print("\n".join(r for r in reqs if not r.startswith(("ispa[", "ispa-client")))))' \
+print("\n".join(r for r in reqs if not r.startswith(("ispa[", "ispa-client"))))' \
       > /tmp/requirements.txt \
  && /opt/ispa/bin/pip install -r /tmp/requirements.txt
 # Keeps that RUN from being the stage's last instruction: as the last one it was rebuilt
