@@ -132,20 +132,29 @@ def grabcut_silhouette(
         mask[~box] = cv2.GC_BGD
     border = 3
     mask[:border], mask[-border:], mask[:, :border], mask[:, -border:] = (cv2.GC_BGD,) * 4
-    fg = (mask == cv2.GC_PR_FGD) | (mask == cv2.GC_FGD)
-    bg = (mask == cv2.GC_PR_BGD) | (mask == cv2.GC_BGD)
+    cut = grabcut(crop_rgb, mask, iterations)
+    return prior.astype(bool) if cut is None else cut
+
+
+def grabcut(image: np.ndarray, seeds: np.ndarray, iterations: int = 3) -> np.ndarray | None:
+    """GrabCut from ``seeds`` (a GC_* label per pixel, refined in place): the foreground
+    mask, or None when it cannot run (no foreground or no background seed, or OpenCV
+    refuses the image)."""
+    fg = (seeds == cv2.GC_PR_FGD) | (seeds == cv2.GC_FGD)
+    bg = (seeds == cv2.GC_PR_BGD) | (seeds == cv2.GC_BGD)
     if not fg.any() or not bg.any():
-        return prior.astype(bool)
+        return None
     bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
     # GrabCut seeds its colour models with k-means on OpenCV's (thread-local) RNG: seed
-    # it, so that the same photo always gets the same silhouette (TransferParts is
-    # idempotent, and measurements repeat).
+    # it, so that the same photo always gets the same mask (TransferParts is idempotent,
+    # and measurements repeat).
     cv2.setRNGSeed(0)
     try:
-        cv2.grabCut(crop_rgb, mask, (0, 0, 1, 1), bgd, fgd, iterations, cv2.GC_INIT_WITH_MASK)
+        cv2.grabCut(np.ascontiguousarray(image), seeds, (0, 0, 1, 1), bgd, fgd, iterations,
+                    cv2.GC_INIT_WITH_MASK)  # fmt: skip
     except cv2.error:
-        return prior.astype(bool)
-    return (mask == cv2.GC_FGD) | (mask == cv2.GC_PR_FGD)
+        return None
+    return (seeds == cv2.GC_FGD) | (seeds == cv2.GC_PR_FGD)
 
 
 WORK_SIDE = 320
@@ -161,19 +170,27 @@ FOREGROUND_SIDE = 128
 """Input side of the foreground network (``ispa_train.foreground``)."""
 
 
+def foreground_input(rgb: np.ndarray, prior: np.ndarray) -> np.ndarray:
+    """The foreground network's input, for training and serving alike: (N, 4, S, S)
+    float32 from (N, S, S, 3) uint8 crops, scaled as the correspondence network's
+    (:func:`~ispa_pose.preprocess.normalize`), and (N, S, S) priors in [0, 1]."""
+    x = (rgb.astype(np.float32) - 127.0) / 128.0
+    return np.concatenate([x.transpose(0, 3, 1, 2), prior[:, None].astype(np.float32)], 1)
+
+
 def foreground_probability(
     aligner: Aligner, crop_rgb: np.ndarray, prior: np.ndarray
 ) -> np.ndarray | None:
     """The foreground network's probability that each pixel of the photo's crop is the
     object, given the aligned render's alpha in the same crop (``prior``, [0, 1]); None
     when the model set has no such network. Same side as the crop."""
-    if not getattr(aligner, "has_foreground", False):
+    if not aligner.has_foreground:
         return None
     side = crop_rgb.shape[0]
     s = FOREGROUND_SIDE
-    rgb = cv2.resize(crop_rgb, (s, s), interpolation=cv2.INTER_AREA).astype(np.float32)
+    rgb = cv2.resize(crop_rgb, (s, s), interpolation=cv2.INTER_AREA)
     pr = cv2.resize(prior.astype(np.float32), (s, s), interpolation=cv2.INTER_AREA)
-    x = np.concatenate([((rgb - 127.0) / 128.0).transpose(2, 0, 1), pr[None]], 0)[None]
+    x = foreground_input(rgb[None], pr[None])
     logit = aligner.runner.run("foreground", {"image": x})["logit"][0, 0]
     prob = 1.0 / (1.0 + np.exp(-logit))
     return cv2.resize(prob.astype(np.float32), (side, side), interpolation=cv2.INTER_LINEAR)
@@ -230,16 +247,10 @@ def object_mask(
     mask[~inside] = cv2.GC_BGD
     if obj.sum() < 20:
         return obj.astype(bool) & inside
-    if not ((mask == cv2.GC_BGD) | (mask == cv2.GC_PR_BGD)).any():
+    cut = grabcut(crop, mask)
+    if cut is None:
         return obj.astype(bool)
-    bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
-    cv2.setRNGSeed(0)  # GrabCut's k-means: the same photo always gets the same mask
-    try:
-        cv2.grabCut(np.ascontiguousarray(crop), mask, (0, 0, 1, 1), bgd, fgd, 3,
-                    cv2.GC_INIT_WITH_MASK)  # fmt: skip
-    except cv2.error:
-        return obj.astype(bool)
-    fg = ((mask == cv2.GC_FGD) | (mask == cv2.GC_PR_FGD)).astype(np.uint8)
+    fg = cut.astype(np.uint8)
     # Keep the pieces that touch the render (GrabCut also takes look-alike background
     # blobs inside the reach).
     n, comp = cv2.connectedComponents(fg)
@@ -456,56 +467,51 @@ def transfer_parts(
     probs = label_probabilities(
         pf.descriptors[0], fb if need_desc else pf.descriptors[0], paste, n_labels, settings, fit
     )
-    if settings.superpixels > 0:
-        seg = _slic(crop_rgb, sil, settings.superpixels)
-    else:
-        seg = np.where(sil, np.arange(sil.size).reshape(sil.shape), -1)
-    if settings.vote == "mass" or settings.superpixels == 0:
-        labels_crop = region_vote(probs, seg)
-    else:
+    empty = not probs[..., 1:].any()  # nothing rendered: nothing to transfer
+
+    def crop_labels() -> np.ndarray:
+        """Labels in the crop frame: a vote per superpixel, or per pixel."""
+        if settings.superpixels > 0:
+            seg = _slic(crop_rgb, sil, settings.superpixels)
+        else:
+            seg = np.where(sil, np.arange(sil.size).reshape(sil.shape), -1)
+        if settings.vote == "mass" or settings.superpixels == 0:
+            return region_vote(probs, seg)
         per_pixel = (np.argmax(probs[..., 1:], axis=-1) + 1).astype(np.uint8)
-        labels_crop = region_median(per_pixel, seg)
-    if not probs[..., 1:].any():  # nothing rendered: nothing to transfer
-        labels_crop[:] = 0
+        return region_median(per_pixel, seg)
 
     # Back to the photo's pixels.
     h, w = pf.shape
     inv = cv2.invertAffineTransform(pf.matrix)
 
-    def to_photo(img: np.ndarray) -> np.ndarray:
-        return cv2.warpAffine(img, inv, (w, h), flags=cv2.INTER_NEAREST, borderValue=0)
+    def to_photo(img: np.ndarray, matrix: np.ndarray = inv) -> np.ndarray:
+        return cv2.warpAffine(img, matrix, (w, h), flags=cv2.INTER_NEAREST, borderValue=0)
 
     if sil_w is not None and m_w is not None:
         # Labels decided in the working frame (probabilities resampled smoothly), kept
         # inside the object's mask at the photo's resolution.
-        photo_mask = to_photo_mask(sil_w, m_w, (h, w))
-        if settings.superpixels == 0 and probs[..., 1:].any():
+        silhouette = to_photo_mask(sil_w, m_w, (h, w))
+        if settings.superpixels == 0:
             up = cv2.resize(probs, (WORK_SIDE, WORK_SIDE), interpolation=cv2.INTER_LINEAR)
             up = up.reshape(WORK_SIDE, WORK_SIDE, -1)
             labels_w = (np.argmax(up[..., 1:], axis=-1) + 1).astype(np.uint8)
         else:
-            labels_w = cv2.resize(
-                labels_crop, (WORK_SIDE, WORK_SIDE), interpolation=cv2.INTER_NEAREST
-            )
+            labels_w = cv2.resize(crop_labels(), (WORK_SIDE, WORK_SIDE),
+                                  interpolation=cv2.INTER_NEAREST)  # fmt: skip
         labels_w = np.where(sil_w, labels_w, 0).astype(np.uint8)
         grown = cv2.dilate(labels_w, np.ones((3, 3), np.uint8))  # the mask's resampled rim
         labels_w = np.where(labels_w > 0, labels_w, grown).astype(np.uint8)
-        inv_w = cv2.invertAffineTransform(m_w)
-        labels = cv2.warpAffine(labels_w, inv_w, (w, h), flags=cv2.INTER_NEAREST, borderValue=0)
-        labels = np.where(photo_mask, labels, 0).astype(np.uint8)
-        if not probs[..., 1:].any():
-            labels[:] = 0
-        return PartLabels(
-            labels=labels,
-            baseline=to_photo(paste),
-            silhouette=photo_mask,
-            render_ms=(t1 - t0) * 1000,
-            inference_ms=(t3 - t2) * 1000,
-        )
+        labels = to_photo(labels_w, cv2.invertAffineTransform(m_w))
+        labels = np.where(silhouette, labels, 0).astype(np.uint8)
+    else:
+        labels = to_photo(crop_labels())
+        silhouette = to_photo(sil.astype(np.uint8)) > 0
+    if empty:
+        labels[:] = 0
     return PartLabels(
-        labels=to_photo(labels_crop),
+        labels=labels,
         baseline=to_photo(paste),
-        silhouette=to_photo(sil.astype(np.uint8)) > 0,
+        silhouette=silhouette,
         render_ms=(t1 - t0) * 1000,
         inference_ms=(t3 - t2) * 1000,
     )

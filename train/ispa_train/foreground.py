@@ -30,9 +30,11 @@ from typing import Any
 import cv2
 import numpy as np
 
+from ispa_pose.part_transfer import FOREGROUND_SIDE, foreground_input
+
 log = logging.getLogger("ispa.foreground")
 
-SIDE = 128
+SIDE = FOREGROUND_SIDE
 """Input and output side of the network, pixels (the networks' 160² crop, resized)."""
 CROP = 160
 PRIOR_NOISE_DEG = (12.0, 5.0, 3.0)
@@ -165,13 +167,6 @@ def network() -> Any:
     return Net()
 
 
-def inputs(rgb: np.ndarray, prior: np.ndarray) -> np.ndarray:
-    """(N, 4, SIDE, SIDE) float32 from (N, S, S, 3) uint8 crops and (N, S, S) priors in
-    [0, 1]: what ``ispa_pose.part_transfer`` feeds the exported network too."""
-    x = (rgb.astype(np.float32) - 127.0) / 128.0
-    return np.concatenate([x.transpose(0, 3, 1, 2), prior[:, None].astype(np.float32)], 1)
-
-
 def train(a: argparse.Namespace) -> None:
     """Train (resumable: ``a.run/checkpoint.pt`` every 200 steps)."""
     import torch
@@ -210,7 +205,7 @@ def train(a: argparse.Namespace) -> None:
         r[flip], p[flip], m[flip] = r[flip][:, :, ::-1], p[flip][:, :, ::-1], m[flip][:, :, ::-1]
         if rng.random() < 0.3:  # sometimes no useful prior: the photo must carry it
             p = p * 0.0
-        x = torch.from_numpy(inputs(r, p))
+        x = torch.from_numpy(foreground_input(r, p))
         y = torch.from_numpy(np.ascontiguousarray(m[:, None]))
         logit = net(x)
         prob = torch.sigmoid(logit)
@@ -241,7 +236,12 @@ def train(a: argparse.Namespace) -> None:
         ious = []
         for i in range(0, len(hi), 64):
             j = hi[i : i + 64]
-            pr = torch.sigmoid(net(torch.from_numpy(inputs(rgb[j], prior[j])))).numpy()[:, 0] > 0.5
+            pr = (
+                torch.sigmoid(net(torch.from_numpy(foreground_input(rgb[j], prior[j])))).numpy()[
+                    :, 0
+                ]
+                > 0.5
+            )
             gt = mask[j] > 0.5
             ious += list((pr & gt).sum((1, 2)) / np.maximum((pr | gt).sum((1, 2)), 1))
     log.info("held-aside median IoU at %d²: %.3f", SIDE, float(np.median(ious)))
