@@ -42,8 +42,7 @@ from ispa_client.localization import (
     DEFAULT_STEPS,
     DEFAULT_SURVEY,
     DEFAULT_TAU,
-    SURVEY_RULE,
-    valid_survey,
+    survey_frames,
 )
 from ispa_client.overlay import DEFAULT_MAX_SIDE
 from ispa_client.types import AlignmentResult, AlignmentStep, ServingStatus, Viewpoint
@@ -166,17 +165,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="az,el,tilt",
         help="start viewpoint in degrees (skips the coarse classifier)",
     )
-    p.add_argument(
-        "--overlay",
-        default=None,
-        metavar="OUT.jpg",
-        help="write a picture of the alignment (JPEG when the name ends in .jpg; longest "
-        f"side {DEFAULT_MAX_SIDE} px unless --full-resolution)",
-    )
-    p.add_argument(
-        "--full-resolution", action="store_true",
-        help="draw the overlay at the photo's own size",
-    )  # fmt: skip
+    _add_overlay(p, "a picture of the alignment")
     p.set_defaults(handler=_align)
 
     p = sub.add_parser(
@@ -260,19 +249,20 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="labels.png",
         help="where to write the 8-bit label PNG (0 = background)",
     )
-    p.add_argument(
-        "--overlay",
-        default=None,
-        metavar="OUT.jpg",
-        help="also write the image with the parts in colour and a legend (JPEG when the "
-        f"name ends in .jpg; longest side {DEFAULT_MAX_SIDE} px unless --full-resolution)",
-    )
-    p.add_argument(
-        "--full-resolution", action="store_true",
-        help="draw the overlay at the photo's own size",
-    )  # fmt: skip
+    _add_overlay(p, "the image with the parts in colour and a legend too")
     p.set_defaults(handler=_parts)
     return parser
+
+
+def _add_overlay(p: argparse.ArgumentParser, what: str) -> None:
+    p.add_argument(
+        "--overlay", default=None, metavar="OUT.jpg",
+        help=f"write {what} (JPEG when the name ends in .jpg; longest side "
+        f"{DEFAULT_MAX_SIDE} px unless --full-resolution)",
+    )  # fmt: skip
+    p.add_argument(
+        "--full-resolution", action="store_true", help="draw the overlay at the photo's own size"
+    )
 
 
 def _add_target(p: argparse.ArgumentParser) -> None:
@@ -655,8 +645,6 @@ def _whole_number(ok: Callable[[int], bool], expected: str) -> Callable[[str], i
 
 
 _at_least_one = _whole_number(lambda n: n >= 1, "at least 1")
-survey_frames = _whole_number(valid_survey, SURVEY_RULE)
-"""``--survey``'s type: 0 or at least 2."""
 
 
 def _tau(text: str) -> tuple[float, ...]:

@@ -62,17 +62,24 @@ DEFAULT_TAU = 5.0
 DEFAULT_STEPS = 8
 """Most moves per episode (after the survey)."""
 DEFAULT_SURVEY = 12
-SURVEY_RULE = "0 (no survey) or at least 2 frames"
-"""What a survey's frame count must be (:func:`valid_survey`)."""
-
-
-def valid_survey(frames: int) -> bool:
-    """Whether ``frames`` is a survey size: 0 (none) or at least 2 (a circle needs two)."""
-    return frames == 0 or frames >= 2
-
-
 """Frames the simulated camera takes around the object, 30° apart, before heading for the
 reference (:func:`run_episode`; chosen by measurement, docs/applications.md)."""
+
+
+def survey_frames(text: str) -> int:
+    """``--survey``'s argparse type (the CLI's and the lab's): 0 (no survey) or at least 2
+    frames (a circle needs two)."""
+    import argparse
+
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError("expected a whole number") from None
+    if not (n == 0 or n >= 2):
+        raise argparse.ArgumentTypeError("expected 0 (no survey) or at least 2 frames")
+    return n
+
+
 INLIER_DEG = 25.0
 """Two azimuth estimates within this many degrees agree (:func:`fuse_estimates`)."""
 

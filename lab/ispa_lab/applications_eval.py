@@ -45,9 +45,8 @@ from ispa_client.localization import (
     DEFAULT_STEPS,
     DEFAULT_SURVEY,
     DEFAULT_TAU,
-    SURVEY_RULE,
     run_episode,
-    valid_survey,
+    survey_frames,
 )
 from ispa_lab.evaluate import (
     PHOTO_DISTANCE,
@@ -80,17 +79,6 @@ from ispa_train.importer import read_index
 from ispa_train.synthesis import load_backgrounds, sample_viewpoint, synthesize
 
 log = logging.getLogger("ispa_lab.applications_eval")
-
-
-def survey_frames(text: str) -> int:
-    """``--survey``'s type, as the CLI's: 0 or at least 2 frames."""
-    try:
-        n = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError("expected a whole number") from None
-    if not valid_survey(n):
-        raise argparse.ArgumentTypeError(f"expected {SURVEY_RULE}")
-    return n
 
 
 SUCCESS_DEG = 15.0

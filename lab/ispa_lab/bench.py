@@ -43,7 +43,6 @@ Example::
 from __future__ import annotations
 
 import argparse
-import io
 import json
 import logging
 import os
@@ -57,6 +56,7 @@ from typing import Any
 import numpy as np
 
 from ispa_client._transport import SESSION_HEADER
+from ispa_client.images import load_rgb
 from ispa_lab.heldout import HeldOutPhoto, heldout_photos
 from ispa_lab.loadgen import (
     ServerProcess,
@@ -188,13 +188,6 @@ SERVER_THREADS: int = DEFAULT_INFERENCE_THREADS
 comparison run the networks alike."""
 
 
-def served_loop(models: ModelSet) -> LoopSettings:
-    """The loop settings a session gets from a server with these models and no
-    ``ISPA_DEFAULT_*`` override; the benchmark's sessions ask for them explicitly
-    (:func:`session_options`), so both sides run alike whatever the environment."""
-    return models.loop
-
-
 def served_image_size(models: ModelSet) -> int:
     """Template render size the server gives sessions that choose none, for these models
     (192 for the shipped 160² networks)."""
@@ -216,14 +209,6 @@ def session_options(loop: LoopSettings, size: int) -> Any:
         max_jump_deg=loop.max_jump_deg,
         mirror_average=loop.mirror_average,
     )
-
-
-def decode_png(data: bytes) -> np.ndarray:
-    """The photo's RGB pixels, as the server decodes a PNG."""
-    from PIL import Image
-
-    with Image.open(io.BytesIO(data)) as im:
-        return np.asarray(im.convert("RGB"))
 
 
 def _server_args(cfg: BenchConfig, *extra: str) -> list[str]:
@@ -268,7 +253,7 @@ def bench_latency(cfg: BenchConfig, photos: list[HeldOutPhoto]) -> dict[str, Any
     aligner = models.aligner(timed)
     size = served_image_size(models)
     renderer = models.template_renderer(template, size)
-    loop = served_loop(models)
+    loop = models.loop  # as a session that chooses nothing gets it
     chairs = [p for p in photos if p.category == cfg.category] or photos
 
     inproc_cpu: list[float] = []
@@ -278,7 +263,7 @@ def bench_latency(cfg: BenchConfig, photos: list[HeldOutPhoto]) -> dict[str, Any
         time.sleep(SETTLE_S)
         c0 = cpu_seconds()
         t0 = time.perf_counter()
-        rgb = decode_png(photo.png)
+        rgb = load_rgb(photo.png)  # the photo's pixels, as the server decodes a PNG
         t1 = time.perf_counter()
         res = aligner.align(
             renderer,
@@ -499,7 +484,7 @@ def bench_reference(cfg: BenchConfig, photos: list[HeldOutPhoto]) -> dict[str, A
     models = ModelSet.load(cfg.models, threads=SERVER_THREADS)
     aligner = models.aligner()
     reference = ReferenceLoop(aligner)
-    loop = served_loop(models)
+    loop = models.loop  # as a session that chooses nothing gets it
     size = served_image_size(models)
     rng = np.random.default_rng(cfg.seed)
     renderers: dict[str, TemplateRenderer] = {}
